@@ -1,0 +1,1 @@
+"""Audit: kinematic fidelity and privacy checks, and the report."""

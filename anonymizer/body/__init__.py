@@ -1,0 +1,1 @@
+"""Body models behind one small interface: parameters in, vertices and keypoints out."""

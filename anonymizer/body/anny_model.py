@@ -1,0 +1,204 @@
+"""The embedded default body model: anny (Apache-2.0 code, CC0 assets, infants to elders).
+
+:class:`AnnyBody` wraps one ``anny.Anny`` model and exposes what fitting and rendering need:
+phenotype and per-bone rotations in; vertices, 23 keypoints (COCO-17 + 6 foot points, from
+anny's own COCO regressor) and standing height out. Coordinates are anny's (metres, z up) before
+the global rigid transform; after it, whatever frame ``global_orient``/``transl`` map into (the
+fit uses the camera frame).
+
+The fast path skins only the vertices the keypoint regressor reads, which is what the fit's loss
+needs; the full mesh is skinned only for rendering and packaging.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+import warnings
+
+import torch
+
+from anonymizer.body.kernels import rigid_homogeneous, rotvec_to_rotmat, sparse_lbs
+from anonymizer.core.errors import ModelFileError
+
+logger = logging.getLogger(__name__)
+
+PHENOTYPE_LABELS: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
+
+# Bones the fit poses, chosen so every keypoint of KEYPOINT_NAMES is reachable: the main joints of
+# legs, arms, spine, neck and head. Twist and finger bones keep their rest rotation.
+POSE_BONES: tuple[str, ...] = (
+    "upperleg01.L", "lowerleg01.L", "foot.L",
+    "upperleg01.R", "lowerleg01.R", "foot.R",
+    "spine04", "spine02",
+    "clavicle.L", "upperarm01.L", "lowerarm01.L",
+    "clavicle.R", "upperarm01.R", "lowerarm01.R",
+    "neck01", "head",
+)  # fmt: skip
+
+# anny's mapping from its age parameter to years (anny/data/shape_calibration, the
+# "morphological_age_mapping" shared by boys.pth and girls.pth).
+_AGE_PARAM_ANCHORS = (0.0, 0.05, 0.215, 0.415, 0.67, 0.77, 0.83, 1.0)
+_AGE_YEARS_ANCHORS = (0.0, 1.0, 4.0, 11.0, 16.0, 18.0, 64.0, 110.0)
+
+# Rotation from anny's body frame (z up, facing -y) to a camera frame (y down, z forward) in
+# which the body stands upright and faces the camera.
+ANNY_TO_CAMERA_FACING = torch.tensor(
+    [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64
+)
+
+
+def _interp(x: torch.Tensor, xs: tuple[float, ...], ys: tuple[float, ...]) -> torch.Tensor:
+    """Piecewise-linear map through the anchors, extrapolated at both ends."""
+    xs_t = torch.tensor(xs, dtype=x.dtype, device=x.device)
+    ys_t = torch.tensor(ys, dtype=x.dtype, device=x.device)
+    idx = torch.clamp(torch.searchsorted(xs_t, x.detach().contiguous()) - 1, 0, len(xs) - 2)
+    x0, x1, y0, y1 = xs_t[idx], xs_t[idx + 1], ys_t[idx], ys_t[idx + 1]
+    return y0 + (x - x0) * (y1 - y0) / (x1 - x0)
+
+
+def age_param_to_years(age: torch.Tensor) -> torch.Tensor:
+    return _interp(age, _AGE_PARAM_ANCHORS, _AGE_YEARS_ANCHORS)
+
+
+def years_to_age_param(years: torch.Tensor) -> torch.Tensor:
+    return _interp(years, _AGE_YEARS_ANCHORS, _AGE_PARAM_ANCHORS)
+
+
+@functools.lru_cache(maxsize=4)
+def _build_anny(device: str):
+    """One anny model per process and device (float64 as anny builds it)."""
+    try:
+        import anny
+    except ImportError as exc:  # pragma: no cover - anny is a hard dependency
+        raise ModelFileError("anny", f"the anny package cannot be imported ({exc})") from exc
+    started = time.perf_counter()
+    logger.info(
+        "building the anny body model (the first time on a machine takes about a minute and "
+        "writes ~800 MB to anny's cache, $ANNY_CACHE_DIR; later builds take a second)"
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = anny.Anny(skinning_method="lbs").to(device)
+        regressor = anny.KeypointsRegressor.coco(model)
+    logger.info("anny body model ready in %.1f s", time.perf_counter() - started)
+    return model, regressor
+
+
+class AnnyBody:
+    """Batched, differentiable anny forward on CPU or CUDA in float32 or float64.
+
+    Args:
+        device: torch device string, ``"cpu"`` or ``"cuda"``.
+        dtype: ``torch.float32`` (fast) or ``torch.float64`` (gradient checks).
+        regressor_mass: keep, per keypoint, the largest regressor weights that add up to this
+            fraction (renormalised); 1.0 keeps every vertex.
+    """
+
+    name = "anny"
+
+    def __init__(self, device: str = "cpu", dtype: torch.dtype = torch.float32, regressor_mass: float = 0.995):
+        model, regressor = _build_anny(device)
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self._model = model
+        self.bone_labels: list[str] = list(model.bone_labels)
+        self.faces = model.get_triangular_faces().cpu()  # (F, 3)
+        self.pose_bones = POSE_BONES
+        self._pose_index = torch.tensor([self.bone_labels.index(b) for b in POSE_BONES], device=self.device)
+        weights = regressor.regression_weights.to(device=self.device, dtype=torch.float64)  # (K, V)
+        self.keypoint_labels = list(regressor.labels)
+        kept = torch.zeros_like(weights, dtype=torch.bool)
+        for k in range(weights.shape[0]):
+            order = torch.argsort(weights[k], descending=True)
+            cumulative = torch.cumsum(weights[k, order], 0)
+            n_keep = int(torch.searchsorted(cumulative, torch.tensor(regressor_mass * float(cumulative[-1]), dtype=cumulative.dtype, device=cumulative.device))) + 1
+            kept[k, order[:n_keep]] = True
+        subset = torch.nonzero(kept.any(0)).squeeze(1)  # (S,)
+        pruned = torch.where(kept, weights, torch.zeros_like(weights))[:, subset]
+        self._subset = subset
+        self._regressor_sparse = (pruned / pruned.sum(1, keepdim=True)).to(dtype)  # (K, S)
+        self._regressor_dense = weights.to(dtype)  # (K, V)
+        self._subset_bone_weights = model.vertex_bone_weights[subset].to(dtype)  # (S, 9)
+        self._subset_bone_indices = model.vertex_bone_indices[subset]  # (S, 9)
+        self._all_bone_weights = model.vertex_bone_weights.to(dtype)
+        self._all_bone_indices = model.vertex_bone_indices
+        self._orient_to_camera = ANNY_TO_CAMERA_FACING.to(device=self.device, dtype=dtype)
+
+    @property
+    def n_regressor_vertices(self) -> int:
+        return int(self._subset.numel())
+
+    def _rest(self, phenotype: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Rest model for (P, 6) phenotypes, computed by anny in float64 then cast."""
+        model = self._model
+        pheno64 = phenotype.to(dtype=model.dtype)
+        coeffs = model._get_phenotype_blendshape_coefficients(
+            pheno64,
+            torch.zeros((pheno64.shape[0], len(model.local_change_labels)), dtype=model.dtype, device=self.device),
+            torch.zeros((pheno64.shape[0], len(model.facial_action_labels)), dtype=model.dtype, device=self.device),
+        )
+        rest = model.get_rest_model(coeffs)
+        return {"rest_vertices": rest["rest_vertices"], "rest_bone_poses": rest["rest_bone_poses"]}
+
+    def _delta_transforms(
+        self, global_orient: torch.Tensor, transl: torch.Tensor, body_pose: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, J, 4, 4) per-bone deltas: rigid root, rotations for POSE_BONES, identity elsewhere."""
+        batch = body_pose.shape[0]
+        dtype = self._model.dtype
+        deltas = torch.eye(4, dtype=dtype, device=self.device).repeat(batch, len(self.bone_labels), 1, 1)
+        rot = rotvec_to_rotmat(body_pose.to(dtype))  # (B, NB, 3, 3)
+        deltas = deltas.index_put((torch.arange(batch, device=self.device)[:, None], self._pose_index[None]), rigid_homogeneous(rot))
+        root = rigid_homogeneous(rotvec_to_rotmat(global_orient.to(dtype)), transl.to(dtype))
+        return torch.cat([root[:, None], deltas[:, 1:]], dim=1)
+
+    def forward(
+        self,
+        phenotype: torch.Tensor,
+        global_orient: torch.Tensor,
+        transl: torch.Tensor,
+        body_pose: torch.Tensor,
+        *,
+        vertices: bool = False,
+    ) -> dict[str, torch.Tensor]:
+        """Pose the body.
+
+        Args:
+            phenotype: (1 or B, 6) in PHENOTYPE_LABELS order, each in [0, 1].
+            global_orient: (B, 3) axis-angle of the whole body about the origin.
+            transl: (B, 3) metres.
+            body_pose: (B, len(POSE_BONES), 3) axis-angle per posed bone (anny's local-ref frame).
+            vertices: also skin and return the full mesh.
+        Returns:
+            ``keypoints`` (B, 23, 3) and, with ``vertices``, ``vertices`` (B, V, 3), metres.
+        """
+        model = self._model
+        rest = self._rest(phenotype)
+        deltas = self._delta_transforms(global_orient, transl, body_pose)
+        bone_transforms, _ = model.get_bone_transforms(deltas, rest["rest_bone_poses"].expand(deltas.shape[0], -1, -1, -1))
+        bone_transforms = bone_transforms.to(self.dtype)
+        rest_vertices = rest["rest_vertices"].to(self.dtype)
+        out: dict[str, torch.Tensor] = {}
+        if vertices:
+            verts = sparse_lbs(rest_vertices, self._all_bone_weights, self._all_bone_indices, bone_transforms)
+            out["vertices"] = verts
+            out["keypoints"] = torch.einsum("kv,bvd->bkd", self._regressor_dense, verts)
+        else:
+            pts = sparse_lbs(rest_vertices[:, self._subset], self._subset_bone_weights, self._subset_bone_indices, bone_transforms)
+            out["keypoints"] = torch.einsum("ks,bsd->bkd", self._regressor_sparse, pts)
+        return out
+
+    __call__ = forward
+
+    def height(self, phenotype: torch.Tensor) -> torch.Tensor:
+        """(P,) rest-pose standing height in metres (top of head to sole, along anny's z)."""
+        z = self._rest(phenotype)["rest_vertices"][..., 2]
+        return (z.max(1).values - z.min(1).values).to(self.dtype)
+
+    def camera_facing_orient(self, batch: int) -> torch.Tensor:
+        """(B, 3) global orientation that stands the body upright facing a camera."""
+        from anonymizer.body.kernels import rotmat_to_rotvec
+
+        return rotmat_to_rotvec(self._orient_to_camera)[None].expand(batch, 3).clone()

@@ -1,0 +1,1 @@
+"""What every stage shares: errors, hashing, stage artifacts, records, pseudonyms."""

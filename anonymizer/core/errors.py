@@ -1,0 +1,65 @@
+"""One error root for the whole library, with subclasses that carry their context.
+
+The CLI turns any :class:`AnonymizerError` into one clear line; anything else is a bug.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class AnonymizerError(Exception):
+    """Root of every error the library raises on purpose."""
+
+
+class ConfigError(AnonymizerError):
+    """A pipeline or stage configuration is invalid."""
+
+    def __init__(self, problem: str, source: str | Path | None = None):
+        self.problem = problem
+        self.source = str(source) if source is not None else None
+        super().__init__(f"{self.source}: {problem}" if self.source else problem)
+
+
+class InputError(AnonymizerError):
+    """An input file cannot be used. ``file`` is the path the user gave, ``problem`` says why.
+
+    The message names the file because it goes to the steward's terminal; it is never written
+    into an output folder.
+    """
+
+    def __init__(self, file: str | Path, problem: str):
+        self.file = str(file)
+        self.problem = problem
+        super().__init__(f"{self.file}: {problem}")
+
+
+class ModelFileError(AnonymizerError):
+    """A body-model or detector file is missing or malformed."""
+
+    def __init__(self, file: str | Path, problem: str):
+        self.file = str(file)
+        self.problem = problem
+        super().__init__(f"{self.file}: {problem}")
+
+
+class StageError(AnonymizerError):
+    """A stage failed on one unit of work (a clip)."""
+
+    def __init__(self, stage: str, unit: str, problem: str):
+        self.stage = stage
+        self.unit = unit
+        self.problem = problem
+        super().__init__(f"stage {stage}, {unit}: {problem}")
+
+
+class VerificationError(AnonymizerError):
+    """A release or stage output failed verification; ``problems`` lists every finding."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__(f"{len(self.problems)} problem(s): " + "; ".join(self.problems[:5]))
+
+
+class PrivacyError(AnonymizerError):
+    """Something that identifies a source was about to reach, or was found in, an output."""

@@ -1,0 +1,1 @@
+"""Fit: AionHMR-a body-model fitting to 2D keypoints."""

@@ -1,0 +1,1 @@
+"""Ingest: probe and stream-decode videos, images and image folders."""

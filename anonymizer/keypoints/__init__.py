@@ -1,0 +1,1 @@
+"""Keypoints: 2D body keypoints per frame (MediaPipe BlazePose by default)."""

@@ -1,0 +1,1 @@
+"""Package: per-subject shards (MCAP, USD), the release manifest and its verification."""

@@ -1,0 +1,1 @@
+"""Render: mesh-only videos, drawn offscreen, encoded as browser-playable H.264."""

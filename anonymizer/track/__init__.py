@@ -1,0 +1,1 @@
+"""Track: associate per-frame detections into tracks."""
