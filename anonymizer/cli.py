@@ -1,0 +1,199 @@
+"""Command line: ``anonymizer run | demo | verify | schemas``.
+
+This is the edge of the library: logging, progress bars and exit codes live here, never in the
+stages. Every :class:`AnonymizerError` becomes one clear line and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from anonymizer.core.errors import AnonymizerError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Anonymize videos of people into a 3D body-mesh dataset.")
+console = Console(stderr=True)
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_PIPELINE = REPO_ROOT / "pipelines" / "default.toml"
+
+
+class RichProgress:
+    """Progress bars, one per stage."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._bars = Progress(
+            TextColumn("[bold]{task.description:<10}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            disable=not enabled,
+        )
+        self._tasks: dict[str, int] = {}
+
+    def __enter__(self):
+        self._bars.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._bars.__exit__(*exc)
+
+    def start(self, stage: str, total: int) -> None:
+        self._tasks[stage] = self._bars.add_task(stage, total=max(total, 1), completed=0 if total else 1)
+
+    def advance(self, stage: str, n: int) -> None:
+        self._bars.advance(self._tasks[stage], n)
+
+    def finish(self, stage: str) -> None:
+        task = self._tasks[stage]
+        self._bars.update(task, completed=self._bars.tasks[task].total)
+
+
+def _setup_logging(quiet: bool) -> None:
+    from rich.logging import RichHandler
+
+    logging.basicConfig(
+        level=logging.WARNING if quiet else logging.INFO,
+        format="%(message)s",
+        handlers=[RichHandler(console=console, show_path=False, show_time=False)],
+    )
+    for noisy in ("anny", "matplotlib", "PIL", "absl", "OpenGL", "trimesh"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+
+def _fail(exc: AnonymizerError) -> None:
+    console.print(f"[bold red]error:[/] {exc}")
+    raise typer.Exit(2)
+
+
+def _print_run(result) -> None:
+    for stage, stats in result.stages.items():
+        console.print(f"  {stage:<10} ran {stats.ran}, cached {stats.cached}, failed {stats.failed}")
+    if result.report is not None:
+        report = result.report
+        for clip in report.clips:
+            for track in clip.tracks:
+                console.print(
+                    f"  audit {clip.clip_id}/{track.subject_id}: PCK@0.05 {track.pck_005:.2f}, PCK@0.1 {track.pck_010:.2f}, "
+                    f"re-detected {track.redetected_fraction:.0%} -> {'pass' if track.passed else 'FAIL'}"
+                )
+        privacy = report.privacy
+        console.print(
+            f"  privacy: {privacy.scanned_files} files scanned, {len(privacy.findings)} finding(s), "
+            f"{privacy.audio_streams_in_outputs} audio stream(s) -> {'pass' if privacy.passed else 'FAIL'}"
+        )
+    if result.failures:
+        console.print(f"[bold red]{len(result.failures)} input(s) failed:[/]")
+        for failure in result.failures:
+            console.print(f"  [red]{failure.source}[/] ({failure.stage}): {failure.problem}")
+
+
+@app.command()
+def run(
+    pipeline: Path = typer.Argument(..., help="pipeline TOML file"),
+    input: List[Path] = typer.Option(..., "--input", "-i", help="video, image or image folder (repeat)"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+    private_dir: Path = typer.Option(..., "--private-dir", help="steward-only folder for the pseudonym map, outside --out"),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
+) -> None:
+    """Run a pipeline over the inputs."""
+    _setup_logging(quiet)
+    from anonymizer.core.pseudonym import load_secret
+    from anonymizer.pipeline.config import load_pipeline
+    from anonymizer.pipeline.runner import run_pipeline
+
+    try:
+        config = load_pipeline(pipeline)
+        secret = load_secret(key_file)
+        with RichProgress(not quiet) as progress:
+            result = run_pipeline(config, input, out, private_dir, secret, progress=progress)
+    except AnonymizerError as exc:
+        _fail(exc)
+    _print_run(result)
+    console.print(f"release: {result.release_dir}\nreport:  {result.report_path}")
+    if result.failures:
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo-out"), "--out", "-o", help="output folder"),
+    private_dir: Optional[Path] = typer.Option(None, "--private-dir", help="steward folder (default: <out>-private)"),
+    action: str = typer.Option("wave", help="wave or walk"),
+    seconds: float = typer.Option(4.0, help="clip length"),
+    width: int = typer.Option(1280),
+    height: int = typer.Option(720),
+    pipeline: Path = typer.Option(DEFAULT_PIPELINE, help="pipeline TOML file"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Synthesise a clip of an anny child, run the whole pipeline on it, compare with ground truth."""
+    _setup_logging(quiet)
+    from anonymizer.demo.job import run_demo
+
+    try:
+        with RichProgress(not quiet) as progress:
+            outcome = run_demo(out, private_dir, action=action, seconds=seconds, width=width, height=height, pipeline_path=pipeline, progress=progress)
+    except AnonymizerError as exc:
+        _fail(exc)
+    _print_run(outcome.result)
+    acc = outcome.accuracy
+    if not acc:
+        console.print("[red]no fit to score against the ground truth[/]")
+        raise typer.Exit(1)
+    console.print(f"release: {outcome.result.release_dir}\nreport:  {outcome.result.report_path}")
+    console.print(
+        f"accuracy vs ground truth: PA-MPJPE {acc['pa_mpjpe_mm']:.1f} mm, MPJPE {acc['mpjpe_mm']:.1f} mm, "
+        f"height error {acc['height_error_cm']:+.1f} cm (true {acc['true_height_m']:.3f} m, fitted {acc['fitted_height_m']:.3f} m)"
+    )
+    if not outcome.result.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def verify(release: Path = typer.Argument(..., help="release folder (holds manifest.json)")) -> None:
+    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
+    from anonymizer.package.release import verify_release
+
+    try:
+        problems = verify_release(release)
+    except AnonymizerError as exc:
+        _fail(exc)
+    if problems:
+        for problem in problems:
+            console.print(f"[red]{problem}[/]")
+        console.print(f"[bold red]{len(problems)} problem(s) in {release}[/]")
+        raise typer.Exit(1)
+    console.print(f"{release}: every file, checksum and schema verified")
+
+
+@app.command()
+def schemas(check: bool = typer.Option(False, help="fail when schemas/ differs from the code")) -> None:
+    """Write (or check) the JSON Schemas of every record, manifest and report into schemas/."""
+    from anonymizer.pipeline.schemas import write_schemas
+
+    changed = write_schemas(REPO_ROOT / "schemas", check=check)
+    if check and changed:
+        console.print("[red]schemas out of date:[/] " + ", ".join(changed))
+        raise typer.Exit(1)
+    console.print(json.dumps({"changed": changed}))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""Loss terms of the fit: pure tensor functions, shapes in the docstrings."""
+
+from __future__ import annotations
+
+import torch
+
+
+def project(points: torch.Tensor, fx: float, fy: float, cx: float, cy: float) -> torch.Tensor:
+    """Pinhole projection of (B, K, 3) camera-frame points (metres) to (B, K, 2) pixels."""
+    z = points[..., 2].clamp(min=1e-3)
+    return torch.stack([fx * points[..., 0] / z + cx, fy * points[..., 1] / z + cy], dim=-1)
+
+
+def geman_mcclure(residual_sq: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Geman-McClure robust penalty of squared residuals (px^2): sigma^2 r^2 / (sigma^2 + r^2)."""
+    s2 = sigma * sigma
+    return s2 * residual_sq / (s2 + residual_sq)
+
+
+def reprojection_loss(
+    projected: torch.Tensor, observed: torch.Tensor, confidence: torch.Tensor, sigma: float
+) -> torch.Tensor:
+    """Confidence-weighted robust 2D loss summed over keypoints, per frame.
+
+    Args:
+        projected: (B, K, 2) pixels.
+        observed: (B, K, 2) pixels.
+        confidence: (B, K) weights in [0, 1] (0 for missing keypoints).
+    Returns:
+        (B,) loss in px^2.
+    """
+    residual_sq = ((projected - observed) ** 2).sum(-1)
+    return (confidence * geman_mcclure(residual_sq, sigma)).sum(-1)
+
+
+def smoothness(joints: torch.Tensor) -> torch.Tensor:
+    """Sum of squared joint displacement between consecutive frames, (B, K, 3) -> scalar m^2."""
+    if joints.shape[0] < 2:
+        return joints.new_zeros(())
+    return ((joints[1:] - joints[:-1]) ** 2).sum()
+
+
+def weighted_error_px(projected: torch.Tensor, observed: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """(B,) confidence-weighted mean pixel distance (0 where no keypoint is usable)."""
+    dist = ((projected - observed) ** 2).sum(-1).sqrt()
+    total = confidence.sum(-1)
+    return torch.where(total > 0, (confidence * dist).sum(-1) / total.clamp(min=1e-9), torch.zeros_like(total))

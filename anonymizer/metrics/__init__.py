@@ -1,0 +1,1 @@
+"""Accuracy metrics of fitted bodies against ground truth."""

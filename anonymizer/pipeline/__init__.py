@@ -1,0 +1,1 @@
+"""The pipeline: one typed config composed of every stage's, an executor, and the runner."""

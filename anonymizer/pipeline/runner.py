@@ -1,0 +1,302 @@
+"""The runner: every stage, in order, over every input, each unit keyed, cached and resumable.
+
+For each clip, stage N's key hashes stage N's name, code version and config with the key of
+stage N-1 (the clip's pseudonym for ingest). A unit whose key already has a complete output is
+skipped, so a rerun does no work, a changed config reruns that stage and the ones after it, and a
+killed run resumes where it stopped. A failing input is reported and skipped by later stages;
+the other inputs still finish.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol, Sequence
+
+from anonymizer import __version__
+from anonymizer.audit.privacy import SensitiveToken, scan_outputs
+from anonymizer.audit.records import RunReport
+from anonymizer.core.artifacts import StageStore, write_json_atomic
+from anonymizer.core.errors import AnonymizerError, InputError
+from anonymizer.core.hashing import sha256_bytes, sha256_file, stage_key
+from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
+from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
+from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
+from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_module
+
+logger = logging.getLogger(__name__)
+
+WORK_DIR = "work"
+RELEASE_DIR = "release"
+REPORT_DIR = "report"
+REPORT_FILE = "audit.json"
+# Stages whose unit reads the source itself; the others read only stage outputs.
+_READS_SOURCE = {StageName.INGEST, StageName.KEYPOINTS}
+# Stages whose progress counts frames; the others count units.
+_FRAME_STAGES = {StageName.KEYPOINTS, StageName.TRACK, StageName.RENDER, StageName.AUDIT}
+
+
+class ProgressSink(Protocol):
+    def start(self, stage: str, total: int) -> None: ...
+    def advance(self, stage: str, n: int) -> None: ...
+    def finish(self, stage: str) -> None: ...
+
+
+class NullProgress:
+    def start(self, stage: str, total: int) -> None:
+        pass
+
+    def advance(self, stage: str, n: int) -> None:
+        pass
+
+    def finish(self, stage: str) -> None:
+        pass
+
+
+@dataclass
+class StageStats:
+    ran: int = 0
+    cached: int = 0
+    failed: int = 0
+
+
+@dataclass
+class Failure:
+    source: str  # shown on the steward's terminal only
+    stage: str
+    problem: str
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    clips: dict[str, str] = field(default_factory=dict)  # clip id -> source (memory only)
+    stages: dict[str, StageStats] = field(default_factory=dict)
+    keys: dict[str, dict[str, str]] = field(default_factory=dict)  # clip -> stage -> key
+    failures: list[Failure] = field(default_factory=list)
+    report: RunReport | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures and self.report is not None and self.report.passed
+
+    @property
+    def release_dir(self) -> Path:
+        return self.out_dir / RELEASE_DIR
+
+    @property
+    def report_path(self) -> Path:
+        return self.out_dir / REPORT_DIR / REPORT_FILE
+
+
+def source_digest(path: Path) -> str:
+    """Content digest of a file, or of a folder's files (relative names and digests)."""
+    if path.is_dir():
+        parts = [f"{p.relative_to(path).as_posix()}\0{sha256_file(p)}" for p in sorted(path.rglob("*")) if p.is_file()]
+        return sha256_bytes("\n".join(parts).encode("utf-8"))
+    return sha256_file(path)
+
+
+def make_executor(config: PipelineConfig) -> Executor:
+    if config.executor.kind == "inline":
+        return InlineExecutor()
+    return ProcessExecutor(config.executor.workers, config.executor.threads_per_worker)
+
+
+def _sensitive_tokens(path: Path, config: PipelineConfig) -> list[SensitiveToken]:
+    from anonymizer.ingest.source import probe_source
+
+    tokens = [
+        SensitiveToken(path.name, "source file name"),
+        SensitiveToken(path.stem, "source file name"),
+        SensitiveToken(str(path.resolve()), "source path"),
+        SensitiveToken(str(path.resolve().parent), "source folder path"),
+    ]
+    try:
+        probe = probe_source(path, config.ingest)
+    except AnonymizerError:
+        return tokens
+    tokens.extend(SensitiveToken(s, "source metadata or timestamp") for s in probe.sensitive_strings)
+    return tokens
+
+
+def run_pipeline(
+    config: PipelineConfig,
+    inputs: Sequence[Path],
+    out_dir: Path,
+    private_dir: Path,
+    secret: bytes,
+    *,
+    progress: ProgressSink | None = None,
+    executor: Executor | None = None,
+) -> RunResult:
+    """Run every stage over ``inputs``; outputs under ``out_dir``, the pseudonym map in ``private_dir``."""
+    out_dir = Path(out_dir)
+    private_dir = Path(private_dir)
+    ensure_outside(private_dir, out_dir)
+    progress = progress or NullProgress()
+    executor = executor or make_executor(config)
+    store = StageStore(out_dir / WORK_DIR)
+    result = RunResult(out_dir=out_dir)
+
+    sources: dict[str, Path] = {}
+    for raw in inputs:
+        path = Path(raw)
+        try:
+            if not path.exists():
+                raise InputError(path, "no such file or folder")
+            clip_id = clip_pseudonym(secret, source_digest(path))
+        except InputError as exc:
+            result.failures.append(Failure(str(path), "ingest", exc.problem))
+            continue
+        except OSError as exc:
+            result.failures.append(Failure(str(path), "ingest", f"cannot read ({exc.strerror})"))
+            continue
+        if clip_id in sources:
+            logger.info("%s has the same content as %s; processed once", path, sources[clip_id])
+            continue
+        sources[clip_id] = path
+    result.clips = {c: str(p) for c, p in sources.items()}
+    live = list(sources)
+    previous: dict[str, str] = {c: c for c in live}
+
+    for stage in STAGE_ORDER:
+        module = stage_module(stage.value)
+        stage_config = config.stage_config(stage)
+        stats = StageStats()
+        specs: list[UnitSpec] = []
+        frames_total = 0
+        for clip_id in live:
+            inputs_for = {s.value: result.keys[clip_id][s.value] for s in STAGE_ORDER[: STAGE_ORDER.index(stage)]} if stage != StageName.INGEST else {}
+            upstream = [previous[clip_id]]
+            key = stage_key(stage.value, f"{__version__}/{module.CODE_VERSION}", stage_config, upstream)
+            result.keys.setdefault(clip_id, {})[stage.value] = key
+            if store.load(stage.value, key) is not None:
+                stats.cached += 1
+                continue
+            spec = UnitSpec(
+                stage=stage.value,
+                key=key,
+                clip_id=clip_id,
+                code_version=f"{__version__}/{module.CODE_VERSION}",
+                config=stage_config,
+                pipeline=config,
+                store_root=store.root,
+                inputs=inputs_for,
+                source=sources[clip_id] if stage in _READS_SOURCE else None,
+                secret=secret if stage == StageName.FIT else None,
+            )
+            specs.append(spec)
+            if stage in _FRAME_STAGES:
+                from anonymizer.ingest.stage import load_clip
+
+                frames_total += load_clip(store.path("ingest", result.keys[clip_id]["ingest"])).n_frames
+            else:
+                frames_total += 1
+        progress.start(stage.value, frames_total)
+        failed: set[str] = set()
+        if specs:
+            for index, _summary, error in executor.run(execute_unit, specs, lambda i, n: progress.advance(stage.value, n)):
+                spec = specs[index]
+                if error is None:
+                    stats.ran += 1
+                    continue
+                stats.failed += 1
+                failed.add(spec.clip_id)
+                problem = error.problem if isinstance(error, (InputError,)) else str(error)
+                if not isinstance(error, AnonymizerError):
+                    problem = f"{type(error).__name__}: {error}"
+                result.failures.append(Failure(str(sources[spec.clip_id]), stage.value, problem))
+        progress.finish(stage.value)
+        result.stages[stage.value] = stats
+        live = [c for c in live if c not in failed]
+        previous = {c: result.keys[c][stage.value] for c in live}
+
+    _update_private_map(private_dir, store, result, live)
+    _assemble_release(config, store, result, live)
+    tokens = [t for c in result.clips for t in _sensitive_tokens(sources[c], config)]
+    result.report = _write_report(config, store, result, live, tokens, secret)
+    return result
+
+
+def _update_private_map(private_dir: Path, store: StageStore, result: RunResult, live: list[str]) -> None:
+    from anonymizer.fit.stage import load_fit
+
+    subjects = {}
+    for clip_id in live:
+        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
+        for track in tracks:
+            subjects[track.subject_id] = {"clip_id": clip_id, "track_id": track.track_id}
+    PrivateMap(private_dir).update({c: str(Path(result.clips[c]).resolve()) for c in live}, subjects)
+
+
+def _assemble_release(config: PipelineConfig, store: StageStore, result: RunResult, live: list[str]) -> None:
+    """Gather every package output into ``<out>/release/`` with its manifest.
+
+    The release is rebuilt in ``release.incomplete/`` and swapped in whole; when it would be
+    identical to the one in place (same files, same digests), nothing is touched.
+    """
+    from anonymizer.package.release import ReleaseManifest, write_release_manifest
+
+    final = result.release_dir
+    expected: dict[str, tuple[Path, str]] = {}
+    subjects: set[str] = set()
+    for clip_id in live:
+        manifest = store.load("package", result.keys[clip_id]["package"])
+        folder = store.path("package", result.keys[clip_id]["package"])
+        for entry in manifest.files:
+            expected[entry.path] = (folder / entry.path, entry.sha256)
+        subjects.update(manifest.summary.get("subjects", []))
+    current = final / "manifest.json"
+    if current.is_file():
+        try:
+            existing = ReleaseManifest.model_validate_json(current.read_text(encoding="utf-8"))
+            if {e.path: e.sha256 for e in existing.files} == {p: d for p, (_, d) in expected.items()}:
+                return
+        except ValueError:
+            pass
+    staging = final.with_name(RELEASE_DIR + ".incomplete")
+    if staging.exists():
+        shutil.rmtree(staging)
+    for rel, (source, _) in sorted(expected.items()):
+        target = staging / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(source, target)
+        except OSError:
+            shutil.copyfile(source, target)
+    staging.mkdir(parents=True, exist_ok=True)
+    write_release_manifest(staging, config.package.dataset_name, config.fit.body_model, sorted(subjects), sorted(live))
+    if final.exists():
+        old = final.with_name(RELEASE_DIR + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+        os.replace(staging, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(staging, final)
+
+
+def _write_report(
+    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], tokens: list[SensitiveToken], secret: bytes
+) -> RunReport:
+    from anonymizer.audit.stage import load_audit
+
+    clips = [load_audit(store.path("audit", result.keys[c]["audit"])) for c in live]
+    report_dir = result.out_dir / REPORT_DIR
+    report_dir.mkdir(parents=True, exist_ok=True)
+    # Scan before the report exists; the report holds no token, only where findings were.
+    privacy = scan_outputs(result.out_dir, tokens, secret)
+    report = RunReport(
+        pipeline=config.name,
+        clips=clips,
+        failed_inputs=len(result.failures),
+        privacy=privacy,
+        passed=bool(clips) and privacy.passed and all(c.passed for c in clips) and not result.failures,
+    )
+    write_json_atomic(result.report_path, report)
+    return report

@@ -1,0 +1,53 @@
+"""Render stage unit: the fitted meshes of one clip as a mesh-only H.264 video.
+
+Frames are drawn from the fitted parameters alone, at the source's size, frame rate and camera;
+no source pixel is ever read here.
+"""
+
+from __future__ import annotations
+
+from itertools import groupby
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
+from anonymizer.fit.stage import load_fit
+from anonymizer.ingest.stage import load_clip
+from anonymizer.render.offscreen import MeshRenderer
+from anonymizer.render.video import H264Writer
+
+CODE_VERSION = "1"
+VIDEO_FILE = "mesh.mp4"
+
+
+def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.ndarray:
+    """(N, V, 3) full meshes of a track's FitFrame records, camera frame, metres."""
+    pheno = torch.tensor([[phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype)
+    orient = torch.tensor([r.global_orient for r in records], dtype=body.dtype)
+    transl = torch.tensor([r.transl for r in records], dtype=body.dtype)
+    pose = torch.tensor([r.body_pose for r in records], dtype=body.dtype).reshape(len(records), -1, 3)
+    with torch.no_grad():
+        return body(pheno, orient, transl, pose, vertices=True)["vertices"].numpy()
+
+
+def run(spec, folder: Path, progress) -> dict:
+    clip = load_clip(spec.input_dir("ingest"))
+    camera, tracks, frames = load_fit(spec.input_dir("fit"))
+    body = AnnyBody(device=spec.pipeline.fit.device)
+    faces = body.faces.numpy()
+    palette = spec.config.palette
+    colour = {t.track_id: palette[i % len(palette)] for i, t in enumerate(tracks)}
+    phenotype = {t.track_id: t.phenotype for t in tracks}
+    by_frame = {f: list(group) for f, group in groupby(frames, key=lambda r: r.frame)}
+    with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps) as writer:
+        for index in range(clip.n_frames):
+            records = by_frame.get(index, [])
+            meshes = []
+            for record in records:
+                verts = posed_vertices(body, phenotype[record.track_id], [record])[0]
+                meshes.append((verts, faces, colour[record.track_id]))
+            writer.write(renderer.render(meshes))
+            progress(1)
+    return {"frames": clip.n_frames, "tracks": len(tracks)}
