@@ -26,14 +26,17 @@ def subject_dir(folder: Path, subject_id: str) -> Path:
 def run(spec, folder: Path, progress) -> dict:
     clip = load_clip(spec.input_dir("ingest"))
     fit_dir = spec.input_dir("fit")
-    _, tracks, _ = load_fit(fit_dir)
+    _, tracks, frame_records = load_fit(fit_dir)
+    by_track: dict[int, list] = {}
+    for record in frame_records:
+        by_track.setdefault(record.track_id, []).append(record)
     body = AnnyBody(device=spec.pipeline.fit.device)
     faces = body.faces.numpy()
     subjects = []
     for track in tracks:
         target = subject_dir(folder, track.subject_id)
         target.mkdir(parents=True, exist_ok=True)
-        frames = [r for r in load_fit(fit_dir)[2] if r.track_id == track.track_id]
+        frames = by_track.get(track.track_id, [])
         keypoints = (
             (f.frame, p.person)
             for f in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
@@ -48,7 +51,7 @@ def run(spec, folder: Path, progress) -> dict:
                     for verts in posed_vertices(body, track.phenotype, frames[start:start + _VERTEX_BATCH]):
                         yield verts
 
-            write_subject_usd(target / f"{clip.clip_id}.usdc", faces, vertex_frames(), clip.fps, track.subject_id)
+            write_subject_usd(target / f"{clip.clip_id}.usdc", faces, vertex_frames(), clip.fps, track.subject_id, first_frame=track.first_frame)
         subjects.append(track.subject_id)
         progress(1)
     if spec.config.include_mesh_video:
