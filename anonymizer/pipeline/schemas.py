@@ -42,7 +42,11 @@ def registry() -> dict[str, tuple[str, type[BaseModel]]]:
 
 
 def schema_of(name: str) -> dict:
+    from anonymizer.package.messages import MESSAGE_MODELS, message_json_schema
+
     version, model = registry()[name]
+    if model in MESSAGE_MODELS:
+        return message_json_schema(model)  # the very schema embedded in every MCAP shard
     schema = model.model_json_schema()
     schema["$id"] = f"{SCHEMA_BASE}/{name}/{version}"
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
