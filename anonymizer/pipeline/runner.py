@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
@@ -61,6 +62,8 @@ class StageStats:
     ran: int = 0
     cached: int = 0
     failed: int = 0
+    seconds: float = 0.0  # wall time of the units that ran
+    frames: int = 0  # frames (or units, for unit-counted stages) the units that ran covered
 
 
 @dataclass
@@ -197,6 +200,7 @@ def run_pipeline(
             else:
                 frames_total += 1
         progress.start(stage.value, frames_total)
+        started = time.perf_counter()
         failed: set[str] = set()
         if specs:
             for index, _summary, error in executor.run(execute_unit, specs, lambda i, n: progress.advance(stage.value, n)):
@@ -211,6 +215,8 @@ def run_pipeline(
                     problem = f"{type(error).__name__}: {error}"
                 result.failures.append(Failure(str(sources[spec.clip_id]), stage.value, problem))
         progress.finish(stage.value)
+        stats.seconds = time.perf_counter() - started if specs else 0.0
+        stats.frames = frames_total
         result.stages[stage.value] = stats
         live = [c for c in live if c not in failed]
         previous = {c: result.keys[c][stage.value] for c in live}
