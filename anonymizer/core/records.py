@@ -133,3 +133,31 @@ def read_jsonl(path: Path, model: type[_Record]) -> Iterator[_Record]:
         for line in handle:
             if line.strip():
                 yield model.model_validate_json(line)
+
+
+class Role(str, Enum):
+    """What a tracked person is to the release."""
+
+    CHILD = "child"  # a child to release (with consent)
+    ADULT = "adult"  # an adult, left out
+    OTHER = "other"  # a robot, a picture of a person, a passer-by: left out
+    UNASSIGNED = "unassigned"  # no roster entry and no usable proposal
+
+
+class RoleBasis(str, Enum):
+    ROSTER = "roster"  # the steward's roster maps this track
+    OVERRIDE = "override"  # the steward's per-clip override file says so
+    PROPOSED = "proposed"  # proposed from apparent size/age; needs a steward's confirmation
+    NONE = "none"
+
+
+class TrackRole(_Frozen):
+    """The role of one fitted track. Packaging releases only confirmed, consented children."""
+
+    track_id: int = Field(ge=0)
+    subject_id: str = Field(description="pseudonymous subject id")
+    role: Role
+    basis: RoleBasis
+    confirmed: bool = Field(description="True only when the roster or an override assigned the role")
+    consented: bool = Field(description="the roster records consent for this subject's release")
+    apparent_age_years: float | None = None

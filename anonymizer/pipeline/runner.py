@@ -25,6 +25,7 @@ from anonymizer.core.errors import AnonymizerError, InputError
 from anonymizer.core.hashing import sha256_bytes, sha256_file, stage_key
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
+from anonymizer.package.assemble import assemble_release
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
 from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_module
 
@@ -222,7 +223,7 @@ def run_pipeline(
         previous = {c: result.keys[c][stage.value] for c in live}
 
     _update_private_map(private_dir, store, result, live)
-    _assemble_release(config, store, result, live)
+    assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir)
     tokens = [t for c in result.clips for t in _sensitive_tokens(sources[c], config)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result
@@ -239,70 +240,17 @@ def _update_private_map(private_dir: Path, store: StageStore, result: RunResult,
     PrivateMap(private_dir).update({c: str(Path(result.clips[c]).resolve()) for c in live}, subjects)
 
 
-def _assemble_release(config: PipelineConfig, store: StageStore, result: RunResult, live: list[str]) -> None:
-    """Gather every package output into ``<out>/release/`` with its manifest.
-
-    The release is rebuilt in ``release.incomplete/`` and swapped in whole; when it would be
-    identical to the one in place (same files, same digests), nothing is touched.
-    """
-    from anonymizer.package.release import ReleaseManifest, write_release_manifest
-
-    final = result.release_dir
-    expected: dict[str, tuple[Path, str]] = {}
-    subjects: set[str] = set()
-    for clip_id in live:
-        manifest = store.load("package", result.keys[clip_id]["package"])
-        folder = store.path("package", result.keys[clip_id]["package"])
-        for entry in manifest.files:
-            expected[entry.path] = (folder / entry.path, entry.sha256)
-        subjects.update(manifest.summary.get("subjects", []))
-    current = final / "manifest.json"
-    if current.is_file():
-        try:
-            existing = ReleaseManifest.model_validate_json(current.read_text(encoding="utf-8"))
-            if {e.path: e.sha256 for e in existing.files} == {p: d for p, (_, d) in expected.items()}:
-                return
-        except ValueError:
-            pass
-    staging = final.with_name(RELEASE_DIR + ".incomplete")
-    if staging.exists():
-        shutil.rmtree(staging)
-    for rel, (source, _) in sorted(expected.items()):
-        target = staging / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(source, target)
-        except OSError:
-            shutil.copyfile(source, target)
-    staging.mkdir(parents=True, exist_ok=True)
-    write_release_manifest(staging, config.package.dataset_name, config.fit.body_model, sorted(subjects), sorted(live))
-    if final.exists():
-        old = final.with_name(RELEASE_DIR + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-        os.replace(staging, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(staging, final)
-
-
 def _write_report(
     config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], tokens: list[SensitiveToken], secret: bytes
 ) -> RunReport:
+    from anonymizer.audit.report import build_run_report
     from anonymizer.audit.stage import load_audit
 
-    clips = [load_audit(store.path("audit", result.keys[c]["audit"])) for c in live]
+    clip_audits = [load_audit(store.path("audit", result.keys[c]["audit"])) for c in live]
     report_dir = result.out_dir / REPORT_DIR
     report_dir.mkdir(parents=True, exist_ok=True)
     # Scan before the report exists; the report holds no token, only where findings were.
     privacy = scan_outputs(result.out_dir, tokens, secret)
-    report = RunReport(
-        pipeline=config.name,
-        clips=clips,
-        failed_inputs=len(result.failures),
-        privacy=privacy,
-        passed=bool(clips) and privacy.passed and all(c.passed for c in clips) and not result.failures,
-    )
+    report = build_run_report(config, clip_audits, len(result.failures), privacy)
     write_json_atomic(result.report_path, report)
     return report
