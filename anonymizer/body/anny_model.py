@@ -19,7 +19,7 @@ import warnings
 
 import torch
 
-from anonymizer.body.kernels import rigid_homogeneous, rotvec_to_rotmat, sparse_lbs
+from anonymizer.body.kernels import dense_lbs, rigid_homogeneous, rotvec_to_rotmat
 from anonymizer.core.errors import ModelFileError
 
 logger = logging.getLogger(__name__)
@@ -120,10 +120,12 @@ class AnnyBody:
         self._subset = subset
         self._regressor_sparse = (pruned / pruned.sum(1, keepdim=True)).to(dtype)  # (K, S)
         self._regressor_dense = weights.to(dtype)  # (K, V)
-        self._subset_bone_weights = model.vertex_bone_weights[subset].to(dtype)  # (S, 9)
-        self._subset_bone_indices = model.vertex_bone_indices[subset]  # (S, 9)
-        self._all_bone_weights = model.vertex_bone_weights.to(dtype)
-        self._all_bone_indices = model.vertex_bone_indices
+        # Dense (vertices, bones) skinning weights: one matrix product beats gathering 9 bone
+        # transforms per vertex by ~5x on CPU.
+        dense = torch.zeros(len(model.template_vertices), len(self.bone_labels), dtype=torch.float64, device=self.device)
+        dense.scatter_add_(1, model.vertex_bone_indices.long(), model.vertex_bone_weights.to(torch.float64))
+        self._all_weights = dense.to(dtype)  # (V, J)
+        self._subset_weights = dense[subset].to(dtype)  # (S, J)
         self._orient_to_camera = ANNY_TO_CAMERA_FACING.to(device=self.device, dtype=dtype)
 
     @property
@@ -182,11 +184,11 @@ class AnnyBody:
         rest_vertices = rest["rest_vertices"].to(self.dtype)
         out: dict[str, torch.Tensor] = {}
         if vertices:
-            verts = sparse_lbs(rest_vertices, self._all_bone_weights, self._all_bone_indices, bone_transforms)
+            verts = dense_lbs(rest_vertices, self._all_weights, bone_transforms)
             out["vertices"] = verts
             out["keypoints"] = torch.einsum("kv,bvd->bkd", self._regressor_dense, verts)
         else:
-            pts = sparse_lbs(rest_vertices[:, self._subset], self._subset_bone_weights, self._subset_bone_indices, bone_transforms)
+            pts = dense_lbs(rest_vertices[:, self._subset], self._subset_weights, bone_transforms)
             out["keypoints"] = torch.einsum("ks,bsd->bkd", self._regressor_sparse, pts)
         return out
 

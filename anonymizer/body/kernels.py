@@ -66,3 +66,19 @@ def sparse_lbs(
     blend = (bone_weights[None, :, :, None, None] * gathered).sum(2)  # (B, S, 4, 4)
     pts = rest_points.expand(bone_transforms.shape[0], -1, -1)
     return (blend[..., :3, :3] @ pts[..., None])[..., 0] + blend[..., :3, 3]
+
+
+def dense_lbs(rest_points: torch.Tensor, weights: torch.Tensor, bone_transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning as one matrix product over the bones (fast on CPU and GPU).
+
+    Args:
+        rest_points: (1 or B, S, 3) rest positions, metres.
+        weights: (S, J) dense skinning weights over the J bones of ``bone_transforms``.
+        bone_transforms: (B, J, 4, 4) skinning transforms.
+    Returns:
+        (B, S, 3) posed positions.
+    """
+    batch, bones = bone_transforms.shape[:2]
+    blend = (weights @ bone_transforms[:, :, :3, :].reshape(batch, bones, 12)).reshape(batch, -1, 3, 4)
+    pts = rest_points.expand(batch, -1, -1)
+    return (blend[..., :3] @ pts[..., None])[..., 0] + blend[..., 3]
