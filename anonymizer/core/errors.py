@@ -6,6 +6,10 @@ The CLI turns any :class:`AnonymizerError` into one clear line; anything else is
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 
 class AnonymizerError(Exception):
@@ -63,3 +67,12 @@ class VerificationError(AnonymizerError):
 
 class PrivacyError(AnonymizerError):
     """Something that identifies a source was about to reach, or was found in, an output."""
+
+
+def format_validation_error(exc: "ValidationError") -> str:
+    """Every issue of a validation error, each with its path, on one line."""
+    parts = []
+    for issue in exc.errors():
+        where = ".".join(str(p) for p in issue["loc"]) or "(top level)"
+        parts.append(f"{where}: {issue['msg']}")
+    return "; ".join(parts)

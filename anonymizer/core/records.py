@@ -110,6 +110,9 @@ class FitTrack(_Frozen):
     phenotype: dict[str, float] = Field(description="body-model shape parameters")
     age_years: float | None = Field(default=None, description="apparent age from the body model")
     height_m: float = Field(gt=0, description="rest-pose standing height")
+    height_sd_m: float = Field(ge=0, description="one-SD uncertainty of height_m")
+    scale_cues: list[str] = Field(description="what fixed the size: keypoints, roster_age, measured_height, camera_floor")
+    focal_scale: float = Field(1.0, gt=0, description="fitted camera scale (1 when not optimised)")
     first_frame: int
     last_frame: int
     n_frames: int

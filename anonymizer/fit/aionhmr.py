@@ -1,31 +1,45 @@
-"""AionHMR-a on one track: two-stage L-BFGS of a body model to 2D keypoints.
+"""AionHMR-a on one track: two-stage L-BFGS of a body model to 2D keypoints, with scale cues.
 
-Stage 1 optimises each frame's global orientation and translation from the torso keypoints;
-stage 2 adds the per-bone rotations and one phenotype shared by every frame of the track. The
-phenotype starts at a child (``init_age_years``), as the paper initialises SMPL-A's alpha at the
-child end. Keypoints alone leave size and distance traded off against each other: the fitted
-height follows the start age, which a later issue fixes with scale cues.
+Stage 1 optimises each frame's global orientation and translation from the torso, head and
+ankles; stage 2 adds the per-bone rotations, one phenotype shared by every frame of the track
+and, optionally, a camera scale. The phenotype starts at a child (``init_age_years``), as the
+paper initialises SMPL-A's alpha at the child end. Keypoints alone leave size and distance traded
+off against each other; the scale cues of :mod:`anonymizer.fit.cues` fix that.
+
+Long tracks are fitted in windows (:func:`fit_sequence`): the shape first, on frames spread over
+the whole track, then the poses window by window, each warm-started from the last and blended
+over their overlap so no jump appears at a border.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 import torch
 
-from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody, years_to_age_param
+from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody, age_param_to_years, years_to_age_param
+from anonymizer.body.kernels import rotmat_to_rotvec, rotvec_to_rotmat
 from anonymizer.core.records import Camera
 from anonymizer.fit.config import FitConfig
-from anonymizer.fit.losses import project, reprojection_loss, smoothness, weighted_error_px
+from anonymizer.fit.cues import ScaleCue, SubjectPrior, combine_sd
+from anonymizer.fit.growth import height_for_age
+from anonymizer.fit.losses import bisquare, geman_mcclure, project, smoothness, weighted_error_px
+from anonymizer.fit.priors import joint_limit_penalty
 
 logger = logging.getLogger(__name__)
 
-_TORSO = (5, 6, 11, 12)  # shoulders and hips
 _L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP = 5, 6, 11, 12
+_STAGE1_POINTS = (0, 5, 6, 11, 12, 15, 16)  # nose, shoulders, hips, ankles
+_SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels
 _PHENO_EPS = 1e-3
+_AGE = PHENOTYPE_LABELS.index("age")
+_GENDER = PHENOTYPE_LABELS.index("gender")
+_HEIGHT = PHENOTYPE_LABELS.index("height")
+_CALIBRATION_REL_SD = 0.01  # relative scale error a lab calibration leaves
 
 
 def default_camera(width: int, height: int, config: FitConfig) -> Camera:
@@ -36,16 +50,20 @@ def default_camera(width: int, height: int, config: FitConfig) -> Camera:
 
 @dataclass
 class TrackFitResult:
-    """Fitted parameters of one track over its observed frames (numpy, float64)."""
+    """Fitted parameters of one track over the frames given (numpy, float64)."""
 
     phenotype: np.ndarray  # (6,) in PHENOTYPE_LABELS order
     height_m: float
+    height_sd_m: float
+    cues: list[ScaleCue]
     age_years: float
     global_orient: np.ndarray  # (T, 3) axis-angle
     transl: np.ndarray  # (T, 3) metres
     body_pose: np.ndarray  # (T, NB, 3) axis-angle
     joints3d: np.ndarray  # (T, 23, 3) metres, camera frame
     error_px: np.ndarray  # (T,)
+    focal_scale: float = 1.0
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # (T,) indices into the input
 
 
 def _logit(p: torch.Tensor) -> torch.Tensor:
@@ -53,41 +71,45 @@ def _logit(p: torch.Tensor) -> torch.Tensor:
     return torch.log(p / (1 - p))
 
 
-def _initial_translation(
-    body: AnnyBody, phenotype: torch.Tensor, orient: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera
-) -> torch.Tensor:
-    """(T, 3) start translations: depth from the torso's pixel size, x/y from its centre."""
-    batch = kp.shape[0]
-    with torch.no_grad():
-        rest = body(phenotype, orient[:1], torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, len(body.pose_bones), 3, dtype=body.dtype))
-        joints = rest["keypoints"][0]
-        shoulders = (joints[_L_SHOULDER] + joints[_R_SHOULDER]) / 2
-        hips = (joints[_L_HIP] + joints[_R_HIP]) / 2
-        torso_m = float((shoulders - hips).norm())
-        torso_offset = (shoulders + hips) / 2  # body-frame point the torso centre sits at
-    t = torch.zeros(batch, 3, dtype=body.dtype)
-    for i in range(batch):
-        c = conf[i]
-        ok_sh = c[_L_SHOULDER] > 0 and c[_R_SHOULDER] > 0
-        ok_hip = c[_L_HIP] > 0 and c[_R_HIP] > 0
-        if ok_sh and ok_hip:
-            sh = (kp[i, _L_SHOULDER] + kp[i, _R_SHOULDER]) / 2
-            hp = (kp[i, _L_HIP] + kp[i, _R_HIP]) / 2
-            torso_px = float((sh - hp).norm())
-            centre = (sh + hp) / 2
-        else:
-            visible = kp[i][c > 0]
-            if len(visible) < 2:
-                torso_px, centre = camera.height / 4, torch.tensor([camera.cx, camera.cy], dtype=body.dtype)
-            else:
-                span = visible.max(0).values - visible.min(0).values
-                torso_px = float(span[1]) / 3
-                centre = visible.mean(0)
-        depth = camera.fy * torso_m / max(torso_px, 1.0)
-        t[i, 0] = (float(centre[0]) - camera.cx) * depth / camera.fx
-        t[i, 1] = (float(centre[1]) - camera.cy) * depth / camera.fy
-        t[i, 2] = depth
-    return t - torso_offset[None]
+def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
+    if config.robust_loss == "bisquare":
+        return bisquare(residual_sq, config.robust_sigma_px, config.bisquare_c)
+    return geman_mcclure(residual_sq, config.robust_sigma_px)
+
+
+def _height_target(prior: SubjectPrior | None, config: FitConfig) -> tuple[float, float, ScaleCue] | None:
+    if prior is None:
+        return None
+    if prior.height_m is not None:
+        return prior.height_m, config.measured_height_sd_m, ScaleCue.MEASURED_HEIGHT
+    if prior.age_months is not None:
+        median, sd = height_for_age(prior.age_months, prior.sex)
+        return median, sd, ScaleCue.ROSTER_AGE
+    return None
+
+
+def initial_phenotype(body: AnnyBody, prior: SubjectPrior | None, config: FitConfig) -> torch.Tensor:
+    """(1, 6) start phenotype: the roster's age and sex when known, else a child of
+    ``init_age_years``; the height parameter matched to the expected height when one is known."""
+    pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype, device=body.device)
+    years = prior.age_months / 12 if prior is not None and prior.age_months is not None else config.init_age_years
+    pheno[0, _AGE] = float(years_to_age_param(torch.tensor(years, dtype=torch.float64)))
+    if prior is not None and prior.sex is not None:
+        pheno[0, _GENDER] = 1.0 if prior.sex == "female" else 0.0  # anny: 0 male, 1 female
+    target = _height_target(prior, config)
+    if target is not None:
+        lo, hi = 0.0, 1.0
+        with torch.no_grad():
+            for _ in range(14):
+                mid = (lo + hi) / 2
+                trial = pheno.clone()
+                trial[0, _HEIGHT] = mid
+                if float(body.height(trial)[0]) < target[0]:
+                    lo = mid
+                else:
+                    hi = mid
+        pheno[0, _HEIGHT] = (lo + hi) / 2
+    return pheno.clamp(_PHENO_EPS, 1 - _PHENO_EPS)
 
 
 def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
@@ -95,20 +117,69 @@ def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) ->
 
     Facing the camera, a person's left shoulder and hip appear right of their right ones.
     """
-    from anonymizer.body.kernels import rotmat_to_rotvec, rotvec_to_rotmat
-
-    batch = kp.shape[0]
     facing = rotvec_to_rotmat(body.camera_facing_orient(1).to(body.dtype))[0]
     turn = rotvec_to_rotmat(torch.tensor([0.0, math.pi, 0.0], dtype=body.dtype))
     away = turn @ facing
-    out = []
-    for i in range(batch):
-        lr = 0.0
-        for left, right in ((_L_SHOULDER, _R_SHOULDER), (_L_HIP, _R_HIP)):
-            if conf[i, left] > 0 and conf[i, right] > 0:
-                lr += float(kp[i, left, 0] - kp[i, right, 0])
-        out.append(away if lr < 0 else facing)
-    return rotmat_to_rotvec(torch.stack(out))
+    lr = torch.zeros(kp.shape[0], dtype=body.dtype)
+    for left, right in ((_L_SHOULDER, _R_SHOULDER), (_L_HIP, _R_HIP)):
+        both = (conf[:, left] > 0) & (conf[:, right] > 0)
+        lr = lr + torch.where(both, kp[:, left, 0] - kp[:, right, 0], torch.zeros_like(lr))
+    rot = torch.where((lr < 0)[:, None, None], away.expand(len(lr), 3, 3), facing.expand(len(lr), 3, 3))
+    return rotmat_to_rotvec(rot)
+
+
+def _rest_points(body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
+    """(T, 23, 3) keypoints of the unposed body under each start orientation, at the origin."""
+    with torch.no_grad():
+        zeros = torch.zeros(orient.shape[0], 3, dtype=body.dtype)
+        pose = torch.zeros(orient.shape[0], len(body.pose_bones), 3, dtype=body.dtype)
+        return body(pheno, orient, zeros, pose)["keypoints"]
+
+
+def _initial_translation(
+    body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera,
+    floor: tuple[np.ndarray, float] | None,
+) -> torch.Tensor:
+    """(T, 3) start translations.
+
+    With a floor: the feet's pixels cast onto the floor give their 3D position. Without: depth
+    from the torso's pixel size, x/y from its centre.
+    """
+    joints = _rest_points(body, pheno, orient)  # (T, 23, 3)
+    out = torch.zeros(kp.shape[0], 3, dtype=body.dtype)
+    for i in range(kp.shape[0]):
+        c = conf[i]
+        sole = [k for k in _SOLE_POINTS + (15, 16) if c[k] > 0]
+        if floor is not None and sole:
+            n, d = torch.as_tensor(floor[0], dtype=body.dtype), float(floor[1])
+            pix = kp[i, sole].mean(0)
+            ray = torch.tensor([(float(pix[0]) - camera.cx) / camera.fx, (float(pix[1]) - camera.cy) / camera.fy, 1.0], dtype=body.dtype)
+            denom = float(n @ ray)
+            if denom < -1e-6:  # the ray goes down to the floor (n points up)
+                foot = ray * (-d / denom)
+                out[i] = foot - joints[i, sole].mean(0)
+                continue
+        ok = all(c[k] > 0 for k in (_L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP))
+        if ok:
+            sh = (kp[i, _L_SHOULDER] + kp[i, _R_SHOULDER]) / 2
+            hp = (kp[i, _L_HIP] + kp[i, _R_HIP]) / 2
+            torso_px = float((sh - hp).norm())
+            centre = (sh + hp) / 2
+            body_centre = (joints[i, _L_SHOULDER] + joints[i, _R_SHOULDER] + joints[i, _L_HIP] + joints[i, _R_HIP]) / 4
+            torso_m = float(((joints[i, _L_SHOULDER] + joints[i, _R_SHOULDER]) / 2 - (joints[i, _L_HIP] + joints[i, _R_HIP]) / 2).norm())
+        else:
+            visible = kp[i][c > 0]
+            if len(visible) >= 2:
+                span = visible.max(0).values - visible.min(0).values
+                torso_px, centre = max(float(span[1]), float(span[0])) / 3, visible.mean(0)
+            else:
+                torso_px, centre = camera.height / 4, torch.tensor([camera.cx, camera.cy], dtype=body.dtype)
+            body_centre = joints[i].mean(0)
+            torso_m = float((joints[i, 0] - joints[i, 15]).norm()) / 3
+        depth = camera.fy * torso_m / max(torso_px, 1.0)
+        target = torch.tensor([(float(centre[0]) - camera.cx) * depth / camera.fx, (float(centre[1]) - camera.cy) * depth / camera.fy, depth], dtype=body.dtype)
+        out[i] = target - body_centre
+    return out
 
 
 def _lbfgs(params: list[torch.Tensor], closure, iterations: int, config: FitConfig) -> None:
@@ -118,6 +189,7 @@ def _lbfgs(params: list[torch.Tensor], closure, iterations: int, config: FitConf
         params,
         lr=config.lbfgs_lr,
         max_iter=iterations,
+        max_eval=int(math.ceil(iterations * config.lbfgs_max_eval_factor)),
         history_size=config.lbfgs_history,
         line_search_fn="strong_wolfe",
         tolerance_grad=1e-9,
@@ -133,65 +205,246 @@ def _lbfgs(params: list[torch.Tensor], closure, iterations: int, config: FitConf
     optimizer.step(step)
 
 
+def _soft_min(values: torch.Tensor, temperature: float) -> torch.Tensor:
+    return -temperature * torch.logsumexp(-values / temperature, dim=-1)
+
+
 def fit_track(
-    body: AnnyBody, camera: Camera, keypoints: np.ndarray, config: FitConfig
+    body: AnnyBody,
+    camera: Camera,
+    keypoints: np.ndarray,
+    config: FitConfig,
+    *,
+    prior: SubjectPrior | None = None,
+    floor: tuple[np.ndarray, float] | None = None,
+    phenotype: np.ndarray | None = None,
+    init: dict[str, np.ndarray] | None = None,
 ) -> TrackFitResult:
-    """Fit one track.
+    """Fit one track (or one window of it).
 
     Args:
         body: the body model.
-        camera: pinhole intrinsics.
-        keypoints: (T, 23, 3) observed (x px, y px, confidence) per frame, frames in time order.
+        camera: pinhole intrinsics (a calibrated camera's when ``floor`` is given).
+        keypoints: (T, 23, 3) observed (x px, y px, confidence) per frame, in time order.
         config: fit settings.
+        prior: the roster's age, sex and height of this subject, if known.
+        floor: (n, d) of the floor in the camera frame (height above it = n . x + d), if known.
+        phenotype: (6,) a shape to keep fixed (windows after the shape fit); else it is fitted.
+        init: start values ``global_orient`` (T, 3), ``transl`` (T, 3), ``body_pose`` (T, NB, 3),
+            for any subset of the frames marked by ``init["mask"]`` (T,) bool.
     """
     dtype = body.dtype
-    kp_all = torch.as_tensor(keypoints, dtype=dtype, device=body.device)
+    kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=body.device)
     kp = kp_all[..., :2]
     conf = kp_all[..., 2] * (kp_all[..., 2] >= config.min_keypoint_confidence)
     batch = kp.shape[0]
     n_bones = len(body.pose_bones)
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    fit_shape = phenotype is None
 
-    init_pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=dtype)
-    init_pheno[0, PHENOTYPE_LABELS.index("age")] = years_to_age_param(torch.tensor(config.init_age_years, dtype=torch.float64)).item()
-    pheno_logit = _logit(init_pheno).clone().requires_grad_(True)
-    init_logit = pheno_logit.detach().clone()
+    start_pheno = initial_phenotype(body, prior, config) if fit_shape else torch.as_tensor(phenotype[None], dtype=dtype)
+    pheno_logit = _logit(start_pheno).clone().requires_grad_(fit_shape)
+    start_logit = pheno_logit.detach().clone()
 
-    orient = _facing_orientation(body, kp, conf).clone().requires_grad_(True)
-    transl = _initial_translation(body, init_pheno, orient.detach(), kp, conf, camera).clone().requires_grad_(True)
-    pose = torch.zeros(batch, n_bones, 3, dtype=dtype, requires_grad=True)
-    torso_conf = torch.zeros_like(conf)
-    torso_conf[:, list(_TORSO)] = conf[:, list(_TORSO)]
-    # Stage 1 also keeps the head and ankles: they fix the body's vertical extent and depth.
-    torso_conf[:, [0, 15, 16]] = conf[:, [0, 15, 16]]
+    orient0 = _facing_orientation(body, kp, conf)
+    transl0 = _initial_translation(body, start_pheno, orient0, kp, conf, camera, floor)
+    pose0 = torch.zeros(batch, n_bones, 3, dtype=dtype)
+    if init is not None:
+        mask = torch.as_tensor(init["mask"], dtype=torch.bool)
+        orient0[mask] = torch.as_tensor(init["global_orient"], dtype=dtype)[mask]
+        transl0[mask] = torch.as_tensor(init["transl"], dtype=dtype)[mask]
+        pose0[mask] = torch.as_tensor(init["body_pose"], dtype=dtype)[mask]
+    orient = orient0.clone().requires_grad_(True)
+    transl = transl0.clone().requires_grad_(True)
+    pose = pose0.clone().requires_grad_(True)
+    log_focal = torch.zeros(1, dtype=dtype, requires_grad=True)
 
-    def loss_fn(weights: torch.Tensor, with_priors: bool) -> torch.Tensor:
+    stage1_conf = torch.zeros_like(conf)
+    stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
+    target = _height_target(prior, config)
+    cues: list[ScaleCue] = []
+    if target is not None:
+        cues.append(target[2])
+    if floor is not None:
+        cues.append(ScaleCue.CAMERA_FLOOR)
+        floor_n = torch.as_tensor(floor[0], dtype=dtype)
+        floor_d = float(floor[1])
+        with torch.no_grad():
+            # How far anny's sole keypoints sit above the mesh's lowest point, standing.
+            rest = body(start_pheno, body.camera_facing_orient(1).to(dtype), torch.zeros(1, 3, dtype=dtype), torch.zeros(1, n_bones, 3, dtype=dtype), vertices=True)
+            sole_offset = max(0.0, lowest - float(rest["keypoints"][0, list(_SOLE_POINTS), 1].max()))
+
+    def loss_fn(weights: torch.Tensor, stage2: bool) -> torch.Tensor:
         pheno = torch.sigmoid(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
-        data = reprojection_loss(project(joints, fx, fy, cx, cy), kp, weights, config.robust_sigma_px).sum()
-        total = config.weight_data * data + config.weight_smooth * smoothness(joints)
-        if with_priors:
-            total = total + config.weight_pose * (pose ** 2).sum() + config.weight_shape * batch * ((pheno_logit - init_logit) ** 2).sum() / 10
+        scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
+        uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
+        residual_sq = ((uv - kp) ** 2).sum(-1)
+        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + config.weight_smooth * smoothness(joints)
+        if floor is not None:
+            heights = joints @ floor_n + floor_d  # (T, 23) metres above the floor
+            lowest_sole = _soft_min(heights[:, list(_SOLE_POINTS)], 0.01)
+            contact = geman_mcclure(((lowest_sole - sole_offset) / config.floor_contact_scale_m) ** 2, 1.0)
+            below = torch.relu(sole_offset * 0.5 - heights) / 0.01
+            total = total + config.weight_floor_contact * contact.sum() + config.weight_floor_penetration * (below ** 2).sum()
+        if stage2:
+            total = total + config.weight_pose * (pose ** 2).sum() + config.weight_joint_limits * joint_limit_penalty(pose, body.pose_bones).sum()
+            if fit_shape:
+                total = total + config.weight_shape * batch * ((pheno_logit - start_logit) ** 2).sum() / 10
+                if prior is not None and prior.age_months is not None:
+                    years = age_param_to_years(pheno[0, _AGE])
+                    total = total + batch * config.weight_age_prior * ((years - prior.age_months / 12) / config.age_prior_sd_years) ** 2
+                if target is not None:
+                    height = body.height(pheno)[0]
+                    total = total + batch * config.weight_height_prior * ((height - target[0]) / target[1]) ** 2
         return total / batch
 
-    _lbfgs([orient, transl], lambda: loss_fn(torso_conf, False), config.stage1_iterations, config)
-    _lbfgs([orient, transl, pose, pheno_logit], lambda: loss_fn(conf, True), config.stage2_iterations, config)
+    _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False), config.stage1_iterations, config)
+    params = [orient, transl, pose] + ([pheno_logit] if fit_shape else [])
+    if config.optimise_camera_scale and floor is None:
+        params.append(log_focal)
+    _lbfgs(params, lambda: loss_fn(conf, True), config.stage2_iterations, config)
 
     with torch.no_grad():
         pheno = torch.sigmoid(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
-        error = weighted_error_px(project(joints, fx, fy, cx, cy), kp, conf)
+        focal_scale = float(torch.exp(log_focal)) if (config.optimise_camera_scale and floor is None) else 1.0
+        error = weighted_error_px(project(joints, camera.fx * focal_scale, camera.fy * focal_scale, camera.cx, camera.cy), kp, conf)
         height = float(body.height(pheno)[0])
-        from anonymizer.body.anny_model import age_param_to_years
-
-        age_years = float(age_param_to_years(pheno[0, PHENOTYPE_LABELS.index("age")].double()))
+        age_years = float(age_param_to_years(pheno[0, _AGE].double()))
+    sds = []
+    if target is not None:
+        sds.append(target[1])
+    if floor is not None:
+        sds.append(_floor_height_sd(joints, kp, conf, camera, floor, height))
+    if not cues:
+        cues.append(ScaleCue.KEYPOINTS)
+        sds.append(config.keypoints_only_height_rel_sd * height)
     return TrackFitResult(
-        phenotype=pheno[0].double().numpy(),
+        phenotype=pheno[0].double().cpu().numpy(),
         height_m=height,
+        height_sd_m=combine_sd(*sds),
+        cues=cues,
         age_years=age_years,
-        global_orient=orient.detach().double().numpy(),
-        transl=transl.detach().double().numpy(),
-        body_pose=pose.detach().double().numpy(),
-        joints3d=joints.double().numpy(),
-        error_px=error.double().numpy(),
+        global_orient=orient.detach().double().cpu().numpy(),
+        transl=transl.detach().double().cpu().numpy(),
+        body_pose=pose.detach().double().cpu().numpy(),
+        joints3d=joints.double().cpu().numpy(),
+        error_px=error.double().cpu().numpy(),
+        focal_scale=focal_scale,
+        frames=np.arange(batch),
     )
+
+
+def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor, height: float) -> float:
+    """Height SD from the floor cue: the spread over frames of the scale that would put each
+    frame's observed sole exactly on the floor, plus the calibration's own error."""
+    n = np.asarray(floor[0], dtype=np.float64)
+    d = float(floor[1])
+    ratios = []
+    for i in range(joints.shape[0]):
+        visible = [k for k in _SOLE_POINTS if conf[i, k] > 0]
+        if not visible:
+            continue
+        pix = kp[i, visible].double().cpu().numpy().mean(0)
+        ray = np.array([(pix[0] - camera.cx) / camera.fx, (pix[1] - camera.cy) / camera.fy, 1.0])
+        denom = float(n @ ray)
+        fitted = joints[i, visible].double().cpu().numpy().mean(0)
+        if denom >= -1e-6 or fitted[2] <= 0:
+            continue
+        on_floor = ray * (-d / denom)
+        ratios.append(on_floor[2] / fitted[2])
+    if len(ratios) < 2:
+        return 0.05 * height
+    spread = float(np.std(ratios)) / math.sqrt(len(ratios))
+    return height * math.hypot(spread, _CALIBRATION_REL_SD)
+
+
+def fit_sequence(
+    body: AnnyBody,
+    camera: Camera,
+    keypoints: np.ndarray,
+    config: FitConfig,
+    *,
+    prior: SubjectPrior | None = None,
+    floor: tuple[np.ndarray, float] | None = None,
+) -> Iterator[TrackFitResult]:
+    """Fit a whole track, in windows when it is longer than ``window_frames``.
+
+    Yields consecutive pieces whose ``frames`` index the input; each piece is final when
+    yielded, so a caller can write it out and memory stays flat in track length. One shape is
+    fitted first, on ``shape_frames`` frames spread over the track, and kept for every window.
+    """
+    total = len(keypoints)
+    window = config.window_frames
+    if window == 0 or total <= window:
+        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor)
+        return
+    overlap = min(config.window_overlap, window // 2)
+    pick = np.unique(np.linspace(0, total - 1, min(config.shape_frames, total)).round().astype(int))
+    shape = fit_track(body, camera, keypoints[pick], config, prior=prior, floor=floor)
+    phenotype = shape.phenotype
+    step = window - overlap
+    pending: TrackFitResult | None = None  # the previous window's last `overlap` frames, not yet final
+    start = 0
+    while start < total:
+        stop = min(start + window, total)
+        chunk = np.asarray(keypoints[start:stop])
+        init = None
+        if pending is not None:
+            # Warm start: the shared frames from the previous window, the rest from its last frame.
+            length = stop - start
+            init = {
+                "mask": np.ones(length, dtype=bool),
+                "global_orient": _pad(pending.global_orient, length),
+                "transl": _pad(pending.transl, length),
+                "body_pose": _pad(pending.body_pose, length),
+            }
+        piece = fit_track(body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init)
+        piece = _shift(piece, start)
+        piece.height_m, piece.height_sd_m, piece.cues, piece.age_years = shape.height_m, shape.height_sd_m, shape.cues, shape.age_years
+        if pending is not None:
+            piece = _blend(pending, piece)
+        last = stop >= total
+        keep = len(piece.frames) if last else len(piece.frames) - overlap
+        yield _take(piece, slice(0, keep))
+        if last:
+            return
+        pending = _take(piece, slice(keep, len(piece.frames)))
+        start += step
+
+
+def _pad(values: np.ndarray, length: int) -> np.ndarray:
+    """Extend (n, ...) values to (length, ...) by repeating the last row."""
+    if len(values) >= length:
+        return values[:length]
+    return np.concatenate([values, np.repeat(values[-1:], length - len(values), axis=0)])
+
+
+def _shift(piece: TrackFitResult, offset: int) -> TrackFitResult:
+    piece.frames = piece.frames + offset
+    return piece
+
+
+def _take(piece: TrackFitResult, index: slice) -> TrackFitResult:
+    return TrackFitResult(
+        phenotype=piece.phenotype, height_m=piece.height_m, height_sd_m=piece.height_sd_m, cues=piece.cues,
+        age_years=piece.age_years, global_orient=piece.global_orient[index], transl=piece.transl[index],
+        body_pose=piece.body_pose[index], joints3d=piece.joints3d[index], error_px=piece.error_px[index],
+        focal_scale=piece.focal_scale, frames=piece.frames[index],
+    )
+
+
+def _blend(previous: TrackFitResult, current: TrackFitResult) -> TrackFitResult:
+    """Cross-fade the shared frames of two windows linearly, previous to current."""
+    n = len(previous.frames)
+    assert np.array_equal(previous.frames, current.frames[:n])
+    w = ((np.arange(n) + 1) / (n + 1))[:, None]
+    out = _take(current, slice(0, len(current.frames)))
+    for name in ("global_orient", "transl", "joints3d", "body_pose", "error_px"):
+        a, b = getattr(previous, name), getattr(current, name)[:n]
+        shape = (n,) + (1,) * (a.ndim - 1)
+        mixed = a * (1 - w.reshape(shape)) + b * w.reshape(shape)
+        merged = getattr(out, name).copy()
+        merged[:n] = mixed
+        setattr(out, name, merged)
+    return out

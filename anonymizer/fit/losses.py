@@ -45,3 +45,15 @@ def weighted_error_px(projected: torch.Tensor, observed: torch.Tensor, confidenc
     dist = ((projected - observed) ** 2).sum(-1).sqrt()
     total = confidence.sum(-1)
     return torch.where(total > 0, (confidence * dist).sum(-1) / total.clamp(min=1e-9), torch.zeros_like(total))
+
+
+def bisquare(residual_sq: torch.Tensor, sigma: float, c: float = 4.6851) -> torch.Tensor:
+    """Tukey's bisquare of squared residuals (px^2) at scale ``sigma`` and tuning constant ``c``.
+
+    rho(u) = (c^2 / 6) (1 - (1 - (u/c)^2)^3) for |u| <= c, c^2 / 6 beyond, with u = r / sigma;
+    scaled by sigma^2 so small residuals cost about r^2 / 2, like the Geman-McClure term.
+    """
+    u2 = residual_sq / (sigma * sigma)
+    c2 = c * c
+    inside = (c2 / 6) * (1 - (1 - (u2 / c2).clamp(max=1.0)) ** 3)
+    return sigma * sigma * inside

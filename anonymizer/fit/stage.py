@@ -1,28 +1,47 @@
-"""Fit stage unit: AionHMR-a on every track of one clip."""
+"""Fit stage unit: AionHMR-a on every track of one clip.
+
+Each track is fitted with :func:`fit_sequence` (windows for long tracks) and written piece by
+piece to its own JSON-lines file; the per-track files are then merged by frame into
+``frames.jsonl``, so memory stays flat in clip length.
+"""
 
 from __future__ import annotations
 
+import heapq
+import json
 import logging
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 
 from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
 from anonymizer.core.pseudonym import subject_pseudonym
-from anonymizer.core.records import FitFrame, FitTrack, TrackedFrame, read_jsonl, write_jsonl
-from anonymizer.fit.aionhmr import default_camera, fit_track
+from anonymizer.core.records import Camera, FitFrame, FitTrack, TrackedFrame, read_jsonl
+from anonymizer.fit.aionhmr import TrackFitResult, default_camera, fit_sequence
+from anonymizer.fit.cues import CalibratedCamera, SubjectPrior
 from anonymizer.ingest.stage import load_clip
 from anonymizer.track.stage import TRACKS_FILE
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "1"
+CODE_VERSION = "2"
 TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"
+
+
+class FitCues(BaseModel):
+    """Scale cues a run provides for one clip (content, never file names)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    calibration: CalibratedCamera | None = None
+    priors: dict[int, SubjectPrior] = Field(default_factory=dict, description="track id -> roster prior")
 
 
 def _interpolate(frames: np.ndarray, known: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -32,10 +51,63 @@ def _interpolate(frames: np.ndarray, known: np.ndarray, values: np.ndarray) -> n
     return out.reshape((len(frames),) + values.shape[1:])
 
 
+def _records(body: AnnyBody, track_id: int, known: np.ndarray, pieces: Iterator[TrackFitResult]) -> Iterator[FitFrame]:
+    """FitFrame records of every frame from a track's first to its last usable frame.
+
+    Frames without a usable detection are interpolated between their fitted neighbours and
+    marked ``observed=False``; the joints of those frames are posed from the interpolated
+    parameters.
+    """
+    previous: dict[str, np.ndarray] | None = None
+    for piece in pieces:
+        frames = known[piece.frames]
+        values = {"global_orient": piece.global_orient, "transl": piece.transl, "body_pose": piece.body_pose, "error": piece.error_px, "joints": piece.joints3d}
+        if previous is not None:
+            frames = np.concatenate([previous["frame"], frames])
+            values = {k: np.concatenate([previous[k], v]) for k, v in values.items()}
+        span = np.arange(int(frames[0]) + (1 if previous is not None else 0), int(frames[-1]) + 1)
+        observed = np.isin(span, frames)
+        filled = {k: _interpolate(span, frames, values[k]) for k in ("global_orient", "transl", "body_pose", "error")}
+        joints = np.zeros((len(span),) + piece.joints3d.shape[1:])
+        lookup = {int(f): i for i, f in enumerate(frames)}
+        for i, f in enumerate(span):
+            if observed[i]:
+                joints[i] = values["joints"][lookup[int(f)]]
+        missing = ~observed
+        if missing.any():
+            with torch.no_grad():
+                pheno = torch.as_tensor(piece.phenotype[None], dtype=body.dtype)
+                posed = body(
+                    pheno,
+                    torch.as_tensor(filled["global_orient"][missing], dtype=body.dtype),
+                    torch.as_tensor(filled["transl"][missing], dtype=body.dtype),
+                    torch.as_tensor(filled["body_pose"][missing], dtype=body.dtype),
+                )["keypoints"]
+            joints[missing] = posed.double().cpu().numpy()
+        for i, f in enumerate(span):
+            yield FitFrame(
+                track_id=track_id,
+                frame=int(f),
+                global_orient=tuple(filled["global_orient"][i]),
+                transl=tuple(filled["transl"][i]),
+                body_pose=filled["body_pose"][i].reshape(-1).tolist(),
+                joints3d=[tuple(p) for p in joints[i]],
+                reprojection_error_px=float(filled["error"][i]),
+                observed=bool(observed[i]),
+            )
+        previous = {"frame": frames[-1:], **{k: v[-1:] for k, v in values.items()}}
+
+
 def run(spec, folder: Path, progress) -> dict:
     config = spec.config
     clip = load_clip(spec.input_dir("ingest"))
-    camera = default_camera(clip.width, clip.height, config)
+    cues: FitCues = spec.extras.get("fit_cues") or FitCues()
+    if cues.calibration is not None:
+        camera = cues.calibration.camera(clip.width, clip.height)
+        floor = cues.calibration.floor_in_camera()
+    else:
+        camera = default_camera(clip.width, clip.height, config)
+        floor = None
     write_json_atomic(folder / CAMERA_FILE, camera)
     min_frames = spec.pipeline.track.min_track_frames
 
@@ -46,7 +118,7 @@ def run(spec, folder: Path, progress) -> dict:
 
     body = AnnyBody(device=config.device)
     tracks: list[FitTrack] = []
-    records: list[FitFrame] = []
+    part_files: list[Path] = []
     for track_id in sorted(per_track):
         observations = per_track[track_id]
         if len(observations) < min_frames:
@@ -60,53 +132,47 @@ def run(spec, folder: Path, progress) -> dict:
             continue
         known = np.array(sorted(usable))
         keypoints = np.stack([usable[f] for f in known])
+        part = folder / f".track-{track_id}.jsonl"
+        count, last_piece = 0, None
         try:
-            result = fit_track(body, camera, keypoints, config)
+            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.priors.get(track_id), floor=floor)
+
+            def tracked_pieces():
+                nonlocal last_piece
+                for piece in pieces:
+                    last_piece = piece
+                    progress(len(piece.frames))
+                    yield piece
+
+            with open(part, "w", encoding="utf-8") as handle:
+                errors = []
+                for record in _records(body, track_id, known, tracked_pieces()):
+                    handle.write(record.model_dump_json() + "\n")
+                    count += 1
+                    if record.observed:
+                        errors.append(record.reprojection_error_px)
         except RuntimeError as exc:
             raise StageError("fit", spec.clip_id, f"track {track_id}: {exc}") from exc
-        first, last = int(known[0]), int(known[-1])
-        all_frames = np.arange(first, last + 1)
-        observed = np.isin(all_frames, known)
-        orient = _interpolate(all_frames, known, result.global_orient)
-        transl = _interpolate(all_frames, known, result.transl)
-        pose = _interpolate(all_frames, known, result.body_pose)
-        errors = np.interp(all_frames, known, result.error_px)
-        with torch.no_grad():
-            pheno = torch.as_tensor(result.phenotype[None], dtype=body.dtype)
-            joints = body(pheno, torch.as_tensor(orient, dtype=body.dtype), torch.as_tensor(transl, dtype=body.dtype), torch.as_tensor(pose, dtype=body.dtype))["keypoints"].double().numpy()
-        joints[observed] = result.joints3d
-        subject_id = subject_pseudonym(spec.secret, spec.clip_id, track_id)
-        for i, f in enumerate(all_frames):
-            records.append(
-                FitFrame(
-                    track_id=track_id,
-                    frame=int(f),
-                    global_orient=tuple(orient[i]),
-                    transl=tuple(transl[i]),
-                    body_pose=pose[i].reshape(-1).tolist(),
-                    joints3d=[tuple(p) for p in joints[i]],
-                    reprojection_error_px=float(errors[i]),
-                    observed=bool(observed[i]),
-                )
-            )
+        part_files.append(part)
         tracks.append(
             FitTrack(
                 track_id=track_id,
-                subject_id=subject_id,
+                subject_id=subject_pseudonym(spec.secret, spec.clip_id, track_id),
                 body_model=body.name,
                 pose_bones=list(body.pose_bones),
-                phenotype={k: float(v) for k, v in zip(PHENOTYPE_LABELS, result.phenotype)},
-                age_years=result.age_years,
-                height_m=result.height_m,
-                first_frame=first,
-                last_frame=last,
-                n_frames=len(all_frames),
-                mean_reprojection_error_px=float(result.error_px.mean()),
+                phenotype={k: float(v) for k, v in zip(PHENOTYPE_LABELS, last_piece.phenotype)},
+                age_years=last_piece.age_years,
+                height_m=last_piece.height_m,
+                height_sd_m=last_piece.height_sd_m,
+                scale_cues=[c.value for c in last_piece.cues],
+                focal_scale=last_piece.focal_scale,
+                first_frame=int(known[0]),
+                last_frame=int(known[-1]),
+                n_frames=count,
+                mean_reprojection_error_px=float(np.mean(errors)),
             )
         )
-        progress(len(observations))
-    records.sort(key=lambda r: (r.frame, r.track_id))
-    write_jsonl(folder / FRAMES_FILE, records)
+    _merge_by_frame(part_files, folder / FRAMES_FILE)
     write_json_atomic(folder / TRACKS_JSON, {"tracks": [t.model_dump(mode="json") for t in tracks]})
     return {
         "tracks": len(tracks),
@@ -114,12 +180,23 @@ def run(spec, folder: Path, progress) -> dict:
     }
 
 
+def _merge_by_frame(parts: list[Path], target: Path) -> None:
+    """Merge per-track record files (each sorted by frame) into one file sorted by frame, track."""
+    handles = [open(p, encoding="utf-8") for p in parts]
+    try:
+        streams = [((json.loads(line)["frame"], i, line) for line in h) for i, h in enumerate(handles)]
+        with open(target, "w", encoding="utf-8") as out:
+            for _, _, line in heapq.merge(*streams):
+                out.write(line)
+    finally:
+        for h in handles:
+            h.close()
+    for p in parts:
+        p.unlink()
+
+
 def load_fit(folder: Path):
     """(camera, tracks, frame-record iterator) of a fit output."""
-    import json
-
-    from anonymizer.core.records import Camera
-
     camera = Camera.model_validate_json((folder / CAMERA_FILE).read_text(encoding="utf-8"))
     tracks = [FitTrack.model_validate(t) for t in json.loads((folder / TRACKS_JSON).read_text(encoding="utf-8"))["tracks"]]
     return camera, tracks, read_jsonl(folder / FRAMES_FILE, FitFrame)

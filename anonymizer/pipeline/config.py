@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anonymizer.audit.config import AuditConfig
-from anonymizer.core.errors import ConfigError
+from anonymizer.core.errors import ConfigError, format_validation_error
 from anonymizer.fit.config import FitConfig
 from anonymizer.ingest.config import IngestConfig
 from anonymizer.keypoints.config import KeypointsConfig
@@ -60,15 +60,6 @@ class PipelineConfig(BaseModel):
 
     def stage_config(self, stage: StageName) -> BaseModel:
         return getattr(self, stage.value)
-
-
-def format_validation_error(exc: ValidationError) -> str:
-    """Every issue of a validation error, each with its path, on one line."""
-    parts = []
-    for issue in exc.errors():
-        where = ".".join(str(p) for p in issue["loc"]) or "(top level)"
-        parts.append(f"{where}: {issue['msg']}")
-    return "; ".join(parts)
 
 
 def load_pipeline(path: str | Path) -> PipelineConfig:

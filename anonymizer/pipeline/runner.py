@@ -15,19 +15,22 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from anonymizer import __version__
 from anonymizer.audit.privacy import SensitiveToken, scan_outputs
 from anonymizer.audit.records import RunReport
 from anonymizer.core.artifacts import StageStore, write_json_atomic
 from anonymizer.core.errors import AnonymizerError, InputError
-from anonymizer.core.hashing import sha256_bytes, sha256_file, stage_key
+from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file, stage_key
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
 from anonymizer.package.assemble import assemble_release
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
 from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_module
+
+if TYPE_CHECKING:
+    from anonymizer.fit.stage import FitCues
 
 logger = logging.getLogger(__name__)
 
@@ -136,8 +139,13 @@ def run_pipeline(
     *,
     progress: ProgressSink | None = None,
     executor: Executor | None = None,
+    fit_cues: "FitCues | dict[str, FitCues] | None" = None,
 ) -> RunResult:
-    """Run every stage over ``inputs``; outputs under ``out_dir``, the pseudonym map in ``private_dir``."""
+    """Run every stage over ``inputs``; outputs under ``out_dir``, the pseudonym map in ``private_dir``.
+
+    ``fit_cues`` are scale cues for the fit (a calibrated camera, roster priors), for every clip
+    or per clip id; their content joins the fit's key, so new cues refit.
+    """
     out_dir = Path(out_dir)
     private_dir = Path(private_dir)
     ensure_outside(private_dir, out_dir)
@@ -176,6 +184,12 @@ def run_pipeline(
         for clip_id in live:
             inputs_for = {s.value: result.keys[clip_id][s.value] for s in STAGE_ORDER[: STAGE_ORDER.index(stage)]} if stage != StageName.INGEST else {}
             upstream = [previous[clip_id]]
+            extras = {}
+            if stage == StageName.FIT:
+                cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else fit_cues
+                if cues is not None:
+                    extras["fit_cues"] = cues
+                    upstream.append("cues:" + sha256_bytes(canonical_json(cues)))
             key = stage_key(stage.value, f"{__version__}/{module.CODE_VERSION}", stage_config, upstream)
             result.keys.setdefault(clip_id, {})[stage.value] = key
             if store.load(stage.value, key) is not None:
@@ -192,6 +206,7 @@ def run_pipeline(
                 inputs=inputs_for,
                 source=sources[clip_id] if stage in _READS_SOURCE else None,
                 secret=secret if stage == StageName.FIT else None,
+                extras=extras,
             )
             specs.append(spec)
             if stage in _FRAME_STAGES:

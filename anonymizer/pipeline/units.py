@@ -43,6 +43,7 @@ class UnitSpec:
     inputs: dict[str, str]
     source: Path | None = field(default=None, repr=False)
     secret: bytes | None = field(default=None, repr=False)
+    extras: dict[str, Any] = field(default_factory=dict, repr=False)  # in-memory inputs, e.g. scale cues
 
     def input_dir(self, stage: str) -> Path:
         return StageStore(self.store_root).path(stage, self.inputs[stage])
