@@ -271,6 +271,7 @@ def fit_track(
         with torch.no_grad():
             # How far anny's sole keypoints sit above the mesh's lowest point, standing.
             rest = body(start_pheno, body.camera_facing_orient(1).to(dtype), torch.zeros(1, 3, dtype=dtype), torch.zeros(1, n_bones, 3, dtype=dtype), vertices=True)
+            lowest = float(rest["vertices"][0, :, 1].max())  # y points down in the camera frame
             sole_offset = max(0.0, lowest - float(rest["keypoints"][0, list(_SOLE_POINTS), 1].max()))
 
     def loss_fn(weights: torch.Tensor, stage2: bool) -> torch.Tensor:
