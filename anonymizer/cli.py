@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from anonymizer.core.errors import AnonymizerError
+from anonymizer.core.errors import AnonymizerError, InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Anonymize videos of people into a 3D body-mesh dataset.")
 console = Console(stderr=True)
@@ -107,6 +107,7 @@ def run(
     out: Path = typer.Option(..., "--out", "-o", help="output folder"),
     private_dir: Path = typer.Option(..., "--private-dir", help="steward-only folder for the pseudonym map, outside --out"),
     key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="calibrated camera with floor plane (TOML/JSON): a scale cue"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
 ) -> None:
     """Run a pipeline over the inputs."""
@@ -118,8 +119,14 @@ def run(
     try:
         config = load_pipeline(pipeline)
         secret = load_secret(key_file)
+        cues = None
+        if camera is not None:
+            from anonymizer.fit.cues import load_calibration
+            from anonymizer.fit.stage import FitCues
+
+            cues = FitCues(calibration=load_calibration(camera))
         with RichProgress(not quiet) as progress:
-            result = run_pipeline(config, input, out, private_dir, secret, progress=progress)
+            result = run_pipeline(config, input, out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:
         _fail(exc)
     _print_run(result)
@@ -160,6 +167,46 @@ def demo(
     )
     if not outcome.result.ok:
         raise typer.Exit(1)
+
+
+@app.command("eval")
+def evaluate(
+    out: Path = typer.Argument(..., help="a run's output folder"),
+    source: Path = typer.Option(..., "--source", help="the source the truth belongs to"),
+    truth: Path = typer.Option(..., "--truth", help="synthetic ground-truth JSON or COCO keypoint JSON"),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
+) -> None:
+    """Compare a run's fits of one source with ground truth and print the metrics."""
+    from rich.table import Table
+
+    from anonymizer.core.pseudonym import clip_pseudonym, load_secret
+    from anonymizer.metrics.evaluate import evaluate_coco, evaluate_synthetic, find_fit_dirs
+    from anonymizer.pipeline.runner import WORK_DIR, source_digest
+
+    try:
+        secret = load_secret(key_file)
+        clip_id = clip_pseudonym(secret, source_digest(source))
+        fit_dirs = find_fit_dirs(out / WORK_DIR, clip_id)
+        if not fit_dirs:
+            raise InputError(source, f"no complete fit of this source under {out}")
+        raw = json.loads(truth.read_text(encoding="utf-8"))
+        if "annotations" in raw:
+            metrics = evaluate_coco(fit_dirs[0], truth)
+        else:
+            from anonymizer.demo.synth import GroundTruth
+
+            metrics = evaluate_synthetic(fit_dirs[0], GroundTruth.model_validate(raw))
+    except AnonymizerError as exc:
+        _fail(exc)
+    except (OSError, ValueError) as exc:
+        _fail(InputError(truth, f"cannot read the ground truth ({exc})"))
+    table = Table(title=f"fit of clip {clip_id} against {truth.name}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in metrics.items():
+        table.add_row(name, f"{value:.3f}" if isinstance(value, float) else str(value))
+    Console().print(table)
+    print(json.dumps(metrics))
 
 
 @app.command()

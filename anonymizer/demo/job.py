@@ -44,7 +44,7 @@ def run_demo(
     progress=None,
     config=None,
 ) -> DemoOutcome:
-    from anonymizer.demo.evaluate import evaluate_fit
+    from anonymizer.metrics.evaluate import evaluate_synthetic
     from anonymizer.demo.synth import GroundTruth, SynthSpec, synthesize_clip
     from anonymizer.pipeline.config import PipelineConfig, load_pipeline
     from anonymizer.pipeline.runner import run_pipeline
@@ -73,5 +73,5 @@ def run_demo(
         from anonymizer.pipeline.runner import WORK_DIR
 
         fit_dir = StageStore(out_dir / WORK_DIR).path("fit", result.keys[clip_ids[0]]["fit"])
-        accuracy = evaluate_fit(fit_dir, truth)
+        accuracy = evaluate_synthetic(fit_dir, truth)
     return DemoOutcome(result=result, accuracy=accuracy, truth_path=truth_path)

@@ -182,14 +182,16 @@ def _initial_translation(
     return out
 
 
-def _lbfgs(params: list[torch.Tensor], closure, iterations: int, config: FitConfig) -> None:
-    if iterations <= 0:
+def _lbfgs(params: list[torch.Tensor], closure, steps: int, config: FitConfig) -> None:
+    """``steps`` L-BFGS optimiser steps of ``lbfgs_inner_iterations`` iterations each."""
+    if steps <= 0:
         return
+    inner = config.lbfgs_inner_iterations
     optimizer = torch.optim.LBFGS(
         params,
         lr=config.lbfgs_lr,
-        max_iter=iterations,
-        max_eval=int(math.ceil(iterations * config.lbfgs_max_eval_factor)),
+        max_iter=inner if inner > 1 else steps,
+        max_eval=int(math.ceil((inner if inner > 1 else steps) * config.lbfgs_max_eval_factor)),
         history_size=config.lbfgs_history,
         line_search_fn="strong_wolfe",
         tolerance_grad=1e-9,
@@ -202,7 +204,10 @@ def _lbfgs(params: list[torch.Tensor], closure, iterations: int, config: FitConf
         loss.backward()
         return loss
 
-    optimizer.step(step)
+    # With one inner iteration, one step of `steps` iterations is the same optimisation and
+    # saves the per-step overhead.
+    for _ in range(steps if inner > 1 else 1):
+        optimizer.step(step)
 
 
 def _soft_min(values: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -280,7 +285,8 @@ def fit_track(
         scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
         uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
         residual_sq = ((uv - kp) ** 2).sum(-1)
-        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + config.weight_smooth * smoothness(joints)
+        w_smooth = config.weight_smooth_stage2 if (stage2 and config.weight_smooth_stage2 is not None) else config.weight_smooth
+        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * smoothness(joints)
         if floor is not None:
             heights = joints @ floor_n + floor_d  # (T, 23) metres above the floor
             lowest_sole = _soft_min(heights[:, list(_SOLE_POINTS)], 0.01)

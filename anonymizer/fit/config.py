@@ -26,6 +26,9 @@ class FitConfig(BaseModel):
     stage2_iterations: int = Field(60, ge=0)
     lbfgs_lr: float = Field(1.0, gt=0)
     lbfgs_history: int = Field(20, ge=1)
+    lbfgs_inner_iterations: int = Field(
+        1, ge=1, description="L-BFGS iterations per optimiser step; stage*_iterations count steps (the official config runs 20)"
+    )
     lbfgs_max_eval_factor: float = Field(1.25, ge=1, description="L-BFGS function evaluations per iteration at most")
     robust_loss: Literal["geman_mcclure", "bisquare"] = "geman_mcclure"
     robust_sigma_px: float = Field(100.0, gt=0, description="robust-loss scale in pixels")
@@ -35,6 +38,7 @@ class FitConfig(BaseModel):
     weight_joint_limits: float = Field(1.0, ge=0, description="penalty past anatomical joint ranges")
     weight_shape: float = Field(0.05, ge=0, description="L2 prior of the phenotype towards its start")
     weight_smooth: float = Field(5.0, ge=0, description="joint smoothness over consecutive frames, per m^2")
+    weight_smooth_stage2: float | None = Field(None, ge=0, description="stage 2's smoothness weight when it differs")
     optimise_camera_scale: bool = Field(False, description="stage 2 also scales the focal length (the paper's camera scale)")
     init_age_years: float = Field(6.0, ge=0, le=90, description="age the phenotype starts from without a roster (a child)")
     min_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below count as missing")

@@ -43,3 +43,15 @@ def test_pck_hand_computed():
 
 def test_body_joints_are_the_twelve_limb_joints():
     assert len(BODY_JOINTS) == 12 and BODY_JOINTS[0] == 5 and BODY_JOINTS[-1] == 16
+
+
+def test_height_metrics_hand_computed():
+    from anonymizer.metrics.height import ahd_m, aphd_pct, mean_height_m
+
+    true = np.array([1.0, 2.0])
+    fitted = np.array([0.9, 2.2])
+    assert ahd_m(fitted, true) == pytest.approx(0.15)
+    # (1.0 - 0.9)/1.0 = +10 %, (2.0 - 2.2)/2.0 = -10 %: signed mean 0.
+    assert aphd_pct(fitted, true) == pytest.approx(0.0)
+    assert aphd_pct(np.array([0.9]), np.array([1.0])) == pytest.approx(10.0)
+    assert mean_height_m(fitted) == pytest.approx(1.55)

@@ -1,0 +1,145 @@
+"""The whole pipeline on a short synthetic clip of an anny child, with real components."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from anonymizer.core.artifacts import MANIFEST_NAME
+from anonymizer.core.records import FitFrame, FrameDetections, TrackedFrame
+from anonymizer.metrics.evaluate import evaluate_synthetic
+from anonymizer.demo.synth import SynthSpec, synthesize_clip
+from anonymizer.package.release import verify_release
+from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
+from anonymizer.pipeline.runner import WORK_DIR, run_pipeline
+from anonymizer.pipeline.schemas import validate_record
+
+REPO = Path(__file__).resolve().parents[2]
+SCHEMAS = REPO / "schemas"
+SECRET = b"integration-test-secret-0123456789"
+SOURCE_NAME = "alice-birthday-2024"
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    private = root / "private"
+    source = private / "sources" / f"{SOURCE_NAME}.mp4"
+    source.parent.mkdir(parents=True)
+    spec = SynthSpec(action="wave", seconds=0.8, fps=25, width=480, height=360)
+    truth = synthesize_clip(spec, source, private / "truth.json")
+    config = PipelineConfig(executor=ExecutorConfig(kind="inline"))
+    out = root / "out"
+    result = run_pipeline(config, [source], out, private, SECRET)
+    return {"root": root, "out": out, "private": private, "source": source, "truth": truth, "config": config, "result": result}
+
+
+def _clip_keys(result):
+    (clip_id,) = result.keys
+    return clip_id, result.keys[clip_id]
+
+
+def test_run_succeeds_and_report_passes(workspace):
+    result = workspace["result"]
+    assert result.failures == []
+    assert all(s.ran == 1 and s.failed == 0 for s in result.stages.values())
+    assert result.report is not None and result.report.privacy.passed
+    report = json.loads(result.report_path.read_text())
+    assert validate_record("audit-report", report, SCHEMAS) == []
+    (clip,) = report["clips"]
+    assert clip["mesh_video_audio_streams"] == 0 and clip["mesh_video_codec"] == "h264"
+    assert clip["tracks"] and clip["tracks"][0]["pck_010"] > 0.5
+
+
+def test_every_output_validates_against_its_schema(workspace):
+    out = workspace["out"]
+    _, keys = _clip_keys(workspace["result"])
+    work = out / WORK_DIR
+    for stage, key in keys.items():
+        manifest = json.loads((work / stage / key / MANIFEST_NAME).read_text())
+        assert validate_record("stage-manifest", manifest, SCHEMAS) == [], stage
+    assert validate_record("clip-info", json.loads((work / "ingest" / keys["ingest"] / "clip.json").read_text()), SCHEMAS) == []
+    for name, path, model in (
+        ("frame-detections", work / "keypoints" / keys["keypoints"] / "detections.jsonl", FrameDetections),
+        ("tracked-frame", work / "track" / keys["track"] / "tracks.jsonl", TrackedFrame),
+        ("fit-frame", work / "fit" / keys["fit"] / "frames.jsonl", FitFrame),
+    ):
+        lines = path.read_text().splitlines()
+        assert lines, name
+        for line in lines:
+            assert validate_record(name, json.loads(line), SCHEMAS) == [], name
+    for track in json.loads((work / "fit" / keys["fit"] / "tracks.json").read_text())["tracks"]:
+        assert validate_record("fit-track", track, SCHEMAS) == []
+    assert validate_record("clip-audit", json.loads((work / "audit" / keys["audit"] / "audit.json").read_text()), SCHEMAS) == []
+    release_manifest = json.loads((out / "release" / "manifest.json").read_text())
+    assert validate_record("release-manifest", release_manifest, SCHEMAS) == []
+
+
+def test_release_verifies_and_detects_a_flipped_byte(workspace, tmp_path):
+    release = workspace["out"] / "release"
+    assert verify_release(release) == []
+    copy = tmp_path / "release"
+    shutil.copytree(release, copy)
+    shard = next(copy.rglob("*.mcap"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    problems = verify_release(copy)
+    assert any(shard.name in p for p in problems)
+
+
+def test_rerun_is_a_noop(workspace):
+    out = workspace["out"]
+    before = {p: p.stat().st_mtime_ns for p in (out / WORK_DIR).rglob("*")}
+    release_before = {p: p.stat().st_mtime_ns for p in (out / "release").rglob("*")}
+    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET)
+    assert all(s.ran == 0 and s.cached == 1 for s in again.stages.values())
+    assert {p: p.stat().st_mtime_ns for p in (out / WORK_DIR).rglob("*")} == before
+    assert {p: p.stat().st_mtime_ns for p in (out / "release").rglob("*")} == release_before
+
+
+def test_deleting_one_stage_reruns_it_and_later_stages_only(workspace):
+    out = workspace["out"]
+    _, keys = _clip_keys(workspace["result"])
+    shutil.rmtree(out / WORK_DIR / "render" / keys["render"])
+    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET)
+    ran = {stage: stats.ran for stage, stats in again.stages.items()}
+    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 1, "audit": 0, "package": 0}
+    # Audit and package are keyed on the render's key, which did not change: their outputs stand.
+    assert verify_release(out / "release") == []
+
+
+def test_changing_one_stage_config_reruns_that_stage_and_later(workspace, tmp_path):
+    out = tmp_path / "out2"
+    shutil.copytree(workspace["out"], out)
+    config = workspace["config"].model_copy(update={"audit": workspace["config"].audit.model_copy(update={"min_pck_010": 0.5})})
+    again = run_pipeline(config, [workspace["source"]], out, workspace["private"], SECRET)
+    ran = {stage: stats.ran for stage, stats in again.stages.items()}
+    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 0, "audit": 1, "package": 1}
+
+
+def test_no_output_holds_the_source_name_path_or_secret(workspace):
+    out = workspace["out"]
+    needles = [SOURCE_NAME.encode(), str(workspace["source"]).encode(), SECRET, b"sources"]
+    for path in out.rglob("*"):
+        if path.is_file():
+            data = path.read_bytes()
+            for needle in needles:
+                assert needle not in data, (path, needle)
+            assert SOURCE_NAME not in str(path)
+    private_map = json.loads((workspace["private"] / "pseudonym-map.json").read_text())
+    assert str(workspace["source"].resolve()) in private_map["clips"].values()
+
+
+def test_fit_accuracy_against_ground_truth(workspace):
+    _, keys = _clip_keys(workspace["result"])
+    accuracy = evaluate_synthetic(workspace["out"] / WORK_DIR / "fit" / keys["fit"], workspace["truth"])
+    assert accuracy["frames"] >= 15
+    # Measured 40-60 mm on this 20-frame clip; 90 mm leaves room for CPU-to-CPU differences in
+    # L-BFGS while still failing a broken fit (an unfitted T-pose scores well over 100 mm).
+    assert accuracy["pa_mpjpe_mm"] < 90.0
