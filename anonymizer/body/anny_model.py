@@ -19,6 +19,7 @@ import warnings
 
 import torch
 
+from anonymizer.body.interface import KEYPOINT_NAMES, BodyOutput
 from anonymizer.body.kernels import dense_lbs, rigid_homogeneous, rotvec_to_rotmat
 from anonymizer.core.errors import ModelFileError
 
@@ -89,6 +90,9 @@ def _build_anny(device: str):
 class AnnyBody:
     """Batched, differentiable anny forward on CPU or CUDA in float32 or float64.
 
+    Implements :class:`anonymizer.body.interface.BodyModel` (``pose``, ``height``,
+    ``initial_shape``, ``camera_facing_orient``); ``forward`` gives the same as a dictionary.
+
     Args:
         device: torch device string, ``"cpu"`` or ``"cuda"``.
         dtype: ``torch.float32`` (fast) or ``torch.float64`` (gradient checks).
@@ -97,6 +101,8 @@ class AnnyBody:
     """
 
     name = "anny"
+    shape_labels: tuple[str, ...] = PHENOTYPE_LABELS
+    keypoint_names: tuple[str, ...] = KEYPOINT_NAMES
 
     def __init__(self, device: str = "cpu", dtype: torch.dtype = torch.float32, regressor_mass: float = 0.995):
         model, regressor = _build_anny(device)
@@ -156,6 +162,45 @@ class AnnyBody:
         root = rigid_homogeneous(rotvec_to_rotmat(global_orient.to(dtype)), transl.to(dtype))
         return torch.cat([root[:, None], deltas[:, 1:]], dim=1)
 
+    def _evaluate(
+        self,
+        phenotype: torch.Tensor,
+        global_orient: torch.Tensor,
+        transl: torch.Tensor,
+        body_pose: torch.Tensor,
+        vertices: bool,
+    ) -> BodyOutput:
+        model = self._model
+        rest = self._rest(phenotype)
+        deltas = self._delta_transforms(global_orient, transl, body_pose)
+        bone_transforms, bone_poses = model.get_bone_transforms(deltas, rest["rest_bone_poses"].expand(deltas.shape[0], -1, -1, -1))
+        bone_transforms = bone_transforms.to(self.dtype)
+        joints = bone_poses[..., :3, 3].to(self.dtype)  # (B, J, 3) bone heads
+        rest_vertices = rest["rest_vertices"].to(self.dtype)
+        if vertices:
+            verts = dense_lbs(rest_vertices, self._all_weights, bone_transforms)
+            keypoints = torch.einsum("kv,bvd->bkd", self._regressor_dense, verts)
+            return BodyOutput(keypoints=keypoints, joints=joints, vertices=verts)
+        pts = dense_lbs(rest_vertices[:, self._subset], self._subset_weights, bone_transforms)
+        keypoints = torch.einsum("ks,bsd->bkd", self._regressor_sparse, pts)
+        return BodyOutput(keypoints=keypoints, joints=joints, vertices=None)
+
+    def pose(
+        self,
+        shape: torch.Tensor,
+        global_orient: torch.Tensor,
+        transl: torch.Tensor,
+        body_pose: torch.Tensor,
+        *,
+        vertices: bool = False,
+    ) -> BodyOutput:
+        """:meth:`forward` in the :class:`~anonymizer.body.interface.BodyModel` form.
+
+        ``shape`` is the phenotype; the other arguments are :meth:`forward`'s. ``joints``
+        (B, J, 3) are the heads of anny's J bones, metres.
+        """
+        return self._evaluate(shape, global_orient, transl, body_pose, vertices)
+
     def forward(
         self,
         phenotype: torch.Tensor,
@@ -176,21 +221,10 @@ class AnnyBody:
         Returns:
             ``keypoints`` (B, 23, 3) and, with ``vertices``, ``vertices`` (B, V, 3), metres.
         """
-        model = self._model
-        rest = self._rest(phenotype)
-        deltas = self._delta_transforms(global_orient, transl, body_pose)
-        bone_transforms, _ = model.get_bone_transforms(deltas, rest["rest_bone_poses"].expand(deltas.shape[0], -1, -1, -1))
-        bone_transforms = bone_transforms.to(self.dtype)
-        rest_vertices = rest["rest_vertices"].to(self.dtype)
-        out: dict[str, torch.Tensor] = {}
-        if vertices:
-            verts = dense_lbs(rest_vertices, self._all_weights, bone_transforms)
-            out["vertices"] = verts
-            out["keypoints"] = torch.einsum("kv,bvd->bkd", self._regressor_dense, verts)
-        else:
-            pts = dense_lbs(rest_vertices[:, self._subset], self._subset_weights, bone_transforms)
-            out["keypoints"] = torch.einsum("ks,bsd->bkd", self._regressor_sparse, pts)
-        return out
+        out = self._evaluate(phenotype, global_orient, transl, body_pose, vertices)
+        if out.vertices is None:
+            return {"keypoints": out.keypoints}
+        return {"vertices": out.vertices, "keypoints": out.keypoints}
 
     __call__ = forward
 
@@ -198,6 +232,12 @@ class AnnyBody:
         """(P,) rest-pose standing height in metres (top of head to sole, along anny's z)."""
         z = self._rest(phenotype)["rest_vertices"][..., 2]
         return (z.max(1).values - z.min(1).values).to(self.dtype)
+
+    def initial_shape(self, age_years: float = 6.0) -> torch.Tensor:
+        """(1, 6) phenotype a fit starts from: every label at 0.5, the age of ``age_years`` (a child)."""
+        shape = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=self.dtype, device=self.device)
+        shape[0, PHENOTYPE_LABELS.index("age")] = float(years_to_age_param(torch.tensor(float(age_years), dtype=torch.float64)))
+        return shape
 
     def camera_facing_orient(self, batch: int) -> torch.Tensor:
         """(B, 3) global orientation that stands the body upright facing a camera."""
