@@ -20,7 +20,7 @@ import warnings
 import torch
 
 from anonymizer.body.interface import KEYPOINT_NAMES, BodyOutput
-from anonymizer.body.kernels import dense_lbs, rigid_homogeneous, rotvec_to_rotmat
+from anonymizer.body.kernels import dense_lbs, regressed_lbs, rigid_homogeneous, rotvec_to_rotmat
 from anonymizer.core.errors import ModelFileError
 
 logger = logging.getLogger(__name__)
@@ -68,8 +68,18 @@ def years_to_age_param(years: torch.Tensor) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=4)
-def _build_anny(device: str):
-    """One anny model per process and device (float64 as anny builds it)."""
+def _build_anny(device: str, dtype: torch.dtype = torch.float64):
+    """One anny model per process, device and dtype.
+
+    anny builds in float64; a float32 copy halves the work of the rest model and kinematic
+    chain, which dominate a fit once skinning is reduced to the keypoints.
+    """
+    if dtype != torch.float64:
+        model, regressor = _build_anny(device, torch.float64)
+        import copy
+
+        model32 = copy.deepcopy(model).to(dtype)
+        return model32, regressor
     try:
         import anny
     except ImportError as exc:  # pragma: no cover - anny is a hard dependency
@@ -105,7 +115,7 @@ class AnnyBody:
     keypoint_names: tuple[str, ...] = KEYPOINT_NAMES
 
     def __init__(self, device: str = "cpu", dtype: torch.dtype = torch.float32, regressor_mass: float = 0.995):
-        model, regressor = _build_anny(device)
+        model, regressor = _build_anny(device, dtype)
         self.device = torch.device(device)
         self.dtype = dtype
         self._model = model
@@ -181,8 +191,7 @@ class AnnyBody:
             verts = dense_lbs(rest_vertices, self._all_weights, bone_transforms)
             keypoints = torch.einsum("kv,bvd->bkd", self._regressor_dense, verts)
             return BodyOutput(keypoints=keypoints, joints=joints, vertices=verts)
-        pts = dense_lbs(rest_vertices[:, self._subset], self._subset_weights, bone_transforms)
-        keypoints = torch.einsum("ks,bsd->bkd", self._regressor_sparse, pts)
+        keypoints = regressed_lbs(rest_vertices[:, self._subset], self._subset_weights, self._regressor_sparse, bone_transforms)
         return BodyOutput(keypoints=keypoints, joints=joints, vertices=None)
 
     def pose(

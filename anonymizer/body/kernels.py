@@ -82,3 +82,25 @@ def dense_lbs(rest_points: torch.Tensor, weights: torch.Tensor, bone_transforms:
     blend = (weights @ bone_transforms[:, :, :3, :].reshape(batch, bones, 12)).reshape(batch, -1, 3, 4)
     pts = rest_points.expand(batch, -1, -1)
     return (blend[..., :3] @ pts[..., None])[..., 0] + blend[..., 3]
+
+
+def regressed_lbs(
+    rest_points: torch.Tensor, weights: torch.Tensor, regressor: torch.Tensor, bone_transforms: torch.Tensor
+) -> torch.Tensor:
+    """Keypoints regressed from LBS-posed vertices, without posing the vertices.
+
+    Skinning and the keypoint regressor are both linear, so keypoint k is
+    sum_j T_j M_kj with M_kj = sum_s R_ks W_sj [v_s; 1]: M depends on the rest shape only, and
+    the per-frame work is (K x J) instead of (S x J). Exact, not an approximation.
+
+    Args:
+        rest_points: (1, S, 3) rest positions, metres.
+        weights: (S, J) dense skinning weights.
+        regressor: (K, S) keypoint regressor over the same S vertices.
+        bone_transforms: (B, J, 4, 4) skinning transforms.
+    Returns:
+        (B, K, 3) posed keypoints.
+    """
+    hom = torch.cat([rest_points[0], torch.ones_like(rest_points[0, :, :1])], dim=-1)  # (S, 4)
+    moments = torch.einsum("ksc,sj->kjc", regressor[:, :, None] * hom[None], weights)  # (K, J, 4)
+    return torch.einsum("bjrc,kjc->bkr", bone_transforms[:, :, :3, :], moments)

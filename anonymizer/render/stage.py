@@ -41,7 +41,7 @@ def run(spec, folder: Path, progress) -> dict:
     colour = {t.track_id: palette[i % len(palette)] for i, t in enumerate(tracks)}
     phenotype = {t.track_id: t.phenotype for t in tracks}
     by_frame = {f: list(group) for f, group in groupby(frames, key=lambda r: r.frame)}
-    with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps) as writer:
+    with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps, crf=spec.config.crf, preset=spec.config.preset) as writer:
         for index in range(clip.n_frames):
             records = by_frame.get(index, [])
             meshes = []
