@@ -52,9 +52,10 @@ class SynthSpec(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    age_years: float = Field(default=6.0, ge=1.0, le=17.0)
+    age_years: float = Field(default=6.0, ge=0.5, le=80.0)
     gender: float = Field(default=0.5, ge=0.0, le=1.0, description="anny gender parameter")
-    action: Literal["wave", "walk"] = "wave"
+    height_param: float = Field(default=0.5, ge=0.0, le=1.0, description="anny height parameter (0.5: average for the age)")
+    action: Literal["wave", "walk", "stand", "arms_up", "sit", "crawl"] = "wave"
     seconds: float = Field(default=4.0, gt=0, le=120)
     fps: float = Field(default=25.0, gt=0, le=120)
     width: int = Field(default=1280, ge=16, le=4096)
@@ -105,6 +106,19 @@ def synth_camera(spec: SynthSpec) -> Camera:
     """Pinhole camera of the clip: principal point at the image centre, square pixels."""
     focal = spec.focal_px or (spec.width / 2) / math.tan(math.radians(30.0))
     return Camera(fx=focal, fy=focal, cx=spec.width / 2, cy=spec.height / 2, width=spec.width, height=spec.height)
+
+
+def synth_calibration(spec: SynthSpec):
+    """The clip's camera as a lab would calibrate it: intrinsics, world-to-camera rotation and
+    the floor (world y points down, the floor is y = CAMERA_HEIGHT_M)."""
+    from anonymizer.fit.cues import CalibratedCamera
+
+    camera = synth_camera(spec)
+    rotation = tuple(tuple(float(v) for v in row) for row in _camera_from_world())
+    return CalibratedCamera(
+        fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy, rotation=rotation, translation=(0.0, 0.0, 0.0),
+        floor_normal=(0.0, -1.0, 0.0), floor_offset=-CAMERA_HEIGHT_M,
+    )
 
 
 def _camera_from_world() -> np.ndarray:
@@ -194,6 +208,63 @@ def _walk_pose(cycle: float, stride_scale: float) -> np.ndarray:
     return pose
 
 
+def _stand_pose(t: float, phase: float) -> np.ndarray:
+    """(16, 3) standing with relaxed arms, breathing sway."""
+    pose = np.zeros((len(POSE_BONES), 3))
+    _relaxed_arms(pose)
+    sway = math.sin(2 * math.pi * 0.4 * t + phase)
+    pose[_bone("spine02")] = (0.02 * sway, 0.03 * sway, 0.0)
+    pose[_bone("head")] = (0.0, 0.0, 0.1 * sway)
+    return pose
+
+
+def _arms_up_pose(t: float, phase: float) -> np.ndarray:
+    """(16, 3) both arms raised above the head, swaying slowly."""
+    pose = np.zeros((len(POSE_BONES), 3))
+    sway = math.sin(2 * math.pi * 0.5 * t + phase)
+    pose[_bone("upperarm01.R")] = (0.0, 2.3 + 0.15 * sway, 0.0)
+    pose[_bone("upperarm01.L")] = (0.0, -2.3 + 0.15 * sway, 0.0)
+    pose[_bone("lowerarm01.R")] = (0.2, 0.0, 0.0)
+    pose[_bone("lowerarm01.L")] = (0.2, 0.0, 0.0)
+    pose[_bone("spine02")] = (0.0, 0.05 * sway, 0.0)
+    return pose
+
+
+def _sit_pose(t: float, phase: float) -> np.ndarray:
+    """(16, 3) sitting on the floor, legs stretched forward, hands resting beside the hips."""
+    pose = np.zeros((len(POSE_BONES), 3))
+    _relaxed_arms(pose)
+    sway = math.sin(2 * math.pi * 0.4 * t + phase)
+    for side in ("L", "R"):
+        pose[_bone(f"upperleg01.{side}")] = (-1.5, 0.0, 0.0)
+        pose[_bone(f"lowerleg01.{side}")] = (0.15 + 0.05 * sway, 0.0, 0.0)
+    pose[_bone("spine02")] = (-0.1, 0.0, 0.05 * sway)
+    pose[_bone("head")] = (0.0, 0.0, 0.15 * sway)
+    return pose
+
+
+def _crawl_pose(t: float, phase: float) -> np.ndarray:
+    """(16, 3) on hands and knees (the root is pitched forward by ``_ROOT_PITCH['crawl']``),
+    limbs stepping in a diagonal gait."""
+    pose = np.zeros((len(POSE_BONES), 3))
+    step = math.sin(2 * math.pi * 0.8 * t + phase)
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        pose[_bone(f"upperleg01.{side}")] = (-1.45 - 0.15 * sign * step, 0.0, 0.0)
+        pose[_bone(f"lowerleg01.{side}")] = (1.5, 0.0, 0.0)
+        pose[_bone(f"upperarm01.{side}")] = _compose((0.0, 0.2 * sign, 0.0), (-1.45 + 0.15 * sign * step, 0.0, 0.0))
+        pose[_bone(f"lowerarm01.{side}")] = (0.0, 0.0, 0.0)
+    pose[_bone("neck01")] = (-0.5, 0.0, 0.0)
+    pose[_bone("head")] = (-0.4, 0.0, 0.0)
+    return pose
+
+
+_STILL_POSES = {"wave": _wave_pose, "stand": _stand_pose, "arms_up": _arms_up_pose, "sit": _sit_pose, "crawl": _crawl_pose}
+# Forward pitch of the whole body about its left-right axis (crawling is on all fours), and the
+# yaw that shows the action best (a crawl or a sit reads best from the side or three-quarters).
+_ROOT_PITCH = {"crawl": math.pi / 2}
+_ROOT_YAW_DEG = {"crawl": 70.0, "sit": 35.0}
+
+
 class _Motion:
     """Per-frame yaw, root position and body pose of the spec's action."""
 
@@ -220,6 +291,9 @@ class _Motion:
             self.stride_scale = float(np.clip(self.speed / (1.0 * nominal_stride), 0.55, 1.2))
             self.gait_hz = max(0.6, self.speed / (self.stride_scale * nominal_stride))
             self.start = np.array([0.0, 0.0, spec.distance_m]) - self.direction * path / 2
+        else:
+            self.yaw = -math.radians(_ROOT_YAW_DEG.get(spec.action, 0.0))
+        self.pitch = _ROOT_PITCH.get(spec.action, 0.0)
 
     def at(self, frame: int) -> tuple[float, np.ndarray, np.ndarray]:
         """(yaw radians about world y, root position in world (3,) with y=0, pose (16, 3))."""
@@ -228,7 +302,7 @@ class _Motion:
         if self.spec.action == "walk":
             pose = _walk_pose((self.gait_hz * t + self.phase0) % 1.0, self.stride_scale)
         else:
-            pose = _wave_pose(t, 2 * math.pi * self.phase0)
+            pose = _STILL_POSES[self.spec.action](t, 2 * math.pi * self.phase0)
         return self.yaw, root, pose
 
 
@@ -382,9 +456,9 @@ def _room(spec: SynthSpec, camera: Camera, rng: np.random.Generator) -> list[Sur
 
 
 def child_phenotype(spec: SynthSpec) -> torch.Tensor:
-    """(1, 6) anny phenotype: the spec's gender and age, every other parameter average."""
+    """(1, 6) anny phenotype: the spec's gender, age and height parameter, the others average."""
     age = float(years_to_age_param(torch.tensor(spec.age_years, dtype=torch.float64)))
-    return torch.tensor([[spec.gender, age, 0.5, 0.5, 0.5, 0.5]], dtype=torch.float32)
+    return torch.tensor([[spec.gender, age, 0.5, 0.5, spec.height_param, 0.5]], dtype=torch.float32)
 
 
 class _Clip:
@@ -416,7 +490,9 @@ class _Clip:
         orients, transls, poses = [], [], []
         for index in indices:
             yaw, root, pose = self.motion.at(index)
-            world_rot = Rotation.from_euler("y", yaw).as_matrix() @ self.facing
+            # Pitch about anny's x (the body's left): positive leans the head forward.
+            pitch = Rotation.from_euler("x", self.motion.pitch).as_matrix()
+            world_rot = Rotation.from_euler("y", yaw).as_matrix() @ self.facing @ pitch
             orients.append(Rotation.from_matrix(self.cam_from_world @ world_rot).as_rotvec())
             transls.append(self.cam_from_world @ (root + np.array([0.0, CAMERA_HEIGHT_M - 0.6, 0.0])))
             poses.append(pose)

@@ -13,6 +13,7 @@ over their overlap so no jump appears at a border.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -113,19 +114,52 @@ def initial_phenotype(body: AnnyBody, prior: SubjectPrior | None, config: FitCon
 
 
 def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
-    """(T, 3) upright start orientations, turned away from the camera where the image says so.
+    """(T, 3) start orientations from the 2D layout of each frame.
 
-    Facing the camera, a person's left shoulder and hip appear right of their right ones.
+    Upright facing the camera, or turned away where the person's left shoulder and hip appear
+    left of their right ones; lying face down (crawling) where the torso is horizontal in the
+    image, the head towards the side the shoulders are on.
     """
     facing = rotvec_to_rotmat(body.camera_facing_orient(1).to(body.dtype))[0]
     turn = rotvec_to_rotmat(torch.tensor([0.0, math.pi, 0.0], dtype=body.dtype))
     away = turn @ facing
-    lr = torch.zeros(kp.shape[0], dtype=body.dtype)
-    for left, right in ((_L_SHOULDER, _R_SHOULDER), (_L_HIP, _R_HIP)):
-        both = (conf[:, left] > 0) & (conf[:, right] > 0)
-        lr = lr + torch.where(both, kp[:, left, 0] - kp[:, right, 0], torch.zeros_like(lr))
-    rot = torch.where((lr < 0)[:, None, None], away.expand(len(lr), 3, 3), facing.expand(len(lr), 3, 3))
-    return rotmat_to_rotvec(rot)
+    # anny axes (x left, y back, z up) -> camera axes, head along +x or -x of the image, belly down.
+    prone_right = torch.tensor([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], dtype=body.dtype)
+    prone_left = torch.tensor([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]], dtype=body.dtype)
+    out = []
+    for i in range(kp.shape[0]):
+        c = conf[i]
+        lr = 0.0
+        for left, right in ((_L_SHOULDER, _R_SHOULDER), (_L_HIP, _R_HIP)):
+            if c[left] > 0 and c[right] > 0:
+                lr += float(kp[i, left, 0] - kp[i, right, 0])
+        sh = [k for k in (_L_SHOULDER, _R_SHOULDER) if c[k] > 0]
+        hp = [k for k in (_L_HIP, _R_HIP) if c[k] > 0]
+        if sh and hp:
+            torso = kp[i, sh].mean(0) - kp[i, hp].mean(0)
+            if abs(float(torso[0])) > 1.5 * abs(float(torso[1])):
+                out.append(prone_right if float(torso[0]) > 0 else prone_left)
+                continue
+        out.append(away if lr < 0 else facing)
+    return rotmat_to_rotvec(torch.stack(out))
+
+
+@functools.lru_cache(maxsize=8)
+def _stature_table(body: AnnyBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(age parameters, standing heights m, nose heights above the soles m) of anny at average
+    phenotype, for reading an age off a measured nose height."""
+    ages = np.linspace(0.0, 0.8, 33)
+    heights, noses = [], []
+    with torch.no_grad():
+        for a in ages:
+            pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype)
+            pheno[0, _AGE] = float(a)
+            out = body(pheno, torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, len(body.pose_bones), 3, dtype=body.dtype), vertices=True)
+            z = out["vertices"][0, :, 2]
+            heights.append(float(z.max() - z.min()))
+            noses.append(float(out["keypoints"][0, 0, 2] - z.min()))
+    # Stature stops growing in adulthood; keep the table increasing for interpolation.
+    return ages, np.maximum.accumulate(np.array(heights)), np.maximum.accumulate(np.array(noses))
 
 
 def _rest_points(body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
@@ -214,6 +248,29 @@ def _soft_min(values: torch.Tensor, temperature: float) -> torch.Tensor:
     return -temperature * torch.logsumexp(-values / temperature, dim=-1)
 
 
+def _floor_scale(body: AnnyBody, orient, transl, pose, pheno_logit, kp, conf, camera: Camera, floor) -> float | None:
+    """How much farther (>1) or nearer the body's lowest sole point is than the floor under its
+    pixel: the median over frames of (depth where that pixel's ray meets the floor) / (fitted
+    depth of that point). None when no frame shows a sole point over the floor."""
+    n = np.asarray(floor[0], dtype=np.float64)
+    d = float(floor[1])
+    with torch.no_grad():
+        joints = body(torch.sigmoid(pheno_logit), orient, transl, pose)["keypoints"].double().cpu().numpy()
+    ratios = []
+    for i in range(kp.shape[0]):
+        visible = [k for k in _SOLE_POINTS + (15, 16) if conf[i, k] > 0]
+        if not visible:
+            continue
+        lowest = max(visible, key=lambda k: float(kp[i, k, 1]))  # lowest in the image
+        pix = kp[i, lowest].double().cpu().numpy()
+        ray = np.array([(pix[0] - camera.cx) / camera.fx, (pix[1] - camera.cy) / camera.fy, 1.0])
+        denom = float(n @ ray)
+        if denom >= -1e-6 or joints[i, lowest, 2] <= 0:
+            continue
+        ratios.append(float(ray[2] * (-d / denom)) / float(joints[i, lowest, 2]))
+    return float(np.median(ratios)) if ratios else None
+
+
 def fit_track(
     body: AnnyBody,
     camera: Camera,
@@ -279,7 +336,7 @@ def fit_track(
             lowest = float(rest["vertices"][0, :, 1].max())  # y points down in the camera frame
             sole_offset = max(0.0, lowest - float(rest["keypoints"][0, list(_SOLE_POINTS), 1].max()))
 
-    def loss_fn(weights: torch.Tensor, stage2: bool) -> torch.Tensor:
+    def loss_fn(weights: torch.Tensor, stage2: bool, with_floor: bool) -> torch.Tensor:
         pheno = torch.sigmoid(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
         scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
@@ -287,7 +344,7 @@ def fit_track(
         residual_sq = ((uv - kp) ** 2).sum(-1)
         w_smooth = config.weight_smooth_stage2 if (stage2 and config.weight_smooth_stage2 is not None) else config.weight_smooth
         total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * smoothness(joints)
-        if floor is not None:
+        if with_floor:
             heights = joints @ floor_n + floor_d  # (T, 23) metres above the floor
             lowest_sole = _soft_min(heights[:, list(_SOLE_POINTS)], 0.01)
             contact = geman_mcclure(((lowest_sole - sole_offset) / config.floor_contact_scale_m) ** 2, 1.0)
@@ -305,11 +362,30 @@ def fit_track(
                     total = total + batch * config.weight_height_prior * ((height - target[0]) / target[1]) ** 2
         return total / batch
 
-    _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False), config.stage1_iterations, config)
+    _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, False), config.stage1_iterations, config)
+    if floor is not None:
+        if fit_shape and (prior is None or (prior.age_months is None and prior.height_m is None)):
+            # No roster: the floor says how far the feet are, hence how much larger or smaller
+            # the body must be than the start shape. Restart the shape at that size (through
+            # anny's age-stature curve), scaling the translations so the image stays the same.
+            factor = _floor_scale(body, orient.detach(), transl.detach(), pose.detach(), pheno_logit.detach(), kp, conf, camera, floor)
+            if factor is not None:
+                with torch.no_grad():
+                    ages, heights, _ = _stature_table(body)
+                    target_height = float(body.height(torch.sigmoid(pheno_logit))[0]) * factor
+                    restart = torch.sigmoid(pheno_logit).clone()
+                    restart[0, _AGE] = float(np.interp(target_height, heights, ages))
+                    restart[0, _HEIGHT] = 0.5
+                    pheno_logit.copy_(_logit(restart))
+                    start_logit.copy_(pheno_logit)
+                    transl.mul_(factor)
+        # The floor enters once the 2D layout has set the orientation: pulling the feet down
+        # onto it from a wrong start orientation would lock that orientation in.
+        _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, True), max(1, config.stage1_iterations // 2), config)
     params = [orient, transl, pose] + ([pheno_logit] if fit_shape else [])
     if config.optimise_camera_scale and floor is None:
         params.append(log_focal)
-    _lbfgs(params, lambda: loss_fn(conf, True), config.stage2_iterations, config)
+    _lbfgs(params, lambda: loss_fn(conf, True, floor is not None), config.stage2_iterations, config)
 
     with torch.no_grad():
         pheno = torch.sigmoid(pheno_logit)
