@@ -55,6 +55,6 @@ class FitConfig(BaseModel):
         0.15, gt=0, description="relative height SD reported without a scale cue (size-distance ambiguity)"
     )
     # Long videos.
-    window_frames: int = Field(0, ge=0, description="fit poses in windows of this many frames (0: whole track)")
-    window_overlap: int = Field(8, ge=0, description="frames shared by consecutive windows, blended")
+    window_frames: int = Field(600, ge=0, description="fit poses in windows of this many frames (0: whole track at once)")
+    window_overlap: int = Field(16, ge=0, description="frames shared by consecutive windows, blended")
     shape_frames: int = Field(48, ge=1, description="frames, spread over the track, that fit the shared shape")

@@ -109,7 +109,8 @@ def run(spec, folder: Path, progress) -> dict:
         camera = default_camera(clip.width, clip.height, config)
         floor = None
     write_json_atomic(folder / CAMERA_FILE, camera)
-    min_frames = spec.pipeline.track.min_track_frames
+    # A still image (or a clip shorter than a track's minimum) is fitted frame by frame.
+    min_frames = min(spec.pipeline.track.min_track_frames, clip.n_frames)
 
     per_track: dict[int, dict[int, np.ndarray]] = {}
     for frame in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame):
