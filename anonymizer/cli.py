@@ -238,6 +238,11 @@ def schemas(check: bool = typer.Option(False, help="fail when schemas/ differs f
     console.print(json.dumps({"changed": changed}))
 
 
+from anonymizer.audit.command import audit_command  # noqa: E402 - registered after the helpers it uses
+
+app.command("audit")(audit_command)
+
+
 def main() -> None:
     app()
 

@@ -17,6 +17,7 @@ import logging
 import time
 import warnings
 
+import numpy as np
 import torch
 
 from anonymizer.body.interface import KEYPOINT_NAMES, BodyOutput
@@ -65,6 +66,23 @@ def age_param_to_years(age: torch.Tensor) -> torch.Tensor:
 
 def years_to_age_param(years: torch.Tensor) -> torch.Tensor:
     return _interp(years, _AGE_YEARS_ANCHORS, _AGE_PARAM_ANCHORS)
+
+
+def bone_region(label: str) -> str:
+    """Body region of an anny bone: head, eyes, upper_arms, hands (forearms to fingertips),
+    feet, or trunk (root, pelvis, spine and legs)."""
+    base = label.split(".")[0].rstrip("0123456789-")
+    if base == "eye":
+        return "eyes"
+    if base in ("head", "neck"):
+        return "head"
+    if base in ("lowerarm", "wrist", "finger", "metacarpal"):
+        return "hands"
+    if base in ("clavicle", "shoulder", "upperarm"):
+        return "upper_arms"
+    if base in ("foot", "toe"):
+        return "feet"
+    return "trunk"
 
 
 @functools.lru_cache(maxsize=4)
@@ -247,6 +265,12 @@ class AnnyBody:
         shape = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=self.dtype, device=self.device)
         shape[0, PHENOTYPE_LABELS.index("age")] = float(years_to_age_param(torch.tensor(float(age_years), dtype=torch.float64)))
         return shape
+
+    def vertex_regions(self) -> np.ndarray:
+        """(V,) body region (see :func:`bone_region`) of each vertex, by its heaviest bone."""
+        model = self._model
+        heaviest = model.vertex_bone_indices[torch.arange(len(model.vertex_bone_indices)), model.vertex_bone_weights.argmax(1)]
+        return np.array([bone_region(self.bone_labels[int(b)]) for b in heaviest.cpu()])
 
     def camera_facing_orient(self, batch: int) -> torch.Tensor:
         """(B, 3) global orientation that stands the body upright facing a camera."""

@@ -316,21 +316,6 @@ _TROUSERS = ((0.18, 0.22, 0.40), (0.35, 0.30, 0.25), (0.25, 0.25, 0.28))
 _SHOES = ((0.92, 0.92, 0.90), (0.15, 0.15, 0.18))
 
 
-def _group_of_bone(label: str) -> str:
-    base = label.split(".")[0].rstrip("0123456789-")
-    if base == "eye":
-        return "eyes"
-    if base in ("head", "neck"):
-        return "head"
-    if base in ("lowerarm", "wrist", "finger", "metacarpal"):
-        return "skin"
-    if base in ("clavicle", "shoulder", "upperarm"):
-        return "shirt"
-    if base in ("foot", "toe"):
-        return "shoes"
-    return "trunk"  # root, pelvis, spine, legs
-
-
 def body_colours(body: AnnyBody, phenotype: torch.Tensor, rng: np.random.Generator) -> np.ndarray:
     """(V, 3) display colours: skin, hair, eyes and a shirt, trousers and shoes from ``rng``.
 
@@ -338,9 +323,8 @@ def body_colours(body: AnnyBody, phenotype: torch.Tensor, rng: np.random.Generat
     where a bone boundary would be ragged: the waistband between shirt and trousers, the
     neckline, and the hairline (top and back of the head, placed relative to the eyes).
     """
-    model = body._model
-    dominant = model.vertex_bone_indices.gather(1, model.vertex_bone_weights.argmax(1, keepdim=True))[:, 0]
-    groups = np.array([_group_of_bone(body.bone_labels[i]) for i in dominant.tolist()], dtype="<U8")
+    clothing = {"hands": "skin", "upper_arms": "shirt", "feet": "shoes"}
+    groups = np.array([clothing.get(r, r) for r in body.vertex_regions()], dtype="<U10")
     with torch.no_grad():
         zeros = torch.zeros(1, 3)
         rest = body.forward(phenotype, zeros, zeros, torch.zeros(1, len(POSE_BONES), 3), vertices=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from anonymizer import __version__
-from anonymizer.audit.privacy import SensitiveToken, scan_outputs
+from anonymizer.audit.privacy import SensitiveToken, scan_outputs, sensitive_tokens
 from anonymizer.audit.records import RunReport
 from anonymizer.core.artifacts import StageStore, write_json_atomic
 from anonymizer.core.errors import AnonymizerError, InputError
@@ -38,8 +38,9 @@ WORK_DIR = "work"
 RELEASE_DIR = "release"
 REPORT_DIR = "report"
 REPORT_FILE = "audit.json"
-# Stages whose unit reads the source itself; the others read only stage outputs.
-_READS_SOURCE = {StageName.INGEST, StageName.KEYPOINTS}
+# Stages whose unit reads the source itself (the audit compares every rendered frame with its
+# source frame to prove no pixel leaked); the others read only stage outputs.
+_READS_SOURCE = {StageName.INGEST, StageName.KEYPOINTS, StageName.AUDIT}
 # Stages whose progress counts frames; the others count units.
 _FRAME_STAGES = {StageName.KEYPOINTS, StageName.TRACK, StageName.RENDER, StageName.AUDIT}
 
@@ -111,23 +112,6 @@ def make_executor(config: PipelineConfig) -> Executor:
     if config.executor.kind == "inline":
         return InlineExecutor()
     return ProcessExecutor(config.executor.workers, config.executor.threads_per_worker)
-
-
-def _sensitive_tokens(path: Path, config: PipelineConfig) -> list[SensitiveToken]:
-    from anonymizer.ingest.source import probe_source
-
-    tokens = [
-        SensitiveToken(path.name, "source file name"),
-        SensitiveToken(path.stem, "source file name"),
-        SensitiveToken(str(path.resolve()), "source path"),
-        SensitiveToken(str(path.resolve().parent), "source folder path"),
-    ]
-    try:
-        probe = probe_source(path, config.ingest)
-    except AnonymizerError:
-        return tokens
-    tokens.extend(SensitiveToken(s, "source metadata or timestamp") for s in probe.sensitive_strings)
-    return tokens
 
 
 def run_pipeline(
@@ -239,7 +223,7 @@ def run_pipeline(
 
     _update_private_map(private_dir, store, result, live)
     assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir)
-    tokens = [t for c in result.clips for t in _sensitive_tokens(sources[c], config)]
+    tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result
 

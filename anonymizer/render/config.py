@@ -37,6 +37,17 @@ class RenderConfig(BaseModel):
     )
     background_rgb: RGB = Field(default=(0.92, 0.92, 0.92), description="constant plain background")
     palette: tuple[RGB, ...] = Field(default=DEFAULT_PALETTE, min_length=1, description="mesh colour per track, cycled")
-    ambient: float = Field(default=0.35, ge=0, le=1, description="share of a surface's colour lit by ambient light")
+    ambient: float = Field(default=0.30, ge=0, le=1, description="share of a surface's colour lit by ambient light")
+    key_light_direction: tuple[float, float, float] = Field(
+        default=(0.3, 0.6, 0.75), description="direction the key light travels, camera frame (from above, left, front)"
+    )
+    key_light: float = Field(default=0.55, ge=0, le=1, description="strength of the key light; a camera fill adds 0.25")
+    region_tints: dict[str, float] = Field(
+        default_factory=lambda: {"head": 0.55, "eyes": 0.55, "hands": 0.35, "feet": -0.4},
+        description=(
+            "per body region, mix of the track colour towards white (+) or black (-): a mesh of one flat "
+            "colour hides its limbs from keypoint detectors, and the audit re-detects keypoints on it"
+        ),
+    )
     crf: int = Field(default=18, ge=0, le=51, description="x264 constant rate factor (lower is better)")
     preset: X264Preset = "medium"

@@ -399,7 +399,7 @@ class MeshRenderer:
 
     Args:
         camera: intrinsics and image size, OpenCV convention.
-        config: backend, background, ambient share (the rest of the light comes from the camera).
+        config: backend, background, ambient share, key light (a fill from the camera adds 0.25).
     """
 
     def __init__(self, camera: Camera, config: RenderConfig | None = None):
@@ -407,7 +407,11 @@ class MeshRenderer:
         self.config = config
         self.background_rgb8 = np.round(np.asarray(config.background_rgb) * 255.0).astype(np.uint8)  # (3,)
         self._scene = SceneRenderer(
-            camera, backend=config.backend, background_rgb=config.background_rgb, ambient=config.ambient
+            camera,
+            backend=config.backend,
+            background_rgb=config.background_rgb,
+            ambient=config.ambient,
+            lights=(SceneLight(config.key_light_direction, config.key_light), SceneLight((0.0, 0.0, 1.0), 0.25)),
         )
 
     @property
@@ -419,11 +423,19 @@ class MeshRenderer:
 
         Args:
             meshes: (vertices (V, 3) metres in the OpenCV camera frame, faces (F, 3),
-                display rgb in [0, 1]) per mesh; may be empty.
+                display rgb in [0, 1], either (3,) for the whole mesh or (V, 3) per vertex) per
+                mesh; may be empty.
         Returns:
             (H, W, 3) uint8 RGB at the camera's width and height.
         """
-        frame = self._scene.render([SurfaceMesh(verts, faces, rgb=tuple(rgb)) for verts, faces, rgb in meshes])
+        surfaces = []
+        for verts, faces, rgb in meshes:
+            colour = np.asarray(rgb, dtype=np.float32)
+            if colour.ndim == 2:
+                surfaces.append(SurfaceMesh(verts, faces, vertex_rgb=colour))
+            else:
+                surfaces.append(SurfaceMesh(verts, faces, rgb=tuple(float(c) for c in colour)))
+        frame = self._scene.render(surfaces)
         color = frame.color
         color[frame.depth == 0] = self.background_rgb8
         return color

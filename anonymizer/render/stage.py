@@ -18,7 +18,7 @@ from anonymizer.ingest.stage import load_clip
 from anonymizer.render.offscreen import MeshRenderer
 from anonymizer.render.video import H264Writer
 
-CODE_VERSION = "1"
+CODE_VERSION = "2"
 VIDEO_FILE = "mesh.mp4"
 
 
@@ -32,13 +32,25 @@ def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.n
         return body(pheno, orient, transl, pose, vertices=True)["vertices"].numpy()
 
 
+def region_colours(base: tuple[float, float, float], regions: np.ndarray, tints: dict[str, float]) -> np.ndarray:
+    """(V, 3) per-vertex colours: the track's colour, tinted per body region towards white
+    (positive tint) or black (negative)."""
+    base_rgb = np.asarray(base, dtype=np.float32)
+    out = np.repeat(base_rgb[None], len(regions), axis=0)
+    for region, tint in tints.items():
+        mask = regions == region
+        out[mask] = base_rgb + (1.0 - base_rgb) * tint if tint >= 0 else base_rgb * (1.0 + tint)
+    return out
+
+
 def run(spec, folder: Path, progress) -> dict:
     clip = load_clip(spec.input_dir("ingest"))
     camera, tracks, frames = load_fit(spec.input_dir("fit"))
     body = AnnyBody(device=spec.pipeline.fit.device)
     faces = body.faces.numpy()
     palette = spec.config.palette
-    colour = {t.track_id: palette[i % len(palette)] for i, t in enumerate(tracks)}
+    regions = body.vertex_regions()
+    colour = {t.track_id: region_colours(palette[i % len(palette)], regions, spec.config.region_tints) for i, t in enumerate(tracks)}
     phenotype = {t.track_id: t.phenotype for t in tracks}
     by_frame = {f: list(group) for f, group in groupby(frames, key=lambda r: r.frame)}
     with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps, crf=spec.config.crf, preset=spec.config.preset) as writer:
