@@ -1,15 +1,35 @@
-"""Audit stage unit: kinematic fidelity of one clip's mesh video and its stream checks."""
+"""Audit stage unit: kinematic fidelity and pixel-leak check of one clip's mesh video.
+
+One pass over the mesh video re-detects keypoints on every frame (PCK overall and per joint
+group, joint-angle series per limb) and tests every frame's pixels against the render model and
+against the source frame of the same index. The source is read only when the runner hands it
+over (``spec.source``); its path is never written. Without it the pixel-leak check records that
+frames were not compared, and fails.
+"""
 
 from __future__ import annotations
 
 import json
+import logging
+from itertools import zip_longest
 from pathlib import Path
+from typing import Iterator
 
 import av
+import numpy as np
 
-from anonymizer.audit.fidelity import keypoint_hits, match_redetection
+from anonymizer.audit.fidelity import (
+    LIMB_ANGLES,
+    angle_correlation,
+    group_hits,
+    keypoint_hits,
+    limb_angles,
+    match_redetection,
+)
+from anonymizer.audit.pixels import PixelLeakCheck
 from anonymizer.audit.records import ClipAudit, TrackAudit
 from anonymizer.core.artifacts import write_json_atomic
+from anonymizer.core.errors import AnonymizerError
 from anonymizer.core.records import TrackedFrame, read_jsonl
 from anonymizer.fit.stage import load_fit
 from anonymizer.ingest.stage import load_clip
@@ -18,7 +38,9 @@ from anonymizer.render.stage import VIDEO_FILE
 from anonymizer.render.video import read_video_frames
 from anonymizer.track.stage import TRACKS_FILE
 
-CODE_VERSION = "1"
+logger = logging.getLogger(__name__)
+
+CODE_VERSION = "2"
 AUDIT_FILE = "audit.json"
 _THRESHOLDS = (0.05, 0.1)
 
@@ -31,57 +53,114 @@ def stream_summary(path: Path) -> tuple[int, str]:
     return audio, codec
 
 
+def source_frames(source: Path, ingest_config) -> Iterator[np.ndarray]:
+    """The source's frames as ingest decodes them (RGB uint8, upright)."""
+    from anonymizer.ingest.source import iter_frames, probe_source
+
+    probe = probe_source(source, ingest_config)
+    for _, frame in iter_frames(source, probe, ingest_config):
+        yield frame
+
+
+def background_rgb8(render_config) -> np.ndarray:
+    """(3,) uint8 background the renderer sets (it rounds the configured colour the same way)."""
+    return np.round(np.asarray(render_config.background_rgb) * 255.0).astype(np.uint8)
+
+
+class _TrackTally:
+    def __init__(self) -> None:
+        self.frames = 0
+        self.found = 0
+        self.counted = 0
+        self.hits = [0, 0]
+        self.groups: dict[str, list[int]] = {}
+        self.angles_original: dict[str, list[float]] = {name: [] for name in LIMB_ANGLES}
+        self.angles_redetected: dict[str, list[float]] = {name: [] for name in LIMB_ANGLES}
+
+
 def run(spec, folder: Path, progress) -> dict:
     config = spec.config
+    pipeline = spec.pipeline
     clip = load_clip(spec.input_dir("ingest"))
     _, tracks, _ = load_fit(spec.input_dir("fit"))
     fitted = {t.track_id: t for t in tracks}
     video = spec.input_dir("render") / VIDEO_FILE
     originals = read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
-    counted = {t: 0 for t in fitted}
-    hits = {t: [0, 0] for t in fitted}
-    frames_seen = {t: 0 for t in fitted}
-    found = {t: 0 for t in fitted}
-    with BlazePoseDetector(spec.pipeline.keypoints) as detector:
-        for frame_rgb, original in zip(read_video_frames(video), originals):
+    tally = {t: _TrackTally() for t in fitted}
+    pixels = PixelLeakCheck(background_rgb8(pipeline.render), pipeline.render.palette, config.pixel_leak)
+    sources: Iterator[np.ndarray | None]
+    if spec.source is not None:
+        sources = source_frames(spec.source, pipeline.ingest)
+    else:
+        logger.warning("audit of clip %s: no source given; the pixel-leak check cannot compare frames", spec.clip_id)
+        sources = iter(())
+    with BlazePoseDetector(pipeline.keypoints) as detector:
+        renders = read_video_frames(video)
+        for frame_rgb, original, source in zip_longest(renders, originals, sources):
+            if frame_rgb is None:
+                raise AnonymizerError(f"audit of clip {spec.clip_id}: the mesh video has fewer frames than the clip")
+            pixels.add(frame_rgb, source)
+            if original is None:
+                progress(1)
+                continue
             candidates = detector.detect(frame_rgb)
             for tracked in original.persons:
                 if tracked.track_id not in fitted:
                     continue
+                t = tally[tracked.track_id]
                 match = match_redetection(tracked.person, candidates)
                 n, h = keypoint_hits(tracked.person, match, _THRESHOLDS, config.min_keypoint_confidence, config.body_keypoints_only)
-                frames_seen[tracked.track_id] += 1
-                found[tracked.track_id] += match is not None
-                counted[tracked.track_id] += n
-                hits[tracked.track_id][0] += h[0]
-                hits[tracked.track_id][1] += h[1]
+                t.frames += 1
+                t.found += match is not None
+                t.counted += n
+                t.hits[0] += h[0]
+                t.hits[1] += h[1]
+                for group, (counted, hit) in group_hits(tracked.person, match, 0.1, config.min_keypoint_confidence).items():
+                    slot = t.groups.setdefault(group, [0, 0])
+                    slot[0] += counted
+                    slot[1] += hit
+                before = limb_angles(tracked.person, config.min_keypoint_confidence)
+                after = limb_angles(match, config.min_keypoint_confidence)
+                for name in LIMB_ANGLES:
+                    t.angles_original[name].append(before[name])
+                    t.angles_redetected[name].append(after[name])
             progress(1)
     audits = []
     for track_id, track in fitted.items():
-        total = max(counted[track_id], 1)
-        pck010 = hits[track_id][1] / total
+        t = tally[track_id]
+        total = max(t.counted, 1)
+        pck010 = t.hits[1] / total
+        correlations = {
+            name: angle_correlation(np.array(t.angles_original[name]), np.array(t.angles_redetected[name])) for name in LIMB_ANGLES
+        }
+        measured = [c for c in correlations.values() if c is not None]
+        angles_ok = not measured or float(np.mean(measured)) >= config.gates.min_angle_correlation
         audits.append(
             TrackAudit(
                 track_id=track_id,
                 subject_id=track.subject_id,
-                frames_compared=frames_seen[track_id],
-                redetected_fraction=found[track_id] / max(frames_seen[track_id], 1),
-                pck_005=hits[track_id][0] / total,
+                frames_compared=t.frames,
+                redetected_fraction=t.found / max(t.frames, 1),
+                pck_005=t.hits[0] / total,
                 pck_010=pck010,
-                passed=counted[track_id] > 0 and pck010 >= config.min_pck_010,
+                pck_010_by_group={g: (hit / counted if counted else None) for g, (counted, hit) in sorted(t.groups.items())},
+                angle_correlation=correlations,
+                passed=t.counted > 0 and pck010 >= config.min_pck_010 and angles_ok,
             )
         )
     audio, codec = stream_summary(video)
+    leak = pixels.result()
     result = ClipAudit(
         clip_id=clip.clip_id,
         frames=clip.n_frames,
         tracks=audits,
         mesh_video_audio_streams=audio,
         mesh_video_codec=codec,
-        passed=audio == 0 and all(a.passed for a in audits),
+        pixel_leak=leak,
+        passed=audio == 0 and leak.passed and all(a.passed for a in audits),
     )
     write_json_atomic(folder / AUDIT_FILE, result)
-    return {"passed": result.passed, "tracks": len(audits)}
+    return {"passed": result.passed, "tracks": len(audits), "pixel_leak_passed": leak.passed}
 
 
 def load_audit(folder: Path) -> ClipAudit:
