@@ -108,6 +108,8 @@ def run(
     private_dir: Path = typer.Option(..., "--private-dir", help="steward-only folder for the pseudonym map, outside --out"),
     key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
     camera: Optional[Path] = typer.Option(None, "--camera", help="calibrated camera with floor plane (TOML/JSON): a scale cue"),
+    roster: Optional[Path] = typer.Option(None, "--roster", help="steward's roster (CSV/TOML): roles, consent, age, sex, height"),
+    overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="steward's <clip_id>.toml files naming each track"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
 ) -> None:
     """Run a pipeline over the inputs."""
@@ -119,12 +121,9 @@ def run(
     try:
         config = load_pipeline(pipeline)
         secret = load_secret(key_file)
-        cues = None
-        if camera is not None:
-            from anonymizer.fit.cues import load_calibration
-            from anonymizer.fit.stage import FitCues
+        from anonymizer.fit.stage import make_fit_cues
 
-            cues = FitCues(calibration=load_calibration(camera))
+        cues = make_fit_cues(camera, roster, overrides_dir)
         with RichProgress(not quiet) as progress:
             result = run_pipeline(config, input, out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:
@@ -209,10 +208,8 @@ def evaluate(
     print(json.dumps(metrics))
 
 
-@app.command()
-def verify(release: Path = typer.Argument(..., help="release folder (holds manifest.json)")) -> None:
-    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
-    from anonymizer.package.release import verify_release
+def _verify(release: Path) -> None:
+    from anonymizer.release import verify as verify_release
 
     try:
         problems = verify_release(release)
@@ -223,7 +220,23 @@ def verify(release: Path = typer.Argument(..., help="release folder (holds manif
             console.print(f"[red]{problem}[/]")
         console.print(f"[bold red]{len(problems)} problem(s) in {release}[/]")
         raise typer.Exit(1)
-    console.print(f"{release}: every file, checksum and schema verified")
+    console.print(f"{release}: every file, checksum, schema and CRC verified")
+
+
+@app.command()
+def verify(release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)")) -> None:
+    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
+    _verify(release)
+
+
+release_app = typer.Typer(help="Work with a released dataset.", no_args_is_help=True)
+app.add_typer(release_app, name="release")
+
+
+@release_app.command("verify")
+def release_verify(release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)")) -> None:
+    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
+    _verify(release)
 
 
 @app.command()

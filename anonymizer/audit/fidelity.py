@@ -6,7 +6,7 @@ import numpy as np
 
 from anonymizer.core.records import Person2D
 from anonymizer.metrics.pose import BODY_JOINTS
-from anonymizer.track.hungarian import box_iou
+from anonymizer.detect.similarity import box_iou
 
 
 def match_redetection(original: Person2D, candidates: list[Person2D]) -> Person2D | None:

@@ -9,6 +9,8 @@ frames were not compared, and fails.
 
 from __future__ import annotations
 
+from contextlib import closing
+
 import json
 import logging
 from itertools import zip_longest
@@ -33,14 +35,14 @@ from anonymizer.core.errors import AnonymizerError
 from anonymizer.core.records import TrackedFrame, read_jsonl
 from anonymizer.fit.stage import load_fit
 from anonymizer.ingest.stage import load_clip
-from anonymizer.keypoints.blazepose import BlazePoseDetector
-from anonymizer.render.stage import VIDEO_FILE
+from anonymizer.detect.registry import create_detector
+from anonymizer.render.stage import VIDEO_FILE, mesh_colours
 from anonymizer.render.video import read_video_frames
 from anonymizer.track.stage import TRACKS_FILE
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "2"
+CODE_VERSION = "3"
 AUDIT_FILE = "audit.json"
 _THRESHOLDS = (0.05, 0.1)
 
@@ -87,14 +89,15 @@ def run(spec, folder: Path, progress) -> dict:
     video = spec.input_dir("render") / VIDEO_FILE
     originals = read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
     tally = {t: _TrackTally() for t in fitted}
-    pixels = PixelLeakCheck(background_rgb8(pipeline.render), pipeline.render.palette, config.pixel_leak)
+    pixels = PixelLeakCheck(background_rgb8(pipeline.render), mesh_colours(pipeline.render), config.pixel_leak)
     sources: Iterator[np.ndarray | None]
     if spec.source is not None:
         sources = source_frames(spec.source, pipeline.ingest)
     else:
         logger.warning("audit of clip %s: no source given; the pixel-leak check cannot compare frames", spec.clip_id)
         sources = iter(())
-    with BlazePoseDetector(pipeline.keypoints) as detector:
+    # The pipeline's own detector re-detects: it sees every person the original stage could.
+    with closing(create_detector(pipeline.keypoints)) as detector:
         renders = read_video_frames(video)
         for frame_rgb, original, source in zip_longest(renders, originals, sources):
             if frame_rgb is None:

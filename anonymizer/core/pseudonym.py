@@ -54,6 +54,12 @@ def subject_pseudonym(secret: bytes, clip_id: str, track_id: int) -> str:
     return "s" + _hmac_hex(secret, f"subject:{clip_id}:{track_id}")[:15]
 
 
+def roster_subject_pseudonym(secret: bytes, label: str) -> str:
+    """The pseudonym of a roster subject the steward confirmed: the same in every clip, so one
+    child's sessions land under one pseudonym."""
+    return "s" + _hmac_hex(secret, f"roster-subject:{label}")[:15]
+
+
 def keyed_digest(secret: bytes, text: str) -> str:
     """A keyed digest of sensitive text, safe to use in a stage key (it reveals nothing)."""
     return _hmac_hex(secret, "digest:" + text)
@@ -80,11 +86,18 @@ class PrivateMap:
             return {"clips": {}, "subjects": {}}
         return json.loads(self.path.read_text(encoding="utf-8"))
 
-    def update(self, clips: dict[str, str], subjects: dict[str, dict]) -> None:
-        """Merge clip id -> source path and subject id -> {clip, track} entries and save."""
+    def update(self, clips: dict[str, str], subjects: dict[str, list[dict]]) -> None:
+        """Merge clip id -> source path and subject id -> [{clip, track, roster label}] and save.
+
+        A roster subject appears in several clips under one pseudonym: its entries accumulate.
+        """
         data = self.load()
         data["clips"].update(clips)
-        data["subjects"].update(subjects)
+        for subject_id, entries in subjects.items():
+            known = data["subjects"].setdefault(subject_id, [])
+            for entry in entries:
+                if entry not in known:
+                    known.append(entry)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")

@@ -32,6 +32,25 @@ def _demo_secret(private_dir: Path) -> bytes:
     return load_secret(key_file)
 
 
+def write_demo_roster(private_dir: Path, video: Path, secret: bytes, spec):
+    """The steward's files a real study keeps, written for the synthetic child: a roster with
+    consent and the child's age, and an override naming track 0 of the clip as that child (so
+    the release gate has a confirmed, consented child to release)."""
+    from anonymizer.core.pseudonym import clip_pseudonym
+    from anonymizer.fit.stage import make_fit_cues
+    from anonymizer.pipeline.runner import source_digest
+
+    roster = private_dir / "roster.csv"
+    roster.write_text(
+        f"label,role,age_months,sex,height_cm,consent\nDEMO-CHILD,child,{round(spec.age_years * 12)},,,yes\n", encoding="utf-8"
+    )
+    overrides = private_dir / "overrides"
+    overrides.mkdir(exist_ok=True)
+    clip_id = clip_pseudonym(secret, source_digest(video))
+    (overrides / f"{clip_id}.toml").write_text(f'clip = "{clip_id}"\n[[track]]\nid = 0\nsubject = "DEMO-CHILD"\n', encoding="utf-8")
+    return make_fit_cues(None, roster, overrides)
+
+
 def run_demo(
     out_dir: Path,
     private_dir: Path | None = None,
@@ -65,7 +84,8 @@ def run_demo(
     else:
         logger.info("synthesising the demo clip: an anny child (%.0f y) doing '%s', %g s at %dx%d", spec.age_years, action, seconds, width, height)
         truth = synthesize_clip(spec, video, truth_path)
-    result = run_pipeline(config, [video], out_dir, private_dir, secret, progress=progress)
+    cues = write_demo_roster(private_dir, video, secret, spec)
+    result = run_pipeline(config, [video], out_dir, private_dir, secret, progress=progress, fit_cues=cues)
     accuracy = {}
     clip_ids = [c for c in result.keys if "fit" in result.keys[c]]
     if clip_ids and not result.failures:

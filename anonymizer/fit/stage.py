@@ -11,7 +11,7 @@ import heapq
 import json
 import logging
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -20,28 +20,73 @@ from pydantic import BaseModel, ConfigDict, Field
 from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
-from anonymizer.core.pseudonym import subject_pseudonym
+from anonymizer.core.pseudonym import roster_subject_pseudonym, subject_pseudonym
 from anonymizer.core.records import Camera, FitFrame, FitTrack, TrackedFrame, read_jsonl
 from anonymizer.fit.aionhmr import TrackFitResult, default_camera, fit_sequence
 from anonymizer.fit.cues import CalibratedCamera, SubjectPrior
 from anonymizer.ingest.stage import load_clip
+from anonymizer.track.roles import ClipOverrides, Roster, TrackEvidence, assign_roles
 from anonymizer.track.stage import TRACKS_FILE
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "2"
+CODE_VERSION = "3"
 TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"
+ROLES_FILE = "roles.json"  # read by the release gate (anonymizer.package.gate.ROLES_FILE)
 
 
 class FitCues(BaseModel):
-    """Scale cues a run provides for one clip (content, never file names)."""
+    """What a run knows of one clip beyond its pixels: scale cues and the steward's roster
+    (content, never file names; the roster's labels never reach an output)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     calibration: CalibratedCamera | None = None
-    priors: dict[int, SubjectPrior] = Field(default_factory=dict, description="track id -> roster prior")
+    priors: dict[int, SubjectPrior] = Field(default_factory=dict, description="track id -> prior, beyond the roster's")
+    roster: Roster | None = None
+    overrides: ClipOverrides | None = Field(None, description="the steward's override file of this clip")
+
+    def prior_for(self, track_id: int) -> SubjectPrior | None:
+        """The explicit prior of a track, else the roster subject its override names."""
+        if track_id in self.priors:
+            return self.priors[track_id]
+        label = self.label_for(track_id)
+        subject = self.roster.get(label) if (label and self.roster) else None
+        if subject is None:
+            return None
+        sex = {"f": "female", "m": "male"}.get(subject.sex or "")
+        height = subject.height_cm / 100 if subject.height_cm is not None else None
+        return SubjectPrior(age_months=subject.age_months, sex=sex, height_m=height)
+
+    def label_for(self, track_id: int) -> str | None:
+        """The roster label the override gives a track (private)."""
+        for entry in self.overrides.track if self.overrides else []:
+            if entry.id == track_id and entry.subject is not None:
+                return entry.subject
+        return None
+
+
+def make_fit_cues(
+    camera: Path | None = None, roster: Path | None = None, overrides_dir: Path | None = None
+) -> Callable[[str], FitCues | None]:
+    """The per-clip cues of a run from the steward's files: a camera calibration for every
+    clip, the roster, and each clip's ``<overrides_dir>/<clip_id>.toml`` when present. Files are
+    read here, once; only their content travels with the work."""
+    from anonymizer.fit.cues import load_calibration
+    from anonymizer.track.roles import load_clip_overrides, load_roster
+
+    calibration = load_calibration(camera) if camera is not None else None
+    roster_data = load_roster(roster) if roster is not None else None
+
+    def cues_for(clip_id: str) -> FitCues | None:
+        overrides = load_clip_overrides(overrides_dir, clip_id)
+        if calibration is None and roster_data is None and overrides is None:
+            return None
+        return FitCues(calibration=calibration, roster=roster_data, overrides=overrides)
+
+    return cues_for
 
 
 def _interpolate(frames: np.ndarray, known: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -98,6 +143,15 @@ def _records(body: AnnyBody, track_id: int, known: np.ndarray, pieces: Iterator[
         previous = {"frame": frames[-1:], **{k: v[-1:] for k, v in values.items()}}
 
 
+def _subject_id(spec, cues: FitCues, track_id: int) -> str:
+    """A steward-confirmed roster subject keeps one pseudonym across clips; any other track gets
+    one of its own."""
+    label = cues.label_for(track_id)
+    if label is not None:
+        return roster_subject_pseudonym(spec.secret, label)
+    return subject_pseudonym(spec.secret, spec.clip_id, track_id)
+
+
 def run(spec, folder: Path, progress) -> dict:
     config = spec.config
     clip = load_clip(spec.input_dir("ingest"))
@@ -136,7 +190,7 @@ def run(spec, folder: Path, progress) -> dict:
         part = folder / f".track-{track_id}.jsonl"
         count, last_piece = 0, None
         try:
-            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.priors.get(track_id), floor=floor)
+            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor)
 
             def tracked_pieces():
                 nonlocal last_piece
@@ -158,7 +212,7 @@ def run(spec, folder: Path, progress) -> dict:
         tracks.append(
             FitTrack(
                 track_id=track_id,
-                subject_id=subject_pseudonym(spec.secret, spec.clip_id, track_id),
+                subject_id=_subject_id(spec, cues, track_id),
                 body_model=body.name,
                 pose_bones=list(body.pose_bones),
                 phenotype={k: float(v) for k, v in zip(PHENOTYPE_LABELS, last_piece.phenotype)},
@@ -175,6 +229,19 @@ def run(spec, folder: Path, progress) -> dict:
         )
     _merge_by_frame(part_files, folder / FRAMES_FILE)
     write_json_atomic(folder / TRACKS_JSON, {"tracks": [t.model_dump(mode="json") for t in tracks]})
+    # Every track of the clip ends in a role, fitted or not; the labels stay in memory.
+    fitted = {t.track_id: t for t in tracks}
+    evidence = [
+        TrackEvidence(
+            track_id=track_id,
+            subject_id=fitted[track_id].subject_id if track_id in fitted else _subject_id(spec, cues, track_id),
+            apparent_age_years=fitted[track_id].age_years if track_id in fitted else None,
+            height_m=fitted[track_id].height_m if track_id in fitted else None,
+        )
+        for track_id in sorted(per_track)
+    ]
+    decisions = assign_roles(evidence, spec.pipeline.track.roles, cues.roster, cues.overrides, overrides_file=Path(f"override file of clip {spec.clip_id}"))
+    write_json_atomic(folder / ROLES_FILE, {"roles": [d.role.model_dump(mode="json") for d in decisions]})
     return {
         "tracks": len(tracks),
         "mean_reprojection_error_px": float(np.mean([t.mean_reprojection_error_px for t in tracks])) if tracks else None,

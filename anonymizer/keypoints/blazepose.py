@@ -1,8 +1,10 @@
-"""2D keypoints with MediaPipe BlazePose, mapped onto the project's 23-point layout.
+"""2D keypoints with MediaPipe BlazePose's legacy single-person graph (``detector =
+"mediapipe-blazepose"``; the audit re-detects with it too).
 
-BlazePose predicts 33 landmarks per person; :data:`BLAZEPOSE33_TO_KEYPOINTS` says which of them
-gives each point of :data:`~anonymizer.core.records.KEYPOINT_NAMES`. BlazePose has no small toes:
-those points take the big toe's position with confidence 0, so they never pull a fit.
+BlazePose predicts 33 landmarks per person; :data:`~anonymizer.detect.layouts.BLAZEPOSE33_TO_KEYPOINTS`
+says which of them gives each point of :data:`~anonymizer.core.records.KEYPOINT_NAMES`. BlazePose
+has no small toes: those points take the big toe's position with confidence 0, so they never
+pull a fit.
 
 The legacy ``mediapipe.solutions.pose`` graph finds at most one person per frame. Its two models,
 ``pose_detection.tflite`` and ``pose_landmark_full.tflite``, ship in the mediapipe wheel, so
@@ -18,42 +20,22 @@ from types import TracebackType
 import numpy as np
 
 from anonymizer.core.errors import ModelFileError
-from anonymizer.core.records import COCO17, KEYPOINT_NAMES, NUM_KEYPOINTS, Person2D
+from anonymizer.core.records import Person2D
+from anonymizer.detect.base import check_frame
+from anonymizer.detect.layouts import (  # noqa: F401 - the table and padding are re-exported
+    BLAZEPOSE33_TO_KEYPOINTS,
+    BOX_PADDING,
+    Layout,
+    map_keypoints,
+    person_from_points,
+)
 from anonymizer.keypoints.config import KeypointsConfig
 
 logger = logging.getLogger(__name__)
 
 NUM_BLAZEPOSE_LANDMARKS = 33
 
-# For each of KEYPOINT_NAMES, the BlazePose landmark it comes from; None where BlazePose has none.
-BLAZEPOSE33_TO_KEYPOINTS: tuple[int | None, ...] = (
-    0,  # nose
-    2, 5,  # left_eye, right_eye
-    7, 8,  # left_ear, right_ear
-    11, 12,  # left_shoulder, right_shoulder
-    13, 14,  # left_elbow, right_elbow
-    15, 16,  # left_wrist, right_wrist
-    23, 24,  # left_hip, right_hip
-    25, 26,  # left_knee, right_knee
-    27, 28,  # left_ankle, right_ankle
-    31, 32,  # left_big_toe, right_big_toe (BlazePose foot_index)
-    None, None,  # left_small_toe, right_small_toe
-    29, 30,  # left_heel, right_heel
-)  # fmt: skip
-
-# Keypoints without a BlazePose landmark, and the keypoint whose position they take.
-_STAND_INS = {
-    KEYPOINT_NAMES.index("left_small_toe"): KEYPOINT_NAMES.index("left_big_toe"),
-    KEYPOINT_NAMES.index("right_small_toe"): KEYPOINT_NAMES.index("right_big_toe"),
-}
-# Keypoints at least this confident span the person's box.
-BOX_MIN_CONFIDENCE = 0.5
-# Each side of the box is pushed out by this fraction of the box's width or height.
-BOX_PADDING = 0.1
-
 _MODEL_FILES = ("pose_detection/pose_detection.tflite", "pose_landmark/pose_landmark_full.tflite")
-
-assert len(BLAZEPOSE33_TO_KEYPOINTS) == NUM_KEYPOINTS
 
 
 def landmarks_to_person(
@@ -73,30 +55,9 @@ def landmarks_to_person(
     landmarks = np.asarray(landmarks, dtype=np.float64)
     if landmarks.shape != (NUM_BLAZEPOSE_LANDMARKS, 3):
         raise ValueError(f"expected (33, 3) landmarks, got {landmarks.shape}")
-    points = np.zeros((NUM_KEYPOINTS, 3))  # (23, 3) x px, y px, confidence
-    for k, source in enumerate(BLAZEPOSE33_TO_KEYPOINTS):
-        if source is not None:
-            x, y, visibility = landmarks[source]
-            points[k] = (x * width, y * height, min(max(visibility, 0.0), 1.0))
-    for k, stand_in in _STAND_INS.items():
-        points[k, :2] = points[stand_in, :2]
-    points[points[:, 2] < min_keypoint_confidence, 2] = 0.0
-
-    confident = points[points[:, 2] >= max(BOX_MIN_CONFIDENCE, min_keypoint_confidence)]
-    span = confident if len(confident) >= 2 else points
-    x0, y0 = span[:, :2].min(0)
-    x1, y1 = span[:, :2].max(0)
-    pad_x, pad_y = BOX_PADDING * (x1 - x0), BOX_PADDING * (y1 - y0)
-    box = (
-        float(np.clip(x0 - pad_x, 0, width)),
-        float(np.clip(y0 - pad_y, 0, height)),
-        float(np.clip(x1 + pad_x, 0, width)),
-        float(np.clip(y1 + pad_y, 0, height)),
-    )
-    return Person2D(
-        box=box,
-        score=float(points[COCO17, 2].mean()),
-        keypoints=[(float(x), float(y), float(c)) for x, y, c in points],
+    pixels = landmarks * np.array([width, height, 1.0])
+    return person_from_points(
+        map_keypoints(pixels, Layout.BLAZEPOSE33), width, height, min_keypoint_confidence=min_keypoint_confidence
     )
 
 
@@ -142,9 +103,7 @@ class BlazePoseDetector:
         """
         if self._pose is None:
             raise RuntimeError("the BlazePose detector is closed")
-        if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
-            raise ValueError(f"expected an (H, W, 3) uint8 RGB frame, got {frame_rgb.shape} {frame_rgb.dtype}")
-        height, width = frame_rgb.shape[:2]
+        height, width = check_frame(frame_rgb)
         # MediaPipe reads the buffer in place and refuses strided views (flips, crops).
         result = self._pose.process(np.ascontiguousarray(frame_rgb))
         if result.pose_landmarks is None:

@@ -1,18 +1,26 @@
-"""Configuration of the keypoints stage."""
+"""Configuration of the keypoints stage: which detector runs, and its settings."""
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from anonymizer.detect.config import DetectorKind, ImportConfig, MediaPipeConfig, OnnxTopDownConfig
 
 
 class KeypointsConfig(BaseModel):
-    """Which 2D keypoint detector runs, and how its output is filtered."""
+    """Which 2D keypoint detector runs, and how its output is filtered.
+
+    ``mediapipe-multipose`` (default) finds several people per frame; ``mediapipe-blazepose`` is
+    the legacy single-person graph; ``onnx-topdown`` needs ``[keypoints.onnx]`` with local model
+    files; ``import`` reads keypoints computed elsewhere from a file beside each source
+    (``[keypoints.precomputed]``).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    detector: Literal["mediapipe-blazepose"] = "mediapipe-blazepose"
+    detector: DetectorKind = DetectorKind.MEDIAPIPE_MULTIPOSE
     # The mediapipe wheel ships only pose_landmark_full.tflite (complexity 1); 0 and 2 download.
     model_complexity: Literal[1] = 1
     min_detection_confidence: float = Field(
@@ -21,3 +29,17 @@ class KeypointsConfig(BaseModel):
     min_keypoint_confidence: float = Field(
         default=0.0, ge=0, le=1, description="keypoint confidences below this are set to 0"
     )
+    mediapipe: MediaPipeConfig = MediaPipeConfig()
+    onnx: OnnxTopDownConfig | None = None
+    precomputed: ImportConfig | None = None
+
+    @model_validator(mode="after")
+    def _sections_match_detector(self) -> "KeypointsConfig":
+        if self.detector == DetectorKind.ONNX_TOPDOWN and self.onnx is None:
+            raise ValueError("detector 'onnx-topdown' needs [keypoints.onnx] with detector_model and pose_model")
+        return self
+
+    @property
+    def import_config(self) -> ImportConfig:
+        """The importer's settings (defaults when ``[keypoints.precomputed]`` is absent)."""
+        return self.precomputed or ImportConfig()

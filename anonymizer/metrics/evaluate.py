@@ -106,7 +106,7 @@ def evaluate_coco(fit_dir: Path, coco_path: Path) -> dict[str, float]:
     import torch
 
     from anonymizer.fit.stage import load_fit
-    from anonymizer.track.hungarian import box_iou
+    from anonymizer.detect.similarity import box_iou
 
     camera, tracks, frames = load_fit(fit_dir)
     scale = {t.track_id: t.focal_scale for t in tracks}

@@ -2,54 +2,74 @@
 
 from __future__ import annotations
 
-import os
-import shutil
+import json
 from pathlib import Path
 
 from anonymizer.core.artifacts import StageStore
-from anonymizer.package.release import ReleaseManifest, write_release_manifest
+from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file
+from anonymizer.package.card import TEMPLATE_DIR, template_files
+from anonymizer.package.config import GateCheck
+from anonymizer.package.errors import ReleaseError
+from anonymizer.package.messages import SessionDocument, parse_document
+from anonymizer.package.release import PackagedSession, build_release
+from anonymizer.package.stage import CLIPS_DIR, CODE_VERSION, PARTS_DIR, SESSIONS_DIR, SUBJECTS_DIR
+from anonymizer.render.stage import VIDEO_FILE
 
 
-def assemble_release(config, store: StageStore, keys: dict[str, dict[str, str]], final: Path) -> None:
-    """Gather every package output into ``<out>/release/`` with its manifest.
+def packaged_sessions(folder: Path, summary: dict) -> list[PackagedSession]:
+    """The sessions one package-stage output holds, with the gate checks waived for each."""
+    from anonymizer.package.mcap_shard import read_subject_message
 
-    The release is rebuilt in ``release.incomplete/`` and swapped in whole; when it would be
-    identical to the one in place (same files, same digests), nothing is touched.
+    waived = summary.get("waived", {})
+    sessions = []
+    for path in sorted((folder / SESSIONS_DIR).glob("*/*.json")):
+        subject_id = path.parent.name
+        try:
+            document = parse_document(SessionDocument, json.loads(path.read_text(encoding="utf-8")))
+        except ValueError as exc:
+            raise ReleaseError(f"unreadable session document ({exc})", str(path)) from exc
+        subject_dir = folder / SUBJECTS_DIR / subject_id
+        files = {fmt: subject_dir / name for fmt, name in document.files.items()}
+        subject = read_subject_message(files["mcap"])
+        video = folder / CLIPS_DIR / document.session_id / VIDEO_FILE
+        sessions.append(PackagedSession(
+            subject_id=subject_id,
+            document=document,
+            body_model=subject.body_model,
+            pose_bones=tuple(subject.pose_bones),
+            keypoint_names=tuple(subject.keypoint_names),
+            files=files,
+            table_part=folder / PARTS_DIR / subject_id / f"{document.session_id}.parquet",
+            video=video if video.is_file() else None,
+            waived=tuple(GateCheck(c) for c in waived.get(subject_id, [])),
+        ))
+    return sessions
+
+
+def release_build_key(config, package_keys: dict[str, str]) -> str:
+    """Hash of what a release is made of: code, package config, package outputs, templates."""
+    templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
+    return sha256_bytes(canonical_json({
+        "code_version": CODE_VERSION,
+        "config": config.package,
+        "packages": sorted(package_keys.items()),
+        "templates": templates,
+    }))[:24]
+
+
+def assemble_release(config, store: StageStore, keys: dict[str, dict[str, str]], final: Path) -> Path | None:
+    """Build ``<final>/<dataset name>/<version>/`` from every clip's package output.
+
+    ``final`` is the run's release root (``OUT/release``). Returns the release folder, or None
+    when no subject passed the gate. A rebuild from the same package outputs, config and
+    templates leaves the release untouched.
     """
-    expected: dict[str, tuple[Path, str]] = {}
-    subjects: set[str] = set()
+    sessions: list[PackagedSession] = []
+    package_keys = {}
     for clip_id, clip_keys in sorted(keys.items()):
         manifest = store.load("package", clip_keys["package"])
-        folder = store.path("package", clip_keys["package"])
-        for entry in manifest.files:
-            expected[entry.path] = (folder / entry.path, entry.sha256)
-        subjects.update(manifest.summary.get("subjects", []))
-    current = final / "manifest.json"
-    if current.is_file():
-        try:
-            existing = ReleaseManifest.model_validate_json(current.read_text(encoding="utf-8"))
-            if {e.path: e.sha256 for e in existing.files} == {p: d for p, (_, d) in expected.items()}:
-                return
-        except ValueError:
-            pass
-    staging = final.with_name(final.name + ".incomplete")
-    if staging.exists():
-        shutil.rmtree(staging)
-    for rel, (source, _) in sorted(expected.items()):
-        target = staging / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(source, target)
-        except OSError:
-            shutil.copyfile(source, target)
-    staging.mkdir(parents=True, exist_ok=True)
-    write_release_manifest(staging, config.package.dataset_name, config.fit.body_model, sorted(subjects), sorted(keys))
-    if final.exists():
-        old = final.with_name(final.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-        os.replace(staging, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(staging, final)
+        if manifest is None:
+            raise ReleaseError(f"package output of clip {clip_id} is missing or incomplete")
+        package_keys[clip_id] = clip_keys["package"]
+        sessions.extend(packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary))
+    return build_release(config.package, sessions, Path(final), build=release_build_key(config, package_keys))

@@ -1,65 +1,120 @@
-"""A subject's MCAP shard: fitted body parameters and 2D keypoints, one message per frame.
+"""A subject's MCAP shard of one session: body parameters, 3D joints, 2D keypoints, camera, scene.
 
-Layout of one file (one subject of one clip):
+Layout of one file (one subject, one session), every message protobuf-encoded with its
+``FileDescriptorSet`` embedded as the schema (schema encoding ``protobuf``):
 
-- channel ``/body/params``, schema ``anonymizer.BodyParams`` (:class:`BodyParamsMessage`);
-- channel ``/keypoints/2d``, schema ``anonymizer.Keypoints2D`` (:class:`Keypoints2DMessage`);
-- message encoding ``json``, schema encoding ``jsonschema`` with the JSON schema embedded, so the
-  file can be checked without this code; zstd-compressed chunks with CRCs, a data-section CRC and
-  a summary CRC;
-- ``log_time`` = ``publish_time`` = nanoseconds from the clip start (``frame / fps``), so the
-  first frame is at 0. No wall-clock time is written anywhere: a capture date could identify a
-  child. Messages are written in time order.
+========================  ================================  ===============================
+topic                     schema                            messages
+========================  ================================  ===============================
+``/subject``              ``anonymizer.Subject``            one, at time 0
+``/body/params``          ``anonymizer.BodyParams``         one per frame
+``/body/joints3d``        ``anonymizer.Joints3D``           one per frame
+``/keypoints/2d``         ``anonymizer.Keypoints2D``        one per frame with a detection
+``/camera/calibration``   ``foxglove.CameraCalibration``    one per frame
+``/scene/skeleton``       ``foxglove.SceneUpdate``          one per frame (joints as lines)
+``/tf``                   ``foxglove.FrameTransforms``      one, at time 0 (world Z up)
+========================  ================================  ===============================
 
-The writer streams: memory holds one chunk (1 MiB) however long the clip. The file is written
-under a temporary name and renamed when whole. The reader turns CRC validation on, which the
-``mcap`` reader leaves off by default (a corrupted chunk would otherwise read through silently),
-and raises :class:`~anonymizer.core.errors.VerificationError` naming the file.
+The ``foxglove.*`` messages are Foxglove's built-in schemas (written with ``foxglove-sdk``), so
+the motion plays in Foxglove's 3D panel as it is; the ``anonymizer.*`` ones are described in
+:mod:`anonymizer.package.messages`. An MCAP metadata record ``anonymizer`` names the shard
+schema version and the pseudonyms.
+
+``log_time`` = ``publish_time`` = nanoseconds from the clip start (``frame / fps``), so the
+first clip frame is at 0. No wall-clock time is written anywhere: a capture date could identify
+a child. Messages are written in time order in zstd chunks with CRCs, a data-section CRC and a
+summary CRC.
+
+The writer streams: memory holds one chunk (1 MiB) and one batch of frames however long the
+session. The reader turns CRC validation on, which the ``mcap`` reader leaves off by default (a
+corrupted chunk would otherwise read through silently), and raises
+:class:`~anonymizer.core.errors.VerificationError` naming the file.
 """
 
 from __future__ import annotations
 
-import heapq
-import json
+import functools
 import logging
-import os
+import math
 import struct
+import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Any, Iterable, Iterator
+from typing import IO, Any, Iterator
 
+import numpy as np
 import zstandard
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.stream_reader import CRCValidationError
-from mcap.writer import CompressionType, Writer
-from pydantic import BaseModel, ValidationError
 
-from anonymizer.core.errors import StageError, VerificationError
-from anonymizer.core.hashing import canonical_json, sha256_file
-from anonymizer.core.records import KEYPOINT_NAMES, ClipInfo, FitFrame, FitTrack, Person2D
+from anonymizer.core.errors import VerificationError
+from anonymizer.core.hashing import sha256_file
+from anonymizer.package.ledger import FileLedger, SealedOutput
 from anonymizer.package.messages import (
-    MODELS_BY_SCHEMA_NAME,
-    BodyParamsMessage,
-    Keypoints2DMessage,
-    message_json_schema,
-    schema_version_from_id,
+    BODY_PARAMS,
+    JOINTS_3D,
+    KEYPOINTS_2D,
+    SHARD_SCHEMA_VERSION,
+    SUBJECT,
+    message_classes,
+    shard_classes,
+    shard_descriptor_set,
 )
+from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", DeprecationWarning)
+    import foxglove
+    import foxglove.channels
+    import foxglove.messages as fox
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 logger = logging.getLogger(__name__)
 
+TOPIC_SUBJECT = "/subject"
 TOPIC_BODY_PARAMS = "/body/params"
+TOPIC_JOINTS_3D = "/body/joints3d"
 TOPIC_KEYPOINTS_2D = "/keypoints/2d"
-MESSAGE_ENCODING = "json"
-SCHEMA_ENCODING = "jsonschema"
+TOPIC_CAMERA = "/camera/calibration"
+TOPIC_SCENE = "/scene/skeleton"
+TOPIC_TF = "/tf"
+ENCODING = "protobuf"
+METADATA_NAME = "anonymizer"
+CAMERA_FRAME = "camera"
+WORLD_FRAME = "world"
 CHUNK_SIZE = 1 << 20  # bytes of uncompressed messages per chunk
 
-_TOPIC_MODELS: dict[str, type[BaseModel]] = {
-    TOPIC_BODY_PARAMS: BodyParamsMessage,
-    TOPIC_KEYPOINTS_2D: Keypoints2DMessage,
+# The schema of each topic; foxglove schemas come from foxglove-sdk.
+TOPIC_SCHEMAS: dict[str, str] = {
+    TOPIC_SUBJECT: SUBJECT,
+    TOPIC_BODY_PARAMS: BODY_PARAMS,
+    TOPIC_JOINTS_3D: JOINTS_3D,
+    TOPIC_KEYPOINTS_2D: KEYPOINTS_2D,
+    TOPIC_CAMERA: "foxglove.CameraCalibration",
+    TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_TF: "foxglove.FrameTransforms",
 }
+_FOXGLOVE_CHANNELS = {
+    "foxglove.CameraCalibration": foxglove.channels.CameraCalibrationChannel,
+    "foxglove.SceneUpdate": foxglove.channels.SceneUpdateChannel,
+    "foxglove.FrameTransforms": foxglove.channels.FrameTransformsChannel,
+}
+
+# Lines of the skeleton drawn in the scene, by keypoint name (pairs with a missing name are skipped).
+SKELETON_EDGES: tuple[tuple[str, str], ...] = (
+    ("nose", "left_eye"), ("nose", "right_eye"), ("left_eye", "left_ear"), ("right_eye", "right_ear"),
+    ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
+    ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
+    ("left_shoulder", "left_hip"), ("right_shoulder", "right_hip"), ("left_hip", "right_hip"),
+    ("left_hip", "left_knee"), ("left_knee", "left_ankle"), ("right_hip", "right_knee"), ("right_knee", "right_ankle"),
+    ("left_ankle", "left_heel"), ("left_ankle", "left_big_toe"), ("left_big_toe", "left_small_toe"),
+    ("right_ankle", "right_heel"), ("right_ankle", "right_big_toe"), ("right_big_toe", "right_small_toe"),
+)  # fmt: skip
+# Camera frame -> a Z-up world frame: -90 degrees about x (camera forward = world +y).
+_CAMERA_IN_WORLD = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # quaternion x, y, z, w
 
 # Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8) + crc (4),
 # followed by the 8-byte closing magic.
@@ -69,17 +124,19 @@ _DATA_END_LEN = 1 + 8 + 4  # opcode, length, data_section_crc
 _OPCODE_FOOTER = 0x02
 _OPCODE_DATA_END = 0x0F
 
-# What a damaged file can make the mcap reader raise; anything else is a bug and propagates.
+# What a damaged file can make the mcap reader or protobuf raise; anything else is a bug.
 _DECODE_ERRORS = (
     McapError,
     CRCValidationError,
     zstandard.ZstdError,
+    DecodeError,
     struct.error,
     EOFError,
     OverflowError,
     UnicodeDecodeError,
     KeyError,
     IndexError,
+    TypeError,
 )
 
 
@@ -92,169 +149,170 @@ def frame_time_ns(frame: int, fps: float) -> int:
     return round(frame * 1e9 / fps)
 
 
-class SubjectMcapWriter:
-    """Context manager that writes one subject's MCAP shard as messages arrive.
+def _stamp(time_ns: int) -> fox.Timestamp:
+    return fox.Timestamp(sec=time_ns // 1_000_000_000, nsec=time_ns % 1_000_000_000)
 
-    ``add_body`` and ``add_keypoints`` must be called in non-decreasing frame order. On a clean
-    exit the file is finished, renamed into place and :attr:`summary` holds the message counts,
-    size and SHA-256; on an exception the partial file is removed.
+
+def skeleton_edges(keypoint_names: tuple[str, ...]) -> list[int]:
+    """Flattened index pairs of :data:`SKELETON_EDGES` into ``keypoint_names``."""
+    index = {name: i for i, name in enumerate(keypoint_names)}
+    return [index[n] for a, b in SKELETON_EDGES if a in index and b in index for n in (a, b)]
+
+
+class SessionMcapWriter(SealedOutput):
+    """Context manager writing one session's MCAP shard batch by batch.
+
+    ``write`` takes :class:`FrameBatch` es that continue one another; on a clean exit the file
+    must hold every frame of the session. :attr:`counts` holds messages per topic. The file is
+    written by ``foxglove-sdk``'s MCAP writer (Rust; the pure-Python ``mcap`` writer costs about
+    90 us a message, five times more) in its own logging context, so no other channel of the
+    process reaches it; it is hashed once closed.
     """
 
-    def __init__(self, path: str | Path, clip: ClipInfo, track: FitTrack):
-        self.path = Path(path)
-        self.clip = clip
-        self.track = track
-        self.summary: dict[str, Any] = {}
-        self._tmp = self.path.with_name(self.path.name + ".incomplete")
-        self._handle: IO[bytes] | None = None
-        self._writer: Writer | None = None
-        self._channels: dict[str, int] = {}
-        self._counts: dict[str, int] = {TOPIC_BODY_PARAMS: 0, TOPIC_KEYPOINTS_2D: 0}
-        self._last_frame = -1
+    def __init__(self, path: str | Path, info: SessionInfo, ledger: FileLedger | None = None):
+        super().__init__(path, ledger)
+        self.info = info
+        self.counts: dict[str, int] = {topic: 0 for topic in TOPIC_SCHEMAS}
+        self._writer: Any = None
+        self._context: Any = None
+        self._channels: dict[str, Any] = {}
+        self._sequence = FrameSequence(info)
+        self._classes = shard_classes()
+        self._edges = skeleton_edges(info.keypoint_names)
 
-    def __enter__(self) -> SubjectMcapWriter:
-        self._handle = open(self._tmp, "wb")
-        self._writer = Writer(
-            self._handle,
+    def _open(self) -> None:
+        # Channels close when their context is collected: keep it for the writer's lifetime.
+        context = self._context = foxglove.Context()
+        options = MCAPWriteOptions(
+            compression=MCAPCompression.Zstd,
             chunk_size=CHUNK_SIZE,
-            compression=CompressionType.ZSTD,
-            enable_crcs=True,
-            enable_data_crcs=True,
+            profile="",
+            calculate_chunk_crcs=True,
+            calculate_data_section_crc=True,
+            calculate_summary_section_crc=True,
+            compression_threads=0,  # one thread: shared machines, and the same bytes every time
         )
-        self._writer.start(profile="", library="anonymizer")
-        for topic, model in _TOPIC_MODELS.items():
-            schema_id = self._writer.register_schema(
-                name=model.SCHEMA_NAME,
-                encoding=SCHEMA_ENCODING,
-                data=canonical_json(message_json_schema(model)),
-            )
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
-            )
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        assert self._writer is not None and self._handle is not None
-        try:
-            if exc_type is None:
-                self._writer.finish()
-                self._handle.flush()
-                os.fsync(self._handle.fileno())
-        finally:
-            self._handle.close()
-        if exc_type is not None:
-            self._tmp.unlink(missing_ok=True)
-            return
-        os.replace(self._tmp, self.path)
-        self.summary = {
-            "messages": dict(self._counts),
-            "bytes": self.path.stat().st_size,
-            "sha256": sha256_file(self.path),
-        }
-        logger.debug("wrote %s: %s", self.path.name, self._counts)
-
-    def _check_frame(self, frame: int) -> None:
-        if not 0 <= frame < self.clip.n_frames:
-            raise StageError(
-                "package", self.clip.clip_id, f"frame {frame} outside 0..{self.clip.n_frames - 1}"
-            )
-        if frame < self._last_frame:
-            raise StageError(
-                "package", self.clip.clip_id, f"frame {frame} after frame {self._last_frame}"
-            )
-        self._last_frame = frame
-
-    def _add(self, topic: str, frame: int, message: BaseModel) -> None:
-        assert self._writer is not None, "use SubjectMcapWriter as a context manager"
-        time_ns = frame_time_ns(frame, self.clip.fps)
-        self._writer.add_message(
-            channel_id=self._channels[topic],
-            log_time=time_ns,
-            publish_time=time_ns,
-            data=message.model_dump_json().encode("utf-8"),
-            sequence=self._counts[topic],
-        )
-        self._counts[topic] += 1
-
-    def add_body(self, fit: FitFrame) -> None:
-        """Write the fitted parameters of one frame of this track."""
-        if fit.track_id != self.track.track_id:
-            raise StageError(
-                "package", self.clip.clip_id, f"frame of track {fit.track_id} in a shard of track "
-                f"{self.track.track_id}"
-            )
-        self._check_frame(fit.frame)
-        message = BodyParamsMessage(
-            clip_id=self.clip.clip_id,
-            subject_id=self.track.subject_id,
-            frame=fit.frame,
-            time_s=fit.frame / self.clip.fps,
-            body_model=self.track.body_model,
-            pose_bones=self.track.pose_bones,
-            phenotype=self.track.phenotype,
-            global_orient=fit.global_orient,
-            transl=fit.transl,
-            body_pose=fit.body_pose,
-            joints3d=fit.joints3d,
-            reprojection_error_px=fit.reprojection_error_px,
-            observed=fit.observed,
-        )
-        self._add(TOPIC_BODY_PARAMS, fit.frame, message)
-
-    def add_keypoints(self, frame: int, person: Person2D) -> None:
-        """Write the 2D keypoints (pixels) of this subject in one frame."""
-        self._check_frame(frame)
-        message = Keypoints2DMessage(
-            clip_id=self.clip.clip_id,
-            subject_id=self.track.subject_id,
-            frame=frame,
-            time_s=frame / self.clip.fps,
-            keypoint_names=list(KEYPOINT_NAMES),
-            keypoints=person.keypoints,
-            image_width=self.clip.width,
-            image_height=self.clip.height,
-        )
-        self._add(TOPIC_KEYPOINTS_2D, frame, message)
-
-
-def write_subject_mcap(
-    path: str | Path,
-    clip: ClipInfo,
-    track: FitTrack,
-    frames: Iterable[FitFrame],
-    keypoints2d: Iterable[tuple[int, Person2D]],
-) -> dict[str, Any]:
-    """Write one subject's shard from two streams, each in non-decreasing frame order.
-
-    The streams are merged by frame as they are consumed, so neither is held in memory.
-    Returns the summary: ``{"messages": {topic: count}, "bytes": int, "sha256": str}``.
-    """
-    bodies = ((fit.frame, 0, fit) for fit in frames)
-    points = ((frame, 1, person) for frame, person in keypoints2d)
-    with SubjectMcapWriter(path, clip, track) as writer:
-        for frame, kind, item in heapq.merge(bodies, points, key=lambda entry: entry[:2]):
-            if kind == 0:
-                writer.add_body(item)
+        self._writer = foxglove.open_mcap(self.tmp, allow_overwrite=True, context=context, writer_options=options)
+        for topic, name in TOPIC_SCHEMAS.items():
+            if name in _FOXGLOVE_CHANNELS:
+                self._channels[topic] = _FOXGLOVE_CHANNELS[name](topic, context=context)
             else:
-                writer.add_keypoints(frame, item)
-    return writer.summary
+                schema = foxglove.Schema(name=name, encoding=ENCODING, data=shard_descriptor_set())
+                self._channels[topic] = foxglove.Channel(
+                    topic, schema=schema, message_encoding=ENCODING, context=context
+                )
+        info = self.info
+        self._writer.write_metadata(
+            METADATA_NAME,
+            {
+                "shard_schema_version": SHARD_SCHEMA_VERSION,
+                "subject_id": info.subject_id,
+                "session_id": info.session_id,
+            },
+        )
+        subject = self._classes[SUBJECT](
+            subject_id=info.subject_id,
+            session_id=info.session_id,
+            body_model=info.body_model,
+            phenotype_labels=list(info.phenotype),
+            phenotype=list(info.phenotype.values()),
+            pose_bones=list(info.pose_bones),
+            keypoint_names=list(info.keypoint_names),
+            fps=info.fps,
+            first_frame=info.first_frame,
+            n_frames=info.n_frames,
+            height_m=info.height_m,
+            image_width=info.camera.width,
+            image_height=info.camera.height,
+        )
+        if info.age_years is not None:
+            subject.age_years = info.age_years
+        self._log(TOPIC_SUBJECT, 0, subject.SerializeToString())
+        transform = fox.FrameTransform(
+            timestamp=_stamp(0),
+            parent_frame_id=WORLD_FRAME,
+            child_frame_id=CAMERA_FRAME,
+            translation=fox.Vector3(x=0.0, y=0.0, z=0.0),
+            rotation=fox.Quaternion(
+                x=_CAMERA_IN_WORLD[0], y=_CAMERA_IN_WORLD[1], z=_CAMERA_IN_WORLD[2], w=_CAMERA_IN_WORLD[3]
+            ),
+        )
+        self._log(TOPIC_TF, 0, fox.FrameTransforms(transforms=[transform]))
+
+    def _log(self, topic: str, time_ns: int, message: Any) -> None:
+        assert self._writer is not None, "use SessionMcapWriter as a context manager"
+        self._channels[topic].log(message, log_time=time_ns)
+        self.counts[topic] += 1
+
+    def write(self, batch: FrameBatch) -> None:
+        """Write the messages of a batch of consecutive frames."""
+        self._sequence.admit(batch)
+        cam = self.info.camera
+        intrinsics = [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0]
+        projection = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+        identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        body, joints, points = (self._classes[n] for n in (BODY_PARAMS, JOINTS_3D, KEYPOINTS_2D))
+        n = len(batch)
+        orient = batch.global_orient.astype(np.float32).tolist()
+        transl = batch.transl.astype(np.float32).tolist()
+        pose = batch.body_pose.astype(np.float32).reshape(n, -1).tolist()
+        positions = batch.joints3d.astype(np.float32)
+        flat_positions = positions.reshape(n, -1).tolist()
+        keypoints = batch.keypoints2d.astype(np.float32).reshape(n, -1).tolist()
+        errors = batch.reprojection_error_px.astype(np.float32).tolist()
+        observed = batch.observed.tolist()
+        detected = batch.has_keypoints.tolist()
+        origin = fox.Pose(
+            position=fox.Vector3(x=0.0, y=0.0, z=0.0),
+            orientation=fox.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+        )
+        colour = fox.Color(r=0.95, g=0.55, b=0.15, a=1.0)
+        for i, frame in enumerate(batch.frame.tolist()):
+            time_ns = frame_time_ns(frame, self.info.fps)
+            self._log(TOPIC_BODY_PARAMS, time_ns, body(
+                frame=frame, global_orient=orient[i], transl=transl[i], body_pose=pose[i],
+                reprojection_error_px=errors[i], observed=observed[i],
+            ).SerializeToString())
+            self._log(TOPIC_JOINTS_3D, time_ns, joints(frame=frame, positions=flat_positions[i]).SerializeToString())
+            if detected[i]:
+                self._log(TOPIC_KEYPOINTS_2D, time_ns, points(frame=frame, keypoints=keypoints[i]).SerializeToString())
+            stamp = _stamp(time_ns)
+            self._log(TOPIC_CAMERA, time_ns, fox.CameraCalibration(
+                timestamp=stamp, frame_id=CAMERA_FRAME, width=cam.width, height=cam.height,
+                distortion_model="plumb_bob", D=[0.0] * 5, K=intrinsics, R=identity, P=projection,
+            ))
+            line = fox.LinePrimitive(
+                type=fox.LinePrimitiveLineType.LineList, pose=origin, thickness=0.02,
+                scale_invariant=False, color=colour, indices=self._edges,
+                points=[fox.Point3(x=p[0], y=p[1], z=p[2]) for p in positions[i].tolist()],
+            )
+            entity = fox.SceneEntity(timestamp=stamp, frame_id=CAMERA_FRAME, id=self.info.subject_id, lines=[line])
+            self._log(TOPIC_SCENE, time_ns, fox.SceneUpdate(entities=[entity]))
+
+    def _finish(self) -> tuple[int, str]:
+        assert self._writer is not None
+        self._sequence.require_complete()
+        self._writer.close()
+        self._writer = None
+        logger.debug("wrote %s: %s", self.path.name, self.counts)
+        return self.tmp.stat().st_size, sha256_file(self.tmp)
+
+    def _abort(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
 
 
 @dataclass(frozen=True)
 class RawMessage:
-    """One message as stored: topic, schema name, embedded schema (parsed), time and JSON bytes."""
+    """One message as stored: topic, schema name and descriptor set, times and payload."""
 
     topic: str
     schema_name: str
-    schema: dict[str, Any]
+    schema_data: bytes  # serialized FileDescriptorSet
     log_time: int  # ns from the clip start
     publish_time: int  # ns from the clip start
-    data: bytes  # the message, JSON
+    data: bytes
 
 
 class _BoundedFile:
@@ -311,12 +369,11 @@ def iter_mcap_messages(path: str | Path) -> Iterator[RawMessage]:
     """Every message of an MCAP file in file order, with every CRC the file carries checked.
 
     Chunk CRCs and the data-section CRC are checked while streaming; the footer, DataEnd and
-    summary CRC first.
-    Raises :class:`VerificationError` naming the file if any check fails or a record is damaged.
+    summary CRC first. Raises :class:`VerificationError` naming the file if any check fails, a
+    record is damaged, or a channel is not protobuf.
     """
     path = Path(path)
     _check_end_records(path)
-    schemas: dict[int, dict[str, Any]] = {}
     try:
         size = path.stat().st_size
         with open(path, "rb") as handle:
@@ -327,78 +384,203 @@ def iter_mcap_messages(path: str | Path) -> Iterator[RawMessage]:
                 validate_crcs=True, record_size_limit=size
             )
             for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is None or schema.encoding != SCHEMA_ENCODING:
-                    raise VerificationError(
-                        [f"{path}: channel {channel.topic} has no {SCHEMA_ENCODING} schema"]
-                    )
-                if channel.message_encoding != MESSAGE_ENCODING:
-                    raise VerificationError(
-                        [f"{path}: channel {channel.topic} is encoded as "
-                         f"{channel.message_encoding!r}, not {MESSAGE_ENCODING!r}"]
-                    )
-                if schema.id not in schemas:
-                    schemas[schema.id] = json.loads(schema.data)
+                if schema is None or schema.encoding != ENCODING or channel.message_encoding != ENCODING:
+                    raise VerificationError([f"{path}: channel {channel.topic} is not {ENCODING}"])
                 yield RawMessage(
                     topic=channel.topic,
                     schema_name=schema.name,
-                    schema=schemas[schema.id],
+                    schema_data=schema.data,
                     log_time=message.log_time,
                     publish_time=message.publish_time,
                     data=message.data,
                 )
     except _DECODE_ERRORS as exc:
         raise VerificationError([f"{path}: damaged MCAP ({type(exc).__name__}: {exc})"]) from exc
-    except ValueError as exc:  # JSON of an embedded schema
-        raise VerificationError([f"{path}: unreadable embedded schema ({exc})"]) from exc
 
 
-def read_mcap_schemas(path: str | Path) -> dict[str, dict[str, Any]]:
-    """Schema name -> embedded JSON schema of every schema an MCAP file declares.
+@functools.lru_cache(maxsize=16)
+def _classes_of(schema_data: bytes) -> dict[str, type]:
+    return message_classes(schema_data)
 
-    Read from the summary section (its CRC checked), without decoding the messages; a file
-    without a summary is read through.
-    """
+
+def iter_decoded(path: str | Path) -> Iterator[tuple[RawMessage, Any]]:
+    """``(raw, message)`` for every message, decoded with the schema embedded in the file."""
+    path = Path(path)
+    for raw in iter_mcap_messages(path):
+        try:
+            cls = _classes_of(raw.schema_data).get(raw.schema_name)
+            if cls is None:
+                raise VerificationError([f"{path}: schema {raw.schema_name} not in its descriptor set"])
+            yield raw, cls.FromString(raw.data)
+        except (DecodeError, TypeError, KeyError) as exc:
+            raise VerificationError(
+                [f"{path}: {raw.topic} message at {raw.log_time} ns does not decode ({exc})"]
+            ) from exc
+
+
+def read_subject_message(path: str | Path) -> Any:
+    """The ``/subject`` message of a shard, which comes first (its chunk's CRC checked)."""
+    path = Path(path)
+    for raw, message in iter_decoded(path):
+        if raw.topic != TOPIC_SUBJECT or raw.schema_name != SUBJECT:
+            break
+        return message
+    raise VerificationError([f"{path}: the first message is not a {TOPIC_SUBJECT} message"])
+
+
+def read_mcap_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """Name -> key/value metadata records of an MCAP file (summary CRC checked)."""
     path = Path(path)
     _check_end_records(path)
     try:
         with open(path, "rb") as handle:
-            summary = SeekingReader(handle, validate_crcs=True).get_summary()
-            if summary is not None:
-                return {s.name: json.loads(s.data) for s in summary.schemas.values()}
+            reader = SeekingReader(handle, validate_crcs=True)
+            return {record.name: dict(record.metadata) for record in reader.iter_metadata()}
     except _DECODE_ERRORS as exc:
         raise VerificationError([f"{path}: damaged MCAP ({type(exc).__name__}: {exc})"]) from exc
-    except ValueError as exc:
-        raise VerificationError([f"{path}: unreadable embedded schema ({exc})"]) from exc
-    return {raw.schema_name: raw.schema for raw in iter_mcap_messages(path)}
 
 
-def read_subject_mcap(path: str | Path) -> Iterator[tuple[str, BaseModel]]:
-    """Yield ``(topic, message)`` for every message of a shard, CRCs checked.
+@dataclass
+class SessionArrays:
+    """A session read back from its MCAP shard (T frames): the stored values as numpy arrays.
 
-    Messages come in file order, which is time order for shards :class:`SubjectMcapWriter`
-    writes.
+    ``keypoints2d`` is NaN where the subject was not detected (``has_keypoints`` False).
+    """
 
-    Each message is parsed into the model its schema names; a damaged file, an unknown schema,
-    a schema version this code does not read, or a message that does not parse raises
-    :class:`VerificationError` naming the file.
+    subject: Any  # the anonymizer.Subject message
+    frame: np.ndarray  # (T,) int64
+    global_orient: np.ndarray  # (T, 3) float32
+    transl: np.ndarray  # (T, 3) float32
+    body_pose: np.ndarray  # (T, NB, 3) float32
+    reprojection_error_px: np.ndarray  # (T,) float32
+    observed: np.ndarray  # (T,) bool
+    joints3d: np.ndarray  # (T, K, 3) float32
+    keypoints2d: np.ndarray  # (T, K, 3) float32
+    has_keypoints: np.ndarray  # (T,) bool
+    camera_k: np.ndarray  # (T, 9) float64, row-major intrinsics per frame
+
+
+def read_session_mcap(path: str | Path) -> SessionArrays:
+    """Read a shard written by :class:`SessionMcapWriter` into arrays, every CRC checked.
+
+    Raises :class:`VerificationError` naming the file on damage, on an ``anonymizer`` schema this
+    code does not read, or on messages that do not fit the session (wrong sizes, frames or
+    times).
     """
     path = Path(path)
-    for raw in iter_mcap_messages(path):
-        model = MODELS_BY_SCHEMA_NAME.get(raw.schema_name)
-        if model is None or _TOPIC_MODELS.get(raw.topic) is not model:
-            raise VerificationError(
-                [f"{path}: unexpected schema {raw.schema_name!r} on topic {raw.topic!r}"]
-            )
-        version = schema_version_from_id(str(raw.schema.get("$id", "")))
-        if version != model.SCHEMA_VERSION:
-            raise VerificationError(
-                [f"{path}: {raw.schema_name} version {version} cannot be read "
-                 f"(this code reads {model.SCHEMA_VERSION})"]
-            )
-        try:
-            message = model.model_validate_json(raw.data)
-        except ValidationError as exc:
-            raise VerificationError(
-                [f"{path}: invalid {raw.schema_name} message at {raw.log_time} ns: {exc}"]
-            ) from exc
-        yield raw.topic, message
+    problems = check_shard_schemas(path)
+    if problems:
+        raise VerificationError(problems)
+    subject = None
+    bodies: list[Any] = []
+    joints: dict[int, list[float]] = {}
+    points: dict[int, list[float]] = {}
+    cameras: dict[int, list[float]] = {}
+    for raw, message in iter_decoded(path):
+        if raw.topic == TOPIC_SUBJECT:
+            subject = message
+        elif raw.topic == TOPIC_BODY_PARAMS:
+            if subject is None or raw.log_time != frame_time_ns(message.frame, subject.fps):
+                raise VerificationError([f"{path}: body frame {message.frame} logged at {raw.log_time} ns"])
+            bodies.append(message)
+        elif raw.topic == TOPIC_JOINTS_3D:
+            joints[message.frame] = message.positions
+        elif raw.topic == TOPIC_KEYPOINTS_2D:
+            points[message.frame] = message.keypoints
+        elif raw.topic == TOPIC_CAMERA:
+            cameras[_frame_of(raw, subject, path)] = message.K
+    if subject is None:
+        raise VerificationError([f"{path}: no {TOPIC_SUBJECT} message"])
+    n, nb, k = len(bodies), len(subject.pose_bones), len(subject.keypoint_names)
+    frames = np.array([b.frame for b in bodies], dtype=np.int64)
+    expected = np.arange(subject.first_frame, subject.first_frame + subject.n_frames)
+    if not np.array_equal(frames, expected):
+        raise VerificationError([f"{path}: body frames are not {subject.first_frame}..+{subject.n_frames}"])
+    try:
+        arrays = SessionArrays(
+            subject=subject,
+            frame=frames,
+            global_orient=np.array([b.global_orient for b in bodies], dtype=np.float32).reshape(n, 3),
+            transl=np.array([b.transl for b in bodies], dtype=np.float32).reshape(n, 3),
+            body_pose=np.array([b.body_pose for b in bodies], dtype=np.float32).reshape(n, nb, 3),
+            reprojection_error_px=np.array([b.reprojection_error_px for b in bodies], dtype=np.float32),
+            observed=np.array([b.observed for b in bodies], dtype=bool),
+            joints3d=np.array([joints[f] for f in frames.tolist()], dtype=np.float32).reshape(n, k, 3),
+            keypoints2d=np.full((n, k, 3), np.nan, dtype=np.float32),
+            has_keypoints=np.isin(frames, list(points)),
+            camera_k=np.array([cameras[f] for f in frames.tolist()], dtype=np.float64).reshape(n, 9),
+        )
+    except (KeyError, ValueError) as exc:
+        raise VerificationError([f"{path}: messages do not fit the session ({type(exc).__name__}: {exc})"]) from exc
+    if points:
+        rows = np.searchsorted(frames, sorted(points))
+        arrays.keypoints2d[rows] = np.array([points[f] for f in sorted(points)], dtype=np.float32).reshape(-1, k, 3)
+    return arrays
+
+
+def _frame_of(raw: RawMessage, subject: Any, path: Path) -> int:
+    """The clip frame a foxglove message's log time is at."""
+    if subject is None:
+        raise VerificationError([f"{path}: {raw.topic} message before the {TOPIC_SUBJECT} message"])
+    return round(raw.log_time * subject.fps / 1e9)
+
+
+def check_shard_schemas(path: str | Path) -> list[str]:
+    """Problems with the schemas and topics an MCAP shard declares (summary read, CRC checked).
+
+    Every ``anonymizer.*`` schema must be this code's descriptor set at the version the file's
+    metadata names; every topic must carry its schema.
+    """
+    path = Path(path)
+    _check_end_records(path)
+    problems = []
+    try:
+        with open(path, "rb") as handle:
+            reader = SeekingReader(handle, validate_crcs=True)
+            summary = reader.get_summary()
+            metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
+    except _DECODE_ERRORS as exc:
+        return [f"{path}: damaged MCAP ({type(exc).__name__}: {exc})"]
+    if summary is None:
+        return [f"{path}: no summary section"]
+    version = metadata.get(METADATA_NAME, {}).get("shard_schema_version")
+    if version != SHARD_SCHEMA_VERSION:
+        problems.append(f"{path}: shard schema version {version!r}, this code reads {SHARD_SCHEMA_VERSION}")
+    ours = shard_descriptor_set()
+    for channel in summary.channels.values():
+        schema = summary.schemas.get(channel.schema_id)
+        expected = TOPIC_SCHEMAS.get(channel.topic)
+        if schema is None or expected is None or schema.name != expected:
+            problems.append(f"{path}: unexpected topic {channel.topic} ({schema.name if schema else None})")
+            continue
+        if schema.name.startswith("anonymizer.") and _descriptor_differs(schema.data, ours):
+            problems.append(f"{path}: {schema.name} schema differs from version {SHARD_SCHEMA_VERSION}")
+    missing = set(TOPIC_SCHEMAS) - {c.topic for c in summary.channels.values()}
+    problems.extend(f"{path}: no {topic} channel" for topic in sorted(missing))
+    return problems
+
+
+def _descriptor_differs(embedded: bytes, ours: bytes) -> bool:
+    from google.protobuf import descriptor_pb2
+
+    try:
+        return descriptor_pb2.FileDescriptorSet.FromString(embedded) != descriptor_pb2.FileDescriptorSet.FromString(ours)
+    except DecodeError:
+        return True
+
+
+def verify_session_mcap(path: str | Path) -> list[str]:
+    """Every problem with a shard: CRCs, schemas, and each message against the session."""
+    path = Path(path)
+    try:
+        arrays = read_session_mcap(path)
+    except VerificationError as exc:
+        return list(exc.problems)
+    problems = []
+    finite = {
+        "global_orient": arrays.global_orient, "transl": arrays.transl, "body_pose": arrays.body_pose,
+        "joints3d": arrays.joints3d, "reprojection_error_px": arrays.reprojection_error_px,
+        "keypoints2d": arrays.keypoints2d[arrays.has_keypoints],
+    }
+    problems.extend(f"{path}: non-finite {name}" for name, value in finite.items() if not np.isfinite(value).all())
+    return problems

@@ -1,8 +1,24 @@
-"""The release manifest, and the verification of a whole release folder.
+"""A release folder: building it from packaged sessions, its manifest, and verifying it.
 
-``manifest.json`` at the top of a release lists every other file with its size and SHA-256, the
-version of every schema the release uses, its subjects and clips. It holds no timestamp: two
-builds of the same data give the same manifest, and no capture or build date leaks.
+Layout (``<root>/<dataset name>/<version>/``)::
+
+    README.md                      dataset card, Hugging Face front matter
+    LICENSE.md                     data licence and the body model's terms
+    croissant.json                 Croissant 1.0 JSON-LD with the responsible-AI fields
+    manifest.json                  this module's ReleaseManifest, written last
+    schemas/                       JSON Schemas of the release's JSON documents
+    data/<split>-<k>-of-<n>.parquet   the frame table (see parquet_shard)
+    subjects/<subject>/subject.json   SubjectDocument
+    subjects/<subject>/<session>.{mcap,usdc,bvh,glb}
+    clips/<session>/mesh.mp4       the mesh-only video, when shipped
+
+``manifest.json`` lists every other file with its size and SHA-256, the version of every schema
+and format the release uses, its subjects, sessions and frame count, and the release-gate
+record: the checks waived, why, and for which subjects. It holds no timestamp: two builds of
+the same data give the same manifest, and no capture or build date leaks.
+
+A release is built in ``<version>.incomplete/`` and swapped in whole. Its ``build`` key hashes
+its inputs, so a rebuild with the same inputs leaves the folder untouched.
 
 :func:`verify_release` rechecks everything it can and returns every problem found, each
 prefixed with the path (relative to the release) it concerns.
@@ -12,32 +28,74 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 import jsonschema
+import yaml
 from jsonschema.validators import validator_for
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from anonymizer.core.artifacts import (
-    MANIFEST_NAME,
-    FileEntry,
-    list_files,
-    verify_folder,
-    write_json_atomic,
-)
+from anonymizer.core.artifacts import MANIFEST_NAME, FileEntry, verify_folder, write_json_atomic
 from anonymizer.core.errors import VerificationError
-from anonymizer.package.mcap_shard import iter_mcap_messages, read_mcap_schemas
-from anonymizer.package.messages import schema_version_from_id
+from anonymizer.core.hashing import sha256_file
+from anonymizer.package.bvh import verify_bvh
+from anonymizer.package.card import (
+    ReleaseStats,
+    croissant_problems,
+    render_card,
+    render_croissant,
+    render_licence,
+)
+from anonymizer.package.config import GateCheck, PackageConfig
+from anonymizer.package.errors import ReleaseError
+from anonymizer.package.gltf import verify_glb
+from anonymizer.package.ledger import FileLedger
+from anonymizer.package.mcap_shard import verify_session_mcap
+from anonymizer.package.messages import (
+    JSON_SCHEMA_DIALECT,
+    MESSAGE_MODELS,
+    SHARD_SCHEMA_VERSION,
+    SessionDocument,
+    SubjectDocument,
+    document_json,
+    message_json_schema,
+    parse_document,
+    schema_id,
+)
+from anonymizer.package.parquet_shard import PARQUET_SCHEMA_VERSION, reshard, verify_parquet
 from anonymizer.package.usd_shard import USD_SUFFIXES, validate_usd
 
 logger = logging.getLogger(__name__)
 
-RELEASE_MANIFEST_VERSION = "1.0.0"
+RELEASE_MANIFEST_VERSION = "2.0.0"
 RELEASE_MANIFEST_SCHEMA = "anonymizer.ReleaseManifest"
+SHARD_SCHEMA = "anonymizer.shard"
+FRAME_TABLE_SCHEMA = "anonymizer.FrameTable"
 DEFAULT_SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
-# Past this many invalid messages in one file, count them instead of listing each.
-_MAX_MESSAGE_PROBLEMS = 10
+SUBJECT_FILE = "subject.json"
+CARD_FILE = "README.md"
+LICENSE_FILE = "LICENSE.md"
+CROISSANT_FILE = "croissant.json"
+SCHEMAS_DIR = "schemas"
+DATA_DIR = "data"
+VIDEO_FILE = "mesh.mp4"
+SESSION_SUFFIXES = {"mcap": ".mcap", "usd": ".usdc", "bvh": ".bvh", "gltf": ".glb"}
+
+
+class ReleaseGateRecord(BaseModel):
+    """What the release gate let through by override."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    overrides: list[GateCheck] = Field(description="checks the steward allowed to waive")
+    reason: str | None = Field(description="the steward's reason for the overrides")
+    waived: dict[str, list[GateCheck]] = Field(
+        description="released subject -> the checks it failed and that were waived"
+    )
 
 
 class ReleaseManifest(BaseModel):
@@ -47,98 +105,252 @@ class ReleaseManifest(BaseModel):
 
     manifest_version: str = RELEASE_MANIFEST_VERSION
     dataset: str = Field(description="dataset name")
-    body_model: str = Field(description="body model every shard's parameters belong to")
-    schema_versions: dict[str, str] = Field(
-        description="every schema name the release uses -> its version"
-    )
+    version: str = Field(description="release version")
+    license: str = Field(description="Hugging Face licence id of the data")
+    body_model: str = Field(description="body model every session's parameters belong to")
+    build: str = Field(description="hash of everything the release was built from")
+    schema_versions: dict[str, str] = Field(description="every schema and format the release uses -> its version")
     subjects: list[str] = Field(description="pseudonymous subject ids, sorted")
-    clips: list[str] = Field(description="pseudonymous clip ids, sorted")
+    sessions: list[str] = Field(description="pseudonymous session (clip) ids, sorted")
+    frames: int = Field(ge=0, description="frames of every session, the frame table's rows")
+    gate: ReleaseGateRecord
     files: list[FileEntry] = Field(description="every file except manifest.json, sorted by path")
 
 
-def _release_schema_versions(release_dir: Path, files: list[FileEntry]) -> dict[str, str]:
-    """Schema versions used by the release: the manifest's and those of every MCAP shard."""
-    versions = {RELEASE_MANIFEST_SCHEMA: RELEASE_MANIFEST_VERSION}
-    for entry in files:
-        if entry.path.endswith(".mcap"):
-            for name, schema in read_mcap_schemas(release_dir / entry.path).items():
-                version = schema_version_from_id(str(schema.get("$id", ""))) or "unversioned"
-                if versions.setdefault(name, version) != version:
-                    raise VerificationError(
-                        [f"{entry.path}: {name} version {version}, other files use "
-                         f"{versions[name]}"]
-                    )
+def release_manifest_schema() -> dict[str, Any]:
+    schema = ReleaseManifest.model_json_schema()
+    schema["$schema"] = JSON_SCHEMA_DIALECT
+    schema["$id"] = schema_id(RELEASE_MANIFEST_SCHEMA, RELEASE_MANIFEST_VERSION)
+    schema["title"] = RELEASE_MANIFEST_SCHEMA
+    return schema
+
+
+def schema_versions() -> dict[str, str]:
+    """Every schema and format version a release built by this code uses."""
+    versions = {
+        RELEASE_MANIFEST_SCHEMA: RELEASE_MANIFEST_VERSION,
+        SHARD_SCHEMA: SHARD_SCHEMA_VERSION,
+        FRAME_TABLE_SCHEMA: PARQUET_SCHEMA_VERSION,
+    }
+    versions.update({m.SCHEMA_NAME: m.SCHEMA_VERSION for m in MESSAGE_MODELS})
     return dict(sorted(versions.items()))
 
 
-def write_release_manifest(
-    release_dir: str | Path,
-    dataset: str,
-    body_model: str,
-    subjects: list[str],
-    clips: list[str],
-) -> ReleaseManifest:
-    """Hash every file of ``release_dir`` and write ``manifest.json`` atomically, last.
+@dataclass(frozen=True)
+class PackagedSession:
+    """One session the package stage wrote, ready to enter a release."""
 
-    Raises :class:`VerificationError` if an MCAP shard is damaged or shards disagree on a
-    schema version.
+    subject_id: str
+    document: SessionDocument
+    body_model: str
+    pose_bones: tuple[str, ...]
+    keypoint_names: tuple[str, ...]
+    files: dict[str, Path]  # format -> file in the stage output
+    table_part: Path
+    video: Path | None = None
+    waived: tuple[GateCheck, ...] = field(default=())
+
+
+def release_dir(root: Path, config: PackageConfig) -> Path:
+    return Path(root) / config.dataset_name / config.version
+
+
+def build_release(config: PackageConfig, sessions: list[PackagedSession], root: Path, *, build: str) -> Path | None:
+    """Build ``<root>/<name>/<version>/`` from packaged sessions; return it (None if no session).
+
+    With no session (every subject refused by the gate) any release at that path is removed,
+    so a withdrawn subject never stays published. Raises :class:`ReleaseError` when sessions
+    disagree on the body model or array layout, or a body model has no licence text.
     """
-    release_dir = Path(release_dir)
-    files = list_files(release_dir)
-    manifest = ReleaseManifest(
-        dataset=dataset,
-        body_model=body_model,
-        schema_versions=_release_schema_versions(release_dir, files),
-        subjects=sorted(set(subjects)),
-        clips=sorted(set(clips)),
-        files=files,
+    final = release_dir(root, config)
+    if not sessions:
+        logger.warning("no subject passed the release gate: no release written at %s", final)
+        if final.exists():
+            shutil.rmtree(final)
+        return None
+    if _unchanged(final, build):
+        logger.info("release %s is up to date", final)
+        return final
+    sessions = sorted(sessions, key=lambda s: (s.subject_id, s.document.session_id))
+    first = sessions[0]
+    for s in sessions[1:]:
+        if (s.body_model, s.pose_bones, s.keypoint_names, tuple(s.document.phenotype)) != (
+            first.body_model, first.pose_bones, first.keypoint_names, tuple(first.document.phenotype)
+        ):
+            raise ReleaseError(
+                f"session {s.document.session_id} of {s.subject_id} has another body model or layout "
+                f"than {first.document.session_id}: one release holds one"
+            )
+    staging = final.with_name(final.name + ".incomplete")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    ledger = FileLedger(staging)
+
+    by_subject: dict[str, list[PackagedSession]] = {}
+    for s in sessions:
+        by_subject.setdefault(s.subject_id, []).append(s)
+    videos: dict[str, Path] = {}
+    for subject_id, subject_sessions in by_subject.items():
+        folder = staging / "subjects" / subject_id
+        for s in subject_sessions:
+            for fmt, source in sorted(s.files.items()):
+                ledger.add_file(_link(source, folder / s.document.files[fmt]))
+            if s.video is not None:
+                videos.setdefault(s.document.session_id, s.video)
+        document = SubjectDocument(
+            subject_id=subject_id,
+            body_model=first.body_model,
+            pose_bones=list(first.pose_bones),
+            keypoint_names=list(first.keypoint_names),
+            sessions=[s.document for s in subject_sessions],
+        )
+        _write_json(folder / SUBJECT_FILE, document_json(document), ledger)
+    for session_id, video in sorted(videos.items()):
+        ledger.add_file(_link(video, staging / "clips" / session_id / VIDEO_FILE))
+    shards = reshard(
+        [s.table_part for s in sessions],
+        staging / DATA_DIR,
+        split=config.split,
+        rows_per_shard=config.parquet_rows_per_shard,
+        ledger=ledger,
     )
-    write_json_atomic(release_dir / MANIFEST_NAME, manifest)
-    logger.info("release manifest: %d files, %d subjects", len(files), len(manifest.subjects))
-    return manifest
+    for model in MESSAGE_MODELS:
+        _write_json(staging / SCHEMAS_DIR / f"{model.SCHEMA_NAME}-{model.SCHEMA_VERSION}.schema.json", message_json_schema(model), ledger)
+    _write_json(
+        staging / SCHEMAS_DIR / f"{RELEASE_MANIFEST_SCHEMA}-{RELEASE_MANIFEST_VERSION}.schema.json",
+        release_manifest_schema(),
+        ledger,
+    )
+
+    waived = {s.subject_id: sorted(set(s.waived), key=list(GateCheck).index) for s in sessions if s.waived}
+    stats = ReleaseStats(
+        body_model=first.body_model,
+        n_subjects=len(by_subject),
+        n_sessions=len(sessions),
+        n_frames=sum(s.document.n_frames for s in sessions),
+        seconds=sum(s.document.n_frames / s.document.fps for s in sessions),
+        fps=tuple(sorted({s.document.fps for s in sessions})),
+        ages=tuple(s.document.age_years for s in sessions if s.document.age_years is not None),
+        pose_bones=first.pose_bones,
+        keypoint_names=first.keypoint_names,
+        phenotype_labels=tuple(first.document.phenotype),
+        formats=tuple(f for f in ("usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
+        waived={k: [c.value for c in v] for k, v in waived.items()},
+        override_reason=config.override_reason,
+    )
+    _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
+    _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
+    shard_entries = [ledger.add_file(p) for p in shards]
+    _write_json(staging / CROISSANT_FILE, render_croissant(config, stats, shard_entries), ledger)
+
+    ledger.check_against_disk()
+    manifest = ReleaseManifest(
+        dataset=config.dataset_name,
+        version=config.version,
+        license=config.license,
+        body_model=first.body_model,
+        build=build,
+        schema_versions=schema_versions(),
+        subjects=sorted(by_subject),
+        sessions=sorted({s.document.session_id for s in sessions}),
+        frames=stats.n_frames,
+        gate=ReleaseGateRecord(
+            overrides=list(config.gate_overrides),
+            reason=config.override_reason,
+            waived=waived,
+        ),
+        files=ledger.entries(),
+    )
+    write_json_atomic(staging / MANIFEST_NAME, manifest)
+    _swap(staging, final)
+    logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
+    return final
 
 
-def _verify_mcap(release_dir: Path, rel: str, schema_versions: dict[str, str] | None) -> list[str]:
-    """CRCs, every message against its embedded schema, and schema versions against the manifest."""
-    problems: list[str] = []
-    validators: dict[str, Any] = {}
-    invalid = 0
+def _unchanged(final: Path, build: str) -> bool:
+    """Whether ``final`` holds a whole release of this build (names and sizes checked)."""
+    path = final / MANIFEST_NAME
+    if not path.is_file():
+        return False
     try:
-        for raw in iter_mcap_messages(release_dir / rel):
-            validator = validators.get(raw.schema_name)
-            if validator is None:
-                cls = validator_for(raw.schema, default=jsonschema.Draft202012Validator)
-                try:
-                    cls.check_schema(raw.schema)
-                except jsonschema.SchemaError as exc:
-                    problems.append(f"{rel}: embedded schema {raw.schema_name} invalid: {exc.message}")
-                    return problems
-                validator = validators[raw.schema_name] = cls(raw.schema)
-                version = schema_version_from_id(str(raw.schema.get("$id", "")))
-                if schema_versions is not None and schema_versions.get(raw.schema_name) != version:
-                    problems.append(
-                        f"{rel}: {raw.schema_name} version {version}, manifest says "
-                        f"{schema_versions.get(raw.schema_name)}"
-                    )
-            try:
-                instance = json.loads(raw.data)
-            except ValueError as exc:
-                errors = [f"not JSON ({exc})"]
-            else:
-                errors = [
-                    f"{'/'.join(map(str, error.absolute_path)) or '<root>'}: {error.message}"
-                    for error in validator.iter_errors(instance)
-                ]
-            if errors:
-                invalid += 1
-                if invalid <= _MAX_MESSAGE_PROBLEMS:
-                    problems.append(
-                        f"{rel}: {raw.topic} message at {raw.log_time} ns: " + "; ".join(errors)
-                    )
-    except VerificationError as exc:
-        problems.extend(_relative(problem, release_dir / rel, rel) for problem in exc.problems)
-    if invalid > _MAX_MESSAGE_PROBLEMS:
-        problems.append(f"{rel}: {invalid} invalid messages in all")
+        manifest = ReleaseManifest.model_validate_json(path.read_text(encoding="utf-8"))
+    except (ValidationError, ValueError, OSError):
+        return False
+    if manifest.build != build:
+        return False
+    listed = {e.path: e.size for e in manifest.files}
+    on_disk = {p.relative_to(final).as_posix(): p.stat().st_size for p in final.rglob("*") if p.is_file()}
+    on_disk.pop(MANIFEST_NAME, None)
+    return listed == on_disk
+
+
+def _link(source: Path, target: Path) -> Path:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
+    return target
+
+
+def _write_json(path: Path, payload: Any, ledger: FileLedger) -> None:
+    _write_text(path, json.dumps(payload, indent=2, sort_keys=False, ensure_ascii=False) + "\n", ledger)
+
+
+def _write_text(path: Path, text: str, ledger: FileLedger) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    ledger.add_file(path)
+
+
+def _swap(staging: Path, final: Path) -> None:
+    if final.exists():
+        old = final.with_name(final.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+        os.replace(staging, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(staging, final)
+
+
+# --- verification -----------------------------------------------------------------------------
+
+
+def find_releases(path: str | Path) -> list[Path]:
+    """The release folders at or under ``path``: itself if it holds a manifest, else any
+    ``<name>/<version>/`` below it that does."""
+    path = Path(path)
+    if (path / MANIFEST_NAME).is_file():
+        return [path]
+    return sorted(p.parent for p in path.glob(f"*/*/{MANIFEST_NAME}") if p.is_file())
+
+
+def verify_release(path: str | Path, schema_dir: Path | None = None) -> list[str]:
+    """Every problem found in a release, or in every release under ``path``; empty means verified.
+
+    Checks: the manifest parses; every listed file exists with its size and SHA-256 and no file
+    is unlisted; MCAP shards read with every CRC on, their schemas are this code's and every
+    message fits the session; Parquet shards have the frame table's schema and their page CRCs
+    hold; USD files pass ``UsdValidation`` and resolve as a skinned skeleton; BVH and GLB files
+    parse with the session's frame count; JSON documents match the schema their ``"$schema"``
+    names; the Croissant file passes ``mlcroissant`` and lists the shards' digests; the card's
+    front matter parses; videos have no audio. Contents are checked even where the manifest is
+    missing or a digest differs, so one run reports everything. With several releases under
+    ``path``, problems are prefixed with each release's relative folder.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        return [f"{path}: not a folder"]
+    releases = find_releases(path)
+    if not releases:
+        return [f"{path}: no {MANIFEST_NAME} here or in any <name>/<version>/ below"]
+    problems = []
+    for release in releases:
+        prefix = "" if release == path else release.relative_to(path).as_posix() + "/"
+        problems.extend(prefix + p for p in _verify_one(release, schema_dir))
     return problems
 
 
@@ -147,99 +359,172 @@ def _relative(problem: str, path: Path, rel: str) -> str:
     return rel + problem.removeprefix(str(path)) if problem.startswith(str(path)) else problem
 
 
-def _load_schemas(schema_dir: Path) -> dict[str, dict[str, Any]]:
-    """Every schema under ``schema_dir``, by its ``$id`` and by its path relative to the folder."""
-    schemas: dict[str, dict[str, Any]] = {}
-    for path in sorted(schema_dir.rglob("*.json")):
+def _verify_one(release: Path, schema_dir: Path | None) -> list[str]:
+    problems: list[str] = []
+    manifest: ReleaseManifest | None = None
+    manifest_path = release / MANIFEST_NAME
+    try:
+        manifest = ReleaseManifest.model_validate_json(manifest_path.read_text(encoding="utf-8"))
+    except (ValidationError, ValueError, OSError) as exc:
+        problems.append(f"{MANIFEST_NAME}: invalid ({exc})")
+    if manifest is not None:
+        problems.extend(verify_folder(release, manifest.files))
+        if manifest.files != sorted(manifest.files, key=lambda e: PurePosixPath(e.path).parts):
+            problems.append(f"{MANIFEST_NAME}: files are not sorted by path")
+        if manifest.schema_versions != schema_versions():
+            problems.append(f"{MANIFEST_NAME}: schema versions {manifest.schema_versions}, this code reads {schema_versions()}")
+
+    schemas = _known_schemas(release, schema_dir)
+    frames_of: dict[str, int] = {}
+    subjects_found = []
+    for subject_json in sorted(release.glob(f"subjects/*/{SUBJECT_FILE}")):
+        rel = subject_json.relative_to(release).as_posix()
         try:
-            schema = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            logger.warning("skipping unreadable schema %s (%s)", path, exc)
+            document = parse_document(SubjectDocument, json.loads(subject_json.read_text(encoding="utf-8")))
+        except (OSError, ValueError, ValidationError) as exc:
+            problems.append(f"{rel}: invalid subject document ({str(exc).splitlines()[0]})")
             continue
-        if not isinstance(schema, dict):
+        subjects_found.append(document.subject_id)
+        if document.subject_id != subject_json.parent.name:
+            problems.append(f"{rel}: names subject {document.subject_id}")
+        for session in document.sessions:
+            for rel_file in session.files.values():
+                frames_of[(subject_json.parent / rel_file).relative_to(release).as_posix()] = session.n_frames
+    if manifest is not None:
+        if sorted(subjects_found) != manifest.subjects:
+            problems.append(f"{MANIFEST_NAME}: subjects differ from the subjects/ folder")
+        if not set(manifest.gate.waived) <= set(manifest.subjects):
+            problems.append(f"{MANIFEST_NAME}: waivers name subjects the release does not hold")
+
+    table_rows = 0
+    for file in sorted(p for p in release.rglob("*") if p.is_file()):
+        rel = file.relative_to(release).as_posix()
+        if rel == MANIFEST_NAME:
             continue
-        schemas[path.relative_to(schema_dir).as_posix()] = schema
-        schemas.setdefault(path.name, schema)
-        if isinstance(schema.get("$id"), str):
-            schemas[schema["$id"]] = schema
+        found: list[str]
+        if file.suffix == ".mcap":
+            found = verify_session_mcap(file)
+        elif file.suffix in USD_SUFFIXES:
+            found = validate_usd(file)
+        elif file.suffix == ".parquet":
+            found = verify_parquet(file)
+            if not found:
+                import pyarrow.parquet as pq
+
+                table_rows += pq.ParquetFile(str(file)).metadata.num_rows
+        elif file.suffix == ".bvh":
+            found = verify_bvh(file, frames_of.get(rel))
+        elif file.suffix == ".glb":
+            found = verify_glb(file, frames_of.get(rel))
+        elif rel == CROISSANT_FILE:
+            found = _verify_croissant(release, file, manifest)
+        elif file.suffix == ".json":
+            found = _verify_json(file, schemas)
+        elif rel == CARD_FILE:
+            found = _verify_card(file)
+        elif file.suffix == ".mp4":
+            found = _verify_video(file)
+        else:
+            found = []
+        problems.extend(_relative(p, file, rel) for p in found)
+    if manifest is not None and table_rows and table_rows != manifest.frames:
+        problems.append(f"{DATA_DIR}/: {table_rows} rows, the manifest says {manifest.frames} frames")
+    return problems
+
+
+def _known_schemas(release: Path, schema_dir: Path | None) -> dict[str, dict[str, Any]]:
+    """Schemas by ``$id``: this code's, and the release's own where the code has none."""
+    schemas = {s["$id"]: s for s in (message_json_schema(m) for m in MESSAGE_MODELS)}
+    schemas[schema_id(RELEASE_MANIFEST_SCHEMA, RELEASE_MANIFEST_VERSION)] = release_manifest_schema()
+    for folder in (release / SCHEMAS_DIR, schema_dir or DEFAULT_SCHEMA_DIR):
+        for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+            try:
+                schema = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if isinstance(schema, dict) and isinstance(schema.get("$id"), str):
+                schemas.setdefault(schema["$id"], schema)
     return schemas
 
 
-def _verify_json(
-    release_dir: Path, rel: str, schemas: dict[str, dict[str, Any]] | None
-) -> list[str]:
+def _verify_json(path: Path, schemas: dict[str, dict[str, Any]]) -> list[str]:
     """Parse one JSON file and validate it against the schema its ``"$schema"`` names."""
     try:
-        instance = json.loads((release_dir / rel).read_text(encoding="utf-8"))
+        instance = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        return [f"{rel}: not valid JSON ({exc})"]
-    if schemas is None or not isinstance(instance, dict) or "$schema" not in instance:
+        return [f"{path}: not valid JSON ({exc})"]
+    if not isinstance(instance, dict) or "$schema" not in instance:
         return []
     name = instance["$schema"]
     if not isinstance(name, str):
-        return [f"{rel}: $schema is not a string"]
+        return [f"{path}: $schema is not a string"]
     metaschema = validator_for({"$schema": name}, default=None)
     if metaschema is not None:
-        # The file is itself a JSON schema: check it against its dialect's metaschema.
+        # The file is itself a JSON schema: check it, and that it is the code's for its $id.
         try:
             metaschema.check_schema(instance)
         except jsonschema.SchemaError as exc:
-            return [f"{rel}: invalid JSON schema: {exc.message}"]
+            return [f"{path}: invalid JSON schema: {exc.message}"]
+        ours = schemas.get(instance.get("$id", ""))
+        if ours is not None and ours != instance:
+            return [f"{path}: differs from the schema {instance['$id']} this code publishes"]
         return []
-    schema = schemas.get(name) or schemas.get(name.rsplit("/", 1)[-1])
+    schema = schemas.get(name)
     if schema is None:
-        return [f"{rel}: schema {name!r} not found in the schema folder"]
+        return [f"{path}: schema {name!r} unknown"]
     cls = validator_for(schema, default=jsonschema.Draft202012Validator)
     return [
-        f"{rel}: {'/'.join(map(str, error.absolute_path)) or '<root>'}: {error.message}"
+        f"{path}: {'/'.join(map(str, error.absolute_path)) or '<root>'}: {error.message}"
         for error in cls(schema).iter_errors(instance)
     ]
 
 
-def verify_release(release_dir: str | Path, schema_dir: Path | None = None) -> list[str]:
-    """Every problem found in a release folder; an empty list means it verified.
-
-    Checks: the manifest parses; every listed file exists with its size and SHA-256 and no
-    file is unlisted; every ``.mcap`` reads with CRCs on and each message matches its embedded
-    JSON schema, at the version the manifest records; every USD file passes
-    :func:`validate_usd`; every other ``.json`` file parses and matches the schema its
-    ``"$schema"`` names, looked up in ``schema_dir`` (default: the repository's ``schemas/``;
-    skipped when that folder is absent). Contents are checked even where the manifest is
-    missing, so one run reports everything.
-    """
-    release_dir = Path(release_dir)
-    schema_dir = DEFAULT_SCHEMA_DIR if schema_dir is None else Path(schema_dir)
-    problems: list[str] = []
-    if not release_dir.is_dir():
-        return [f"{release_dir}: not a folder"]
-
-    manifest: ReleaseManifest | None = None
-    manifest_path = release_dir / MANIFEST_NAME
-    if not manifest_path.is_file():
-        problems.append(f"{MANIFEST_NAME}: missing")
-    else:
-        try:
-            manifest = ReleaseManifest.model_validate_json(manifest_path.read_text(encoding="utf-8"))
-        except (ValidationError, ValueError, OSError) as exc:
-            problems.append(f"{MANIFEST_NAME}: invalid ({exc})")
-    if manifest is not None:
-        problems.extend(verify_folder(release_dir, manifest.files))
-        # The order list_files gives: by path components, as pathlib sorts.
-        if manifest.files != sorted(manifest.files, key=lambda e: PurePosixPath(e.path).parts):
-            problems.append(f"{MANIFEST_NAME}: files are not sorted by path")
-
-    schemas = _load_schemas(schema_dir) if schema_dir.is_dir() else None
-    if schemas is None:
-        logger.info("no schema folder at %s: JSON files are only parsed", schema_dir)
-    schema_versions = manifest.schema_versions if manifest is not None else None
-    for path in sorted(p for p in release_dir.rglob("*") if p.is_file()):
-        rel = path.relative_to(release_dir).as_posix()
-        if rel == MANIFEST_NAME:
+def _verify_croissant(release: Path, path: Path, manifest: ReleaseManifest | None) -> list[str]:
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        return [f"{path}: not valid JSON ({exc})"]
+    problems = croissant_problems(path)
+    for item in document.get("distribution", []):
+        if item.get("@type") != "cr:FileObject":
             continue
-        if path.suffix == ".mcap":
-            problems.extend(_verify_mcap(release_dir, rel, schema_versions))
-        elif path.suffix in USD_SUFFIXES:
-            problems.extend(_relative(problem, path, rel) for problem in validate_usd(path))
-        elif path.suffix == ".json":
-            problems.extend(_verify_json(release_dir, rel, schemas))
+        target = release / str(item.get("contentUrl", ""))
+        if not target.is_file():
+            problems.append(f"{path}: distribution names a missing file {item.get('contentUrl')}")
+        elif item.get("sha256") != sha256_file(target):
+            problems.append(f"{path}: sha256 of {item.get('contentUrl')} differs from the file")
     return problems
+
+
+def _verify_card(path: Path) -> list[str]:
+    text = path.read_text(encoding="utf-8", errors="replace")
+    if not text.startswith("---\n") or "\n---\n" not in text[4:]:
+        return [f"{path}: no front matter"]
+    try:
+        front = yaml.safe_load(text[4:text.index("\n---\n", 4)])
+    except yaml.YAMLError as exc:
+        return [f"{path}: front matter does not parse ({exc})"]
+    if not isinstance(front, dict) or "license" not in front or "configs" not in front:
+        return [f"{path}: front matter lacks license or configs"]
+    return []
+
+
+def _verify_video(path: Path) -> list[str]:
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            if len(container.streams.audio):
+                return [f"{path}: has an audio stream"]
+            if not container.streams.video:
+                return [f"{path}: no video stream"]
+    except (av.FFmpegError, OSError) as exc:
+        return [f"{path}: unreadable video ({exc})"]
+    return []
+
+
+def verify_or_raise(path: str | Path) -> None:
+    """Raise :class:`VerificationError` listing every problem of the release(s) at ``path``."""
+    problems = verify_release(path)
+    if problems:
+        raise VerificationError(problems)

@@ -1,65 +1,182 @@
-"""Package stage unit: one clip's per-subject shards (MCAP and USD) and its mesh video."""
+"""Package stage unit: the release gate, then every admitted subject's shards of one clip.
+
+Output folder (work area, never published as such)::
+
+    gate.json                                 every track's gate decision (steward-only)
+    subjects/<subject>/<clip>.{mcap,usdc,bvh,glb}
+    parts/<subject>/<clip>.parquet            the session's rows of the frame table
+    sessions/<subject>/<clip>.json            SessionDocument
+    clips/<clip>/mesh.mp4                     when include_mesh_video
+
+The stage reads ``roles.json`` from the fit output and the audit from the audit output (see
+:mod:`anonymizer.package.gate`). Each session is read once, in batches, and fanned out to
+every writer, so memory stays flat in the session's length.
+"""
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import shutil
+from contextlib import ExitStack
 from pathlib import Path
+from typing import Iterable
 
-from anonymizer.body.anny_model import AnnyBody
-from anonymizer.core.records import TrackedFrame, read_jsonl
-from anonymizer.fit.stage import load_fit
-from anonymizer.ingest.stage import load_clip
-from anonymizer.package.mcap_shard import write_subject_mcap
-from anonymizer.package.usd_shard import write_subject_usd
-from anonymizer.render.stage import VIDEO_FILE, posed_vertices
-from anonymizer.track.stage import TRACKS_FILE
+from anonymizer.audit.records import ClipAudit
+from anonymizer.core.artifacts import write_json_atomic
+from anonymizer.core.errors import StageError
+from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, TrackedFrame, read_jsonl
+from anonymizer.package.bvh import SessionBvhWriter
+from anonymizer.package.config import PackageConfig
+from anonymizer.package.gate import GateDecision, decide, load_roles
+from anonymizer.package.gltf import SessionGltfWriter
+from anonymizer.package.mcap_shard import SessionMcapWriter
+from anonymizer.package.messages import CameraDocument, SessionDocument, document_json
+from anonymizer.package.parquet_shard import SessionParquetWriter
+from anonymizer.package.release import SESSION_SUFFIXES
+from anonymizer.package.rig import SkeletonRig
+from anonymizer.package.session import FrameBatch, SessionInfo, fit_batches
+from anonymizer.package.usd_shard import SessionUsdWriter
 
-CODE_VERSION = "1"
-_VERTEX_BATCH = 32
+logger = logging.getLogger(__name__)
+
+CODE_VERSION = "2"
+GATE_FILE = "gate.json"
+SUBJECTS_DIR = "subjects"
+PARTS_DIR = "parts"
+SESSIONS_DIR = "sessions"
+CLIPS_DIR = "clips"
 
 
-def subject_dir(folder: Path, subject_id: str) -> Path:
-    return folder / "subjects" / subject_id
+def formats(config: PackageConfig) -> list[str]:
+    """The per-session file formats the config asks for, MCAP always."""
+    return ["mcap"] + [f for f in ("usd", "bvh", "gltf") if getattr(config, f)]
+
+
+def write_session(
+    info: SessionInfo,
+    batches: Iterable[FrameBatch],
+    folder: Path,
+    config: PackageConfig,
+    rig: SkeletonRig | None,
+) -> SessionDocument:
+    """Write one session's files under ``folder`` (the stage layout) from one pass over its batches."""
+    wanted = formats(config)
+    if rig is None and len(wanted) > 1:
+        raise StageError("package", info.session_id, "skeleton formats need the body model's rig")
+    names = {fmt: f"{info.session_id}{SESSION_SUFFIXES[fmt]}" for fmt in wanted}
+    subject_dir = folder / SUBJECTS_DIR / info.subject_id
+    writer_types = {"mcap": SessionMcapWriter, "usd": SessionUsdWriter, "bvh": SessionBvhWriter, "gltf": SessionGltfWriter}
+    observed = detected = 0
+    with ExitStack() as stack:
+        writers = [stack.enter_context(SessionParquetWriter(folder / PARTS_DIR / info.subject_id / f"{info.session_id}.parquet", info))]
+        for fmt in wanted:
+            args = (subject_dir / names[fmt], info) if fmt == "mcap" else (subject_dir / names[fmt], info, rig)
+            writers.append(stack.enter_context(writer_types[fmt](*args)))
+        for batch in batches:
+            for writer in writers:
+                writer.write(batch)
+            observed += int(batch.observed.sum())
+            detected += int(batch.has_keypoints.sum())
+    cam = info.camera
+    document = SessionDocument(
+        session_id=info.session_id,
+        fps=info.fps,
+        first_frame=info.first_frame,
+        n_frames=info.n_frames,
+        observed_frames=observed,
+        keypoint_frames=detected,
+        phenotype=info.phenotype,
+        age_years=info.age_years,
+        height_m=info.height_m,
+        height_sd_m=info.height_sd_m,
+        camera=CameraDocument(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height),
+        files=names,
+    )
+    target = folder / SESSIONS_DIR / info.subject_id / f"{info.session_id}.json"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Not key-sorted: the phenotype's order is the order of the stored arrays.
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_text(json.dumps(document_json(document), indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, target)
+    return document
+
+
+def _load_audit(folder: Path) -> ClipAudit | None:
+    from anonymizer.audit.stage import load_audit
+
+    try:
+        return load_audit(folder)
+    except FileNotFoundError:
+        return None
 
 
 def run(spec, folder: Path, progress) -> dict:
+    from anonymizer.fit.stage import FRAMES_FILE, load_fit
+    from anonymizer.ingest.stage import load_clip
+    from anonymizer.render.stage import VIDEO_FILE
+    from anonymizer.track.stage import TRACKS_FILE
+
+    config: PackageConfig = spec.config
     clip = load_clip(spec.input_dir("ingest"))
     fit_dir = spec.input_dir("fit")
-    _, tracks, frame_records = load_fit(fit_dir)
-    by_track: dict[int, list] = {}
-    for record in frame_records:
-        by_track.setdefault(record.track_id, []).append(record)
-    body = AnnyBody(device=spec.pipeline.fit.device)
-    faces = body.faces.numpy()
-    subjects = []
+    camera, tracks, _ = load_fit(fit_dir)
+    roles = load_roles(fit_dir)
+    audit = _load_audit(spec.input_dir("audit"))
+    decisions: list[GateDecision] = [
+        decide(track, roles.get(track.track_id), audit, set(config.gate_overrides)) for track in tracks
+    ]
+    write_json_atomic(folder / GATE_FILE, {"decisions": [d.model_dump(mode="json") for d in decisions]})
+    for d in decisions:
+        if not d.released:
+            logger.warning("release gate: subject %s of clip %s refused: %s", d.subject_id, clip.clip_id, "; ".join(d.reasons))
+        elif d.waived:
+            logger.warning("release gate: subject %s released with %s waived", d.subject_id, ", ".join(c.value for c in d.waived))
+    released = {d.track_id for d in decisions if d.released}
+
+    body = None
+    sessions = []
     for track in tracks:
-        target = subject_dir(folder, track.subject_id)
-        target.mkdir(parents=True, exist_ok=True)
-        frames = by_track.get(track.track_id, [])
+        if track.track_id not in released:
+            progress(1)
+            continue
+        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES)
+        rig = None
+        if len(formats(config)) > 1:
+            if track.body_model != "anny":
+                # SMPL-A's pose blend shapes have no exact skeleton-format equivalent.
+                raise StageError(
+                    "package", clip.clip_id, f"USD, BVH and glTF need an anny fit, not {track.body_model!r}: "
+                    "set usd, bvh and gltf to false under [package]",
+                )
+            if body is None:
+                import torch
+
+                from anonymizer.body.anny_model import AnnyBody
+
+                body = AnnyBody(device="cpu", dtype=torch.float64)  # the rig is built once, exactly
+            rig = SkeletonRig.from_anny(body, track.phenotype, track.pose_bones)
+        frames = (r for r in read_jsonl(fit_dir / FRAMES_FILE, FitFrame) if r.track_id == track.track_id)
         keypoints = (
             (f.frame, p.person)
             for f in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
             for p in f.persons
             if p.track_id == track.track_id
         )
-        write_subject_mcap(target / f"{clip.clip_id}.mcap", clip, track, frames, keypoints)
-        if spec.config.usd:
-
-            def vertex_frames():
-                for start in range(0, len(frames), _VERTEX_BATCH):
-                    for verts in posed_vertices(body, track.phenotype, frames[start:start + _VERTEX_BATCH]):
-                        yield verts
-
-            write_subject_usd(target / f"{clip.clip_id}.usdc", faces, vertex_frames(), clip.fps, track.subject_id, first_frame=track.first_frame)
-        subjects.append(track.subject_id)
+        write_session(info, fit_batches(info, frames, keypoints), folder, config, rig)
+        sessions.append(track.subject_id)
         progress(1)
-    if spec.config.include_mesh_video:
-        clip_dir = folder / "clips" / clip.clip_id
+    if config.include_mesh_video and sessions:
+        clip_dir = folder / CLIPS_DIR / clip.clip_id
         clip_dir.mkdir(parents=True)
         source = spec.input_dir("render") / VIDEO_FILE
         try:
             os.link(source, clip_dir / VIDEO_FILE)
         except OSError:
             shutil.copyfile(source, clip_dir / VIDEO_FILE)
-    return {"subjects": sorted(subjects)}
+    return {
+        "subjects": sorted(sessions),
+        "refused": len(decisions) - len(sessions),
+        "waived": {d.subject_id: [c.value for c in d.waived] for d in decisions if d.released and d.waived},
+    }

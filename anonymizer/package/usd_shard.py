@@ -1,131 +1,201 @@
-"""A subject's USD shard: the fitted body as an animated mesh (a point cache), and its validation.
+"""A subject's USD shard of one session: a UsdSkel skeleton, its animation and the skinned mesh.
 
-The stage holds one ``UsdGeom.Mesh`` at ``/Subject/Body`` under the default prim ``/Subject``
-(an ``Xform`` of kind ``component`` whose asset name is the pseudonymous subject id), with
-static topology and one time sample of ``points`` and ``extent`` per frame. Time code ``t`` is
-frame ``t`` of the clip, so ``timeCodesPerSecond = fps`` puts it at ``t / fps`` seconds from the
-clip start, the same clock as the MCAP shard. Stage metadata: ``metersPerUnit = 1``,
-``upAxis = Y``. No timestamps, user names or source names are authored.
+Prims (default prim ``/Subject``, kind ``component``, asset name = the subject pseudonym)::
 
-Axes: the fit works in the OpenCV camera frame (x right, y down, z forward); USD is Y-up, so
-points are written in the OpenGL camera frame (x right, y up, z backward): y and z negated. That
-is a rotation (180 degrees about x), so triangle winding and handedness are unchanged.
+    /Subject            SkelRoot; xformOp:rotateX = 180 turns the fit's OpenCV camera frame Y-up
+    /Subject/Skeleton   Skeleton: every body-model bone, bind and rest transforms,
+                        skel:animationSource -> /Subject/Motion
+    /Subject/Motion     SkelAnimation: the root and the posed bones, rotations and translations
+                        sampled per frame; scales static
+    /Subject/Body       Mesh, stored once in the bind pose, skinned by SkelBindingAPI with every
+                        influence of the body model (primvars:skel:jointIndices/jointWeights)
 
-Format: write ``.usdc`` (binary crate) for shards. It stores each frame's points as raw float32,
-12 bytes per vertex (about 165 KB per frame for a 13,718-vertex body), where ``.usda`` text takes
-more than four times that and is slow to parse; ``.usda`` is still accepted for small debugging
-files. The whole animation is held in memory until the layer is exported (USD layers cannot be
-appended to): about 165 KB per frame, so ~300 MB for a minute at 30 fps.
+The mesh and skeleton are authored once and only the animated joints' transforms per frame, so a
+frame costs about 0.4 KB where a point cache costs 12 bytes a vertex (~165 KB a frame for
+anny's 13,718 vertices). Skinning the stage with UsdSkel gives anny's vertices (a test checks
+it to float32 precision).
+
+Time code ``t`` is clip frame ``t`` and ``timeCodesPerSecond = fps``, the same clock as the
+MCAP shard. Stage metadata: ``metersPerUnit = 1``, ``upAxis = Y``. No timestamps, user names or
+source names are authored. Joint names are the body model's bone names with every character a USD
+path element cannot hold (``.``, ``-``) replaced by ``_``.
+
+Memory: USD layers cannot be appended to, so time samples are held until export: the animation
+costs about 0.5 KB a frame in memory, independent of the mesh size.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
-import os
+import re
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
-from pxr import Kind, Sdf, Tf, Usd, UsdGeom, UsdValidation, Vt
+from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdValidation, Vt
 
 from anonymizer.core.errors import StageError
+from anonymizer.core.hashing import sha256_file
+from anonymizer.package.ledger import FileLedger, SealedOutput
+from anonymizer.package.rig import SkeletonRig, matrix_to_quat_xyzw
+from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
 
 logger = logging.getLogger(__name__)
 
 ROOT_PATH = "/Subject"
+SKELETON_PATH = "/Subject/Skeleton"
+ANIMATION_PATH = "/Subject/Motion"
 MESH_PATH = "/Subject/Body"
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
-# OpenCV camera frame -> OpenGL camera frame (Y up): negate y and z.
-_CV_TO_GL = np.array([1.0, -1.0, -1.0])
 
 
-def opencv_to_usd(points_cv: np.ndarray) -> np.ndarray:
-    """(..., 3) points in the OpenCV camera frame -> the same points in the Y-up USD frame."""
-    return np.asarray(points_cv, dtype=np.float64) * _CV_TO_GL
+def usd_joint_name(bone: str) -> str:
+    """A bone name as a USD path element: every character other than ``[A-Za-z0-9_]`` -> ``_``."""
+    name = re.sub(r"[^A-Za-z0-9_]", "_", bone)
+    if not Sdf.Path.IsValidIdentifier(name):
+        raise StageError("package", "usd", f"bone name {bone!r} cannot name a USD joint")
+    return name
 
 
-def write_subject_usd(
-    path: str | Path,
-    faces: np.ndarray,
-    vertex_frames: Iterable[np.ndarray],
-    fps: float,
-    subject_id: str,
-    *,
-    first_frame: int = 0,
-) -> dict[str, int]:
-    """Write one subject's animated mesh; return ``{"frames": n, "bytes": size}``.
+def joint_paths(rig: SkeletonRig) -> list[str]:
+    """UsdSkel joint tokens: each joint's path from the root, e.g. ``root/pelvis_L``."""
+    names = [usd_joint_name(n) for n in rig.joint_names]
+    if len(set(names)) != len(names):
+        raise StageError("package", "usd", "two bone names map to one USD joint name")
+    paths: list[str] = []
+    for j, name in enumerate(rig.joint_names):
+        parent = rig.parents[j]
+        paths.append(usd_joint_name(name) if parent < 0 else f"{paths[parent]}/{usd_joint_name(name)}")
+    return paths
 
-    ``faces``: (F, 3) vertex indices, int. ``vertex_frames``: one (V, 3) array per frame,
-    metres, OpenCV camera frame, consecutive frames starting at clip frame ``first_frame``.
-    ``fps``: frames per second of the clip. The file is exported under a temporary name and
-    renamed when whole; its format follows the suffix of ``path`` (``.usdc`` recommended).
+
+def _matrices(transforms: np.ndarray) -> Vt.Matrix4dArray:
+    """(N, 4, 4) column-vector transforms -> USD's row-vector matrices."""
+    return Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(np.swapaxes(transforms, -1, -2)))
+
+
+class SessionUsdWriter(SealedOutput):
+    """Context manager writing one session's UsdSkel shard; ``write`` takes frame batches.
+
+    The format follows the suffix of ``path`` (``.usdc``, binary crate, recommended).
     """
-    path = Path(path)
-    if path.suffix not in USD_SUFFIXES:
-        raise StageError("package", subject_id, f"USD shard suffix must be one of {USD_SUFFIXES}")
-    if not fps > 0:
-        raise StageError("package", subject_id, f"fps must be positive, got {fps}")
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-        raise StageError("package", subject_id, f"faces must be (F, 3) integers, got {faces.shape}")
 
-    layer = Sdf.Layer.CreateAnonymous(path.suffix)
-    stage = Usd.Stage.Open(layer)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.SetTimeCodesPerSecond(fps)
-    stage.SetFramesPerSecond(fps)
+    def __init__(
+        self, path: str | Path, info: SessionInfo, rig: SkeletonRig, ledger: FileLedger | None = None
+    ):
+        super().__init__(path, ledger)
+        if self.path.suffix not in USD_SUFFIXES:
+            raise StageError("package", info.session_id, f"USD shard suffix must be one of {USD_SUFFIXES}")
+        if len(rig.animated) != len(info.pose_bones) + 1:
+            raise StageError("package", info.session_id, "the rig does not pose the session's bones")
+        self.tmp = self.path.with_name(f"{self.path.stem}.incomplete{self.path.suffix}")
+        self.info = info
+        self.rig = rig
+        self._sequence = FrameSequence(info)
+        self._layer: Sdf.Layer | None = None
+        self._stage: Usd.Stage | None = None
+        self._rotations: Usd.Attribute | None = None
+        self._translations: Usd.Attribute | None = None
 
-    root = UsdGeom.Xform.Define(stage, ROOT_PATH)
-    stage.SetDefaultPrim(root.GetPrim())
-    model = Usd.ModelAPI(root.GetPrim())
-    model.SetKind(Kind.Tokens.component)
-    model.SetAssetName(subject_id)
+    def _open(self) -> None:
+        info, rig = self.info, self.rig
+        self._layer = Sdf.Layer.CreateAnonymous(self.path.suffix)
+        stage = self._stage = Usd.Stage.Open(self._layer)  # prims expire with their stage
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        stage.SetTimeCodesPerSecond(info.fps)
+        stage.SetFramesPerSecond(info.fps)
+        stage.SetStartTimeCode(info.first_frame)
+        stage.SetEndTimeCode(info.first_frame + info.n_frames - 1)
 
-    mesh = UsdGeom.Mesh.Define(stage, MESH_PATH)
-    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.astype(np.int32).reshape(-1)))
-    points_attr = mesh.CreatePointsAttr()
-    extent_attr = mesh.CreateExtentAttr()
+        root = UsdSkel.Root.Define(stage, ROOT_PATH)
+        stage.SetDefaultPrim(root.GetPrim())
+        model = Usd.ModelAPI(root.GetPrim())
+        model.SetKind(Kind.Tokens.component)
+        model.SetAssetName(info.subject_id)
+        root.AddRotateXOp().Set(180.0)  # OpenCV camera frame (y down, z forward) -> Y up
 
-    n_vertices: int | None = None
-    n_frames = 0
-    for verts_cv in vertex_frames:  # (V, 3) metres, OpenCV camera frame
-        verts_cv = np.asarray(verts_cv)
-        if n_vertices is None:
-            n_vertices = len(verts_cv)
-            if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
-                raise StageError("package", subject_id, f"face indices outside 0..{n_vertices - 1}")
-        if verts_cv.shape != (n_vertices, 3):
-            raise StageError(
-                "package", subject_id, f"frame {n_frames}: vertices {verts_cv.shape}, "
-                f"expected ({n_vertices}, 3)"
-            )
-        if not np.isfinite(verts_cv).all():
-            raise StageError("package", subject_id, f"frame {n_frames}: non-finite vertices")
-        verts_usd = opencv_to_usd(verts_cv).astype(np.float32)  # (V, 3) metres, Y up
-        time = Usd.TimeCode(first_frame + n_frames)
-        points_attr.Set(Vt.Vec3fArray.FromNumpy(verts_usd), time)
-        extent = np.stack([verts_usd.min(axis=0), verts_usd.max(axis=0)])  # (2, 3) metres
-        extent_attr.Set(Vt.Vec3fArray.FromNumpy(extent), time)
-        n_frames += 1
-    if n_frames == 0:
-        raise StageError("package", subject_id, "no frames to write")
-    stage.SetStartTimeCode(first_frame)
-    stage.SetEndTimeCode(first_frame + n_frames - 1)
+        paths = joint_paths(rig)
+        skeleton = UsdSkel.Skeleton.Define(stage, SKELETON_PATH)
+        skeleton.CreateJointsAttr(Vt.TokenArray(paths))
+        skeleton.CreateJointNamesAttr(Vt.TokenArray([usd_joint_name(n) for n in rig.joint_names]))
+        skeleton.CreateBindTransformsAttr(_matrices(rig.bind_world))
+        skeleton.CreateRestTransformsAttr(_matrices(rig.reference_local))
 
-    tmp = path.with_name(f"{path.stem}.incomplete{path.suffix}")
-    try:
-        if not layer.Export(str(tmp)):
-            raise StageError("package", subject_id, f"USD export to {tmp.name} failed")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    size = path.stat().st_size
-    logger.debug("wrote %s: %d frames, %d bytes", path.name, n_frames, size)
-    return {"frames": n_frames, "bytes": size}
+        animation = UsdSkel.Animation.Define(stage, ANIMATION_PATH)
+        animation.CreateJointsAttr(Vt.TokenArray([paths[j] for j in rig.animated]))
+        animation.CreateScalesAttr(Vt.Vec3hArray.FromNumpy(np.ones((len(rig.animated), 3), np.float16)))
+        self._rotations = animation.CreateRotationsAttr()
+        self._translations = animation.CreateTranslationsAttr()
+        UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets(
+            [Sdf.Path(ANIMATION_PATH)]
+        )
+
+        mesh = UsdGeom.Mesh.Define(stage, MESH_PATH)
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        faces = rig.faces.astype(np.int32)
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
+        points = rig.rest_vertices.astype(np.float32)
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
+        mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([points.min(0), points.max(0)])))
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateSkeletonRel().SetTargets([Sdf.Path(SKELETON_PATH)])
+        influences = rig.skin_weights.shape[1]
+        binding.CreateJointIndicesPrimvar(False, influences).Set(
+            Vt.IntArray.FromNumpy(rig.skin_joints.astype(np.int32).reshape(-1))
+        )
+        binding.CreateJointWeightsPrimvar(False, influences).Set(
+            Vt.FloatArray.FromNumpy(rig.skin_weights.astype(np.float32).reshape(-1))
+        )
+        binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+
+    def write(self, batch: FrameBatch) -> None:
+        """Sample the animated joints' local transforms at each frame of the batch."""
+        assert self._rotations is not None and self._translations is not None, "use as a context manager"
+        self._sequence.admit(batch)
+        local = self.rig.local_transforms(batch.global_orient, batch.transl, batch.body_pose)  # (T, A, 4, 4)
+        quats = matrix_to_quat_xyzw(local[..., :3, :3]).astype(np.float32)  # (T, A, 4)
+        translations = local[..., :3, 3].astype(np.float32)  # (T, A, 3) metres
+        for i, frame in enumerate(batch.frame.tolist()):
+            time = Usd.TimeCode(frame)
+            self._rotations.Set(Vt.QuatfArray.FromNumpy(quats[i]), time)
+            self._translations.Set(Vt.Vec3fArray.FromNumpy(translations[i]), time)
+
+    def _finish(self) -> tuple[int, str]:
+        assert self._layer is not None
+        self._sequence.require_complete()
+        if not self._layer.Export(str(self.tmp)):
+            raise StageError("package", self.info.session_id, f"USD export to {self.tmp.name} failed")
+        self._layer = self._stage = None
+        size = self.tmp.stat().st_size
+        logger.debug("wrote %s: %d frames, %d bytes", self.path.name, self.info.n_frames, size)
+        return size, sha256_file(self.tmp)
+
+    def _abort(self) -> None:
+        self._layer = self._stage = None
+
+
+def skinned_points(path: str | Path, frame: int) -> np.ndarray:
+    """(V, 3) mesh points of a shard at ``frame`` as UsdSkel skins them, in the stage's frame.
+
+    Computed by USD itself (``UsdSkel.SkinningQuery``), then moved to world space (Y up).
+    """
+    stage = Usd.Stage.Open(str(path))
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root(stage.GetPrimAtPath(ROOT_PATH))
+    cache.Populate(root, Usd.TraverseInstanceProxies())
+    skel_query = cache.GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON_PATH)))
+    mesh_prim = stage.GetPrimAtPath(MESH_PATH)
+    skinning = cache.GetSkinningQuery(mesh_prim)
+    time = Usd.TimeCode(frame)
+    transforms = skel_query.ComputeSkinningTransforms(time)
+    points = UsdGeom.Mesh(mesh_prim).GetPointsAttr().Get(time)
+    if not skinning.ComputeSkinnedPoints(transforms, points, time):
+        raise StageError("package", str(path), "UsdSkel could not skin the mesh")
+    to_world = np.array(UsdGeom.Xformable(root.GetPrim()).ComputeLocalToWorldTransform(time))  # row-vector
+    skinned = np.array(points, dtype=np.float64)
+    return skinned @ to_world[:3, :3] + to_world[3, :3]
 
 
 @functools.cache
@@ -135,9 +205,11 @@ def _validation_context() -> UsdValidation.ValidationContext:
 
 
 def validate_usd(path: str | Path) -> list[str]:
-    """Open a USD file and run every registered ``UsdValidation`` validator on it.
+    """Open a USD file, run every registered ``UsdValidation`` validator and our own checks.
 
-    Returns one message per error (opening errors included); warnings are only logged.
+    Ours: ``metersPerUnit`` 1, ``upAxis`` Y, a default prim, and a skeleton whose animation and
+    skinned mesh UsdSkel resolves. Returns one message per error (opening errors included);
+    validator warnings are only logged.
     """
     path = Path(path)
     if not path.is_file():
@@ -159,4 +231,32 @@ def validate_usd(path: str | Path) -> list[str]:
             problems.append(text)
         else:
             logger.info("%s", text)
+    if UsdGeom.GetStageMetersPerUnit(stage) != 1.0:
+        problems.append(f"{path}: metersPerUnit is {UsdGeom.GetStageMetersPerUnit(stage)}, not 1")
+    if UsdGeom.GetStageUpAxis(stage) != UsdGeom.Tokens.y:
+        problems.append(f"{path}: upAxis is {UsdGeom.GetStageUpAxis(stage)}, not Y")
+    if not stage.GetDefaultPrim():
+        problems.append(f"{path}: no default prim")
+    problems.extend(_skel_problems(path, stage))
+    return problems
+
+
+def _skel_problems(path: Path, stage: Usd.Stage) -> list[str]:
+    root_prim = stage.GetPrimAtPath(ROOT_PATH)
+    if not root_prim or not root_prim.IsA(UsdSkel.Root):
+        return [f"{path}: no SkelRoot at {ROOT_PATH}"]
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root(root_prim), Usd.TraverseInstanceProxies())
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON_PATH))
+    if not skeleton:
+        return [f"{path}: no Skeleton at {SKELETON_PATH}"]
+    skel_query = cache.GetSkelQuery(skeleton)
+    problems = []
+    if not skel_query:
+        problems.append(f"{path}: UsdSkel cannot resolve the skeleton")
+    elif not skel_query.GetAnimQuery():
+        problems.append(f"{path}: the skeleton has no animation")
+    mesh = stage.GetPrimAtPath(MESH_PATH)
+    if not mesh or not cache.GetSkinningQuery(mesh):
+        problems.append(f"{path}: no skinned mesh at {MESH_PATH}")
     return problems

@@ -123,12 +123,13 @@ def run_pipeline(
     *,
     progress: ProgressSink | None = None,
     executor: Executor | None = None,
-    fit_cues: "FitCues | dict[str, FitCues] | None" = None,
+    fit_cues: "FitCues | dict[str, FitCues] | Callable[[str], FitCues | None] | None" = None,
 ) -> RunResult:
     """Run every stage over ``inputs``; outputs under ``out_dir``, the pseudonym map in ``private_dir``.
 
-    ``fit_cues`` are scale cues for the fit (a calibrated camera, roster priors), for every clip
-    or per clip id; their content joins the fit's key, so new cues refit.
+    ``fit_cues`` are what the fit knows beyond pixels (a calibrated camera, the roster and a
+    clip's override file), for every clip, per clip id, or from a function of the clip id; their
+    content joins the fit's key, so an edited roster or override refits.
     """
     out_dir = Path(out_dir)
     private_dir = Path(private_dir)
@@ -170,7 +171,7 @@ def run_pipeline(
             upstream = [previous[clip_id]]
             extras = {}
             if stage == StageName.FIT:
-                cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else fit_cues
+                cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
                 if cues is not None:
                     extras["fit_cues"] = cues
                     upstream.append("cues:" + sha256_bytes(canonical_json(cues)))
@@ -221,21 +222,26 @@ def run_pipeline(
         live = [c for c in live if c not in failed]
         previous = {c: result.keys[c][stage.value] for c in live}
 
-    _update_private_map(private_dir, store, result, live)
+    _update_private_map(private_dir, store, result, live, fit_cues)
     assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir)
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result
 
 
-def _update_private_map(private_dir: Path, store: StageStore, result: RunResult, live: list[str]) -> None:
+def _update_private_map(private_dir: Path, store: StageStore, result: RunResult, live: list[str], fit_cues) -> None:
     from anonymizer.fit.stage import load_fit
 
     subjects = {}
     for clip_id in live:
+        cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
         _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
         for track in tracks:
-            subjects[track.subject_id] = {"clip_id": clip_id, "track_id": track.track_id}
+            entry = {"clip_id": clip_id, "track_id": track.track_id}
+            label = cues.label_for(track.track_id) if cues is not None else None
+            if label is not None:
+                entry["roster_label"] = label
+            subjects.setdefault(track.subject_id, []).append(entry)
     PrivateMap(private_dir).update({c: str(Path(result.clips[c]).resolve()) for c in live}, subjects)
 
 

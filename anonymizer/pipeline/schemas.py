@@ -20,7 +20,7 @@ def registry() -> dict[str, tuple[str, type[BaseModel]]]:
     from anonymizer.core.artifacts import STAGE_MANIFEST_VERSION, StageManifest
     from anonymizer.core import records
     from anonymizer.package import messages
-    from anonymizer.package.release import ReleaseManifest
+    from anonymizer.package.release import RELEASE_MANIFEST_VERSION, ReleaseManifest
     from anonymizer.pipeline.config import PipelineConfig
 
     entries: dict[str, tuple[str, type[BaseModel]]] = {
@@ -31,7 +31,7 @@ def registry() -> dict[str, tuple[str, type[BaseModel]]]:
         "fit-frame": ("1.0.0", records.FitFrame),
         "fit-track": ("1.0.0", records.FitTrack),
         "stage-manifest": (STAGE_MANIFEST_VERSION, StageManifest),
-        "release-manifest": ("1.0.0", ReleaseManifest),
+        "release-manifest": (RELEASE_MANIFEST_VERSION, ReleaseManifest),
         "clip-audit": (REPORT_VERSION, ClipAudit),
         "audit-report": (REPORT_VERSION, RunReport),
         "pipeline-config": ("1.0.0", PipelineConfig),

@@ -32,6 +32,17 @@ def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.n
         return body(pheno, orient, transl, pose, vertices=True)["vertices"].numpy()
 
 
+def mesh_colours(config) -> list[tuple[float, float, float]]:
+    """Every colour a mesh video's surfaces may have before shading: each palette colour and its
+    region tints (what the audit's pixel-leak check may explain a pixel by)."""
+    out = []
+    for base in config.palette:
+        tinted = region_colours(base, np.array(sorted(config.region_tints)), config.region_tints)
+        out.append(tuple(float(c) for c in base))
+        out.extend(tuple(float(c) for c in row) for row in tinted)
+    return list(dict.fromkeys(out))
+
+
 def region_colours(base: tuple[float, float, float], regions: np.ndarray, tints: dict[str, float]) -> np.ndarray:
     """(V, 3) per-vertex colours: the track's colour, tinted per body region towards white
     (positive tint) or black (negative)."""

@@ -1,1 +1,1 @@
-"""Track: associate per-frame detections into tracks."""
+"""Track: associate per-frame detections into tracks (ByteTrack-style), flag weak frames, assign roles."""

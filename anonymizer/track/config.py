@@ -1,17 +1,61 @@
-"""Configuration of the tracker."""
+"""Configuration of the tracker and of subject roles."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
-class TrackConfig(BaseModel):
-    """Frame-to-frame association by box IoU and keypoint distance (Hungarian matching)."""
-
+class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    min_score: float = Field(0.3, ge=0, le=1, description="detections below are ignored")
-    iou_weight: float = Field(0.5, ge=0, le=1, description="share of IoU in the match cost; the rest is keypoint similarity")
-    max_cost: float = Field(0.8, gt=0, le=1, description="matches costlier than this start a new track")
-    max_gap_frames: int = Field(15, ge=0, description="a track unseen for longer ends")
-    min_track_frames: int = Field(3, ge=1, description="shorter tracks are reported as dropped fragments")
+
+class RolesConfig(_Frozen):
+    """How tracks get roles (see :mod:`anonymizer.track.roles`). The roster and the per-clip
+    override files are the steward's private inputs of a run (``--roster``, ``--overrides-dir``):
+    their content, never their path, joins the fit's key."""
+
+    adult_min_age_years: float = Field(16.0, gt=0, description="apparent age from which a track is proposed as an adult")
+    adult_min_height_m: float = Field(1.55, gt=0, description="without an age, standing height from which a track is proposed as an adult")
+    roster_age_tolerance_years: float = Field(2.0, ge=0, description="a roster subject matches a track whose apparent age is this close")
+    roster_height_tolerance_m: float = Field(0.12, ge=0, description="and whose height is this close to the measured one")
+
+
+class TrackConfig(_Frozen):
+    """ByteTrack-style association on boxes and keypoints with a Kalman motion model.
+
+    Each frame, live tracks are predicted by a constant-velocity Kalman filter on the box (centre,
+    aspect, height). Detections at least ``high_score`` are matched first, to confirmed and lost
+    tracks, on ``1 - (iou_weight * IoU + (1 - iou_weight) * OKS)``; detections between
+    ``min_score`` and ``high_score`` then to the confirmed tracks still unmatched; the rest to
+    tentative tracks. An unmatched detection of at least ``birth_score`` starts a tentative track,
+    confirmed after ``birth_frames`` frames in a row. A track unseen for more than
+    ``max_gap_frames`` ends; until then it can be re-associated, the filter bridging the gap.
+    After the clip, fragments whose motion joins up are merged.
+    """
+
+    min_score: float = Field(0.2, ge=0, le=1, description="detections below are ignored")
+    high_score: float = Field(0.5, ge=0, le=1, description="detections from this score take part in the first association")
+    birth_score: float = Field(0.6, ge=0, le=1, description="an unmatched detection from this score starts a track")
+    birth_frames: int = Field(2, ge=1, description="frames in a row before a new track is confirmed")
+    birth_max_iou: float = Field(0.65, gt=0, le=1, description="no track is born from a detection overlapping one already taken this much (duplicates, joined-up poses)")
+    iou_weight: float = Field(0.5, ge=0, le=1, description="share of IoU in the match similarity; the rest is OKS")
+    max_cost: float = Field(0.8, gt=0, le=1, description="first association: matches costlier than this are refused")
+    low_max_cost: float = Field(0.5, gt=0, le=1, description="second (low-score) association's limit")
+    tentative_max_cost: float = Field(0.7, gt=0, le=1, description="limit for matches to tentative tracks")
+    max_shift: float = Field(1.0, gt=0, description="a match moving the box centre by more box heights than this is refused")
+    max_gap_frames: int = Field(30, ge=0, description="a track unseen for longer ends")
+    min_track_frames: int = Field(3, ge=1, description="shorter tracks are reported as fragments and not fitted")
+    merge_max_gap_frames: int = Field(75, ge=0, description="fragments this far apart in time may be merged")
+    merge_max_distance: float = Field(0.6, ge=0, description="... when the later starts within this many box heights of where the earlier was heading")
+    merge_max_size_ratio: float = Field(1.35, ge=1, description="... and their box heights differ by at most this factor")
+    flag_min_keypoints: int = Field(6, ge=0, le=23, description="an observation with fewer confident keypoints is flagged")
+    flag_keypoint_confidence: float = Field(0.5, ge=0, le=1, description="confidence a keypoint needs to count")
+    flag_overlap_iou: float = Field(0.4, gt=0, le=1, description="an observation overlapping another person this much is flagged")
+    roles: RolesConfig = RolesConfig()
+
+    @model_validator(mode="after")
+    def _ordered_thresholds(self) -> "TrackConfig":
+        if not self.min_score <= self.high_score:
+            raise ValueError("min_score must not exceed high_score")
+        return self

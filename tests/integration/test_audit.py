@@ -24,6 +24,7 @@ from anonymizer.audit.stage import background_rgb8, source_frames
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
 from anonymizer.pipeline import runner
 from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig, StageName
+from anonymizer.render.stage import mesh_colours
 from anonymizer.render.video import read_video_frames
 
 REPO = Path(__file__).resolve().parents[2]
@@ -124,10 +125,10 @@ def test_a_deliberately_leaking_render_fails_the_pixel_check(audited):
     renders = list(read_video_frames(video))
     originals = list(source_frames(Path(source), config.ingest))
     bg = background_rgb8(config.render)
-    honest = check_pixel_leak(renders, originals, bg, config.render.palette, config.audit.pixel_leak)
+    honest = check_pixel_leak(renders, originals, bg, mesh_colours(config.render), config.audit.pixel_leak)
     assert honest.passed
     leaking = [np.where((np.abs(r.astype(int) - bg).max(-1) <= 6)[..., None], s, r) for r, s in zip(renders, originals)]
-    result = check_pixel_leak(leaking, originals, bg, config.render.palette, config.audit.pixel_leak)
+    result = check_pixel_leak(leaking, originals, bg, mesh_colours(config.render), config.audit.pixel_leak)
     assert not result.passed and result.failing_frame_count == len(renders)
 
 

@@ -11,6 +11,7 @@ import pytest
 from anonymizer.core.artifacts import MANIFEST_NAME
 from anonymizer.core.records import FitFrame, FrameDetections, TrackedFrame
 from anonymizer.metrics.evaluate import evaluate_synthetic
+from anonymizer.demo.job import write_demo_roster
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
 from anonymizer.package.release import verify_release
 from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
@@ -29,14 +30,15 @@ pytestmark = pytest.mark.slow
 def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")
     private = root / "private"
-    source = private / "sources" / f"{SOURCE_NAME}.mp4"
+    source = private / "camera7-lab-sessions" / f"{SOURCE_NAME}.mp4"
     source.parent.mkdir(parents=True)
     spec = SynthSpec(action="wave", seconds=0.8, fps=25, width=480, height=360)
     truth = synthesize_clip(spec, source, private / "truth.json")
     config = PipelineConfig(executor=ExecutorConfig(kind="inline"))
     out = root / "out"
-    result = run_pipeline(config, [source], out, private, SECRET)
-    return {"root": root, "out": out, "private": private, "source": source, "truth": truth, "config": config, "result": result}
+    cues = write_demo_roster(private, source, SECRET, spec)
+    result = run_pipeline(config, [source], out, private, SECRET, fit_cues=cues)
+    return {"root": root, "out": out, "private": private, "source": source, "truth": truth, "config": config, "result": result, "cues": cues}
 
 
 def _clip_keys(result):
@@ -76,7 +78,8 @@ def test_every_output_validates_against_its_schema(workspace):
     for track in json.loads((work / "fit" / keys["fit"] / "tracks.json").read_text())["tracks"]:
         assert validate_record("fit-track", track, SCHEMAS) == []
     assert validate_record("clip-audit", json.loads((work / "audit" / keys["audit"] / "audit.json").read_text()), SCHEMAS) == []
-    release_manifest = json.loads((out / "release" / "manifest.json").read_text())
+    (manifest_path,) = (out / "release").glob("*/*/manifest.json")
+    release_manifest = json.loads(manifest_path.read_text())
     assert validate_record("release-manifest", release_manifest, SCHEMAS) == []
 
 
@@ -97,7 +100,7 @@ def test_rerun_is_a_noop(workspace):
     out = workspace["out"]
     before = {p: p.stat().st_mtime_ns for p in (out / WORK_DIR).rglob("*")}
     release_before = {p: p.stat().st_mtime_ns for p in (out / "release").rglob("*")}
-    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET)
+    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
     assert all(s.ran == 0 and s.cached == 1 for s in again.stages.values())
     assert {p: p.stat().st_mtime_ns for p in (out / WORK_DIR).rglob("*")} == before
     assert {p: p.stat().st_mtime_ns for p in (out / "release").rglob("*")} == release_before
@@ -107,7 +110,7 @@ def test_deleting_one_stage_reruns_it_and_later_stages_only(workspace):
     out = workspace["out"]
     _, keys = _clip_keys(workspace["result"])
     shutil.rmtree(out / WORK_DIR / "render" / keys["render"])
-    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET)
+    again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
     ran = {stage: stats.ran for stage, stats in again.stages.items()}
     assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 1, "audit": 0, "package": 0}
     # Audit and package are keyed on the render's key, which did not change: their outputs stand.
@@ -118,14 +121,14 @@ def test_changing_one_stage_config_reruns_that_stage_and_later(workspace, tmp_pa
     out = tmp_path / "out2"
     shutil.copytree(workspace["out"], out)
     config = workspace["config"].model_copy(update={"audit": workspace["config"].audit.model_copy(update={"min_pck_010": 0.5})})
-    again = run_pipeline(config, [workspace["source"]], out, workspace["private"], SECRET)
+    again = run_pipeline(config, [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
     ran = {stage: stats.ran for stage, stats in again.stages.items()}
     assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 0, "audit": 1, "package": 1}
 
 
 def test_no_output_holds_the_source_name_path_or_secret(workspace):
     out = workspace["out"]
-    needles = [SOURCE_NAME.encode(), str(workspace["source"]).encode(), SECRET, b"sources"]
+    needles = [SOURCE_NAME.encode(), str(workspace["source"]).encode(), SECRET, b"camera7-lab-sessions", b"DEMO-CHILD"]
     for path in out.rglob("*"):
         if path.is_file():
             data = path.read_bytes()

@@ -117,8 +117,9 @@ def test_private_map_must_lie_outside_output(tmp_path):
         ensure_outside(tmp_path, tmp_path / "out")
     ensure_outside(tmp_path / "private", tmp_path / "out")
     pm = PrivateMap(tmp_path / "private")
-    pm.update({"c1": "/data/kid.mp4"}, {"s1": {"clip_id": "c1", "track_id": 0}})
-    pm.update({"c2": "/data/kid2.mp4"}, {})
+    pm.update({"c1": "/data/kid.mp4"}, {"s1": [{"clip_id": "c1", "track_id": 0}]})
+    pm.update({"c2": "/data/kid2.mp4"}, {"s1": [{"clip_id": "c2", "track_id": 3}, {"clip_id": "c1", "track_id": 0}]})
     data = json.loads(pm.path.read_text())
     assert data["clips"] == {"c1": "/data/kid.mp4", "c2": "/data/kid2.mp4"}
+    assert data["subjects"]["s1"] == [{"clip_id": "c1", "track_id": 0}, {"clip_id": "c2", "track_id": 3}]
     assert oct(os.stat(pm.path).st_mode & 0o777) == "0o600"

@@ -1,7 +1,8 @@
-"""Package stage: MCAP and USD shards, the release manifest and its verification.
+"""Package: MCAP shards (protobuf, Foxglove scene, CRC-checked reads) and their golden files.
 
-Golden files live in ``tests/golden/``. After an intended change to a message model (which must
-come with a new SCHEMA_VERSION), regenerate them with
+Golden files live in ``tests/golden/``. After an intended change to a shard message (which must
+come with a new ``SHARD_SCHEMA_VERSION``) or to the frame table (``PARQUET_SCHEMA_VERSION``),
+regenerate them with
 
     ANONYMIZER_UPDATE_GOLDEN=1 .venv/bin/python -m pytest tests/unit/test_package.py -k golden
 
@@ -10,8 +11,6 @@ and review the diff before committing it.
 
 from __future__ import annotations
 
-import io
-import json
 import os
 import re
 import struct
@@ -19,118 +18,64 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from google.protobuf import descriptor_pb2, text_format
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
-from pxr import Usd, UsdGeom
 
 from anonymizer.core.errors import StageError, VerificationError
-from anonymizer.core.hashing import canonical_json
-from anonymizer.core.records import KEYPOINT_NAMES, ClipInfo, FitFrame, FitTrack, Person2D
 from anonymizer.package.mcap_shard import (
     TOPIC_BODY_PARAMS,
+    TOPIC_CAMERA,
+    TOPIC_JOINTS_3D,
     TOPIC_KEYPOINTS_2D,
-    read_subject_mcap,
-    write_subject_mcap,
+    TOPIC_SCENE,
+    TOPIC_SCHEMAS,
+    TOPIC_SUBJECT,
+    TOPIC_TF,
+    SessionMcapWriter,
+    frame_time_ns,
+    iter_decoded,
+    read_session_mcap,
+    verify_session_mcap,
 )
 from anonymizer.package.messages import (
-    MESSAGE_MODELS,
-    BodyParamsMessage,
-    Keypoints2DMessage,
-    message_json_schema,
+    BODY_PARAMS,
+    SHARD_SCHEMA_VERSION,
+    message_classes,
+    shard_descriptor_set,
+    shard_file_descriptor,
 )
-from anonymizer.package.release import ReleaseManifest, verify_release, write_release_manifest
-from anonymizer.package.usd_shard import validate_usd, write_subject_usd
+from anonymizer.package.parquet_shard import PARQUET_SCHEMA_VERSION, TableLayout, frame_schema
+from anonymizer.package.session import FrameBatch
+from anonymizer.package.synthetic import synthetic_batches, synthetic_session
 
 GOLDEN = Path(__file__).resolve().parents[1] / "golden"
 UPDATE_GOLDEN = os.environ.get("ANONYMIZER_UPDATE_GOLDEN") == "1"
-N_FRAMES = 5
+N_FRAMES = 12
+FIRST_FRAME = 3
 FPS = 30.0
 
 
-# --- synthetic data -------------------------------------------------------------------------
-
-
 @pytest.fixture
-def clip() -> ClipInfo:
-    return ClipInfo(
-        clip_id="c0123456789abcd", kind="video", fps=FPS, width=640, height=480,
-        n_frames=N_FRAMES, duration_s=N_FRAMES / FPS,
-    )
+def info():
+    return synthetic_session(N_FRAMES, first_frame=FIRST_FRAME, fps=FPS)
 
 
-@pytest.fixture
-def track() -> FitTrack:
-    return FitTrack(
-        track_id=1, subject_id="s0123456789abcd", body_model="anny-0.6.2",
-        pose_bones=["spine", "neck"], phenotype={"age": 0.25, "weight": 0.5}, age_years=6.0,
-        height_m=1.15, first_frame=0, last_frame=N_FRAMES - 1, n_frames=N_FRAMES,
-        mean_reprojection_error_px=2.0,
-    )
+def _write(path: Path, info, batch_size: int = 5) -> SessionMcapWriter:
+    with SessionMcapWriter(path, info) as writer:
+        for batch in synthetic_batches(info, batch_size=batch_size):
+            writer.write(batch)
+    return writer
 
 
-def _fit_frames() -> list[FitFrame]:
-    rng = np.random.default_rng(0)
-    return [
-        FitFrame(
-            track_id=1, frame=f, global_orient=tuple(rng.normal(size=3).tolist()),
-            transl=(0.1, -0.2, 3.0 + f / 10), body_pose=rng.normal(size=6).tolist(),
-            joints3d=[tuple(p) for p in rng.normal(size=(4, 3)).tolist()],
-            reprojection_error_px=1.5 + f, observed=f != 2,
-        )
-        for f in range(N_FRAMES)
-    ]
+def _expected(info) -> dict[str, np.ndarray]:
+    batches = list(synthetic_batches(info, batch_size=1000))
+    return {name: np.concatenate([getattr(b, name) for b in batches]) for name in FrameBatch.__dataclass_fields__}
 
 
-def _keypoints() -> list[tuple[int, Person2D]]:
-    rng = np.random.default_rng(1)
-    return [
-        (f, Person2D(
-            box=(10.0, 20.0, 110.0, 220.0), score=0.9,
-            keypoints=[tuple(p) for p in (rng.uniform(size=(len(KEYPOINT_NAMES), 3)) * [640, 480, 1]).tolist()],
-        ))
-        for f in range(N_FRAMES)
-    ]
-
-
-def _write_shard(path: Path, clip: ClipInfo, track: FitTrack) -> dict:
-    # Generators, so the writer sees streams, not lists.
-    return write_subject_mcap(path, clip, track, (f for f in _fit_frames()), (k for k in _keypoints()))
-
-
-def _expected_messages(clip: ClipInfo, track: FitTrack) -> list[tuple[str, object]]:
-    expected = []
-    for fit, (frame, person) in zip(_fit_frames(), _keypoints()):
-        expected.append((TOPIC_BODY_PARAMS, BodyParamsMessage(
-            clip_id=clip.clip_id, subject_id=track.subject_id, frame=fit.frame,
-            time_s=fit.frame / clip.fps, body_model=track.body_model,
-            pose_bones=track.pose_bones, phenotype=track.phenotype,
-            global_orient=fit.global_orient, transl=fit.transl, body_pose=fit.body_pose,
-            joints3d=fit.joints3d, reprojection_error_px=fit.reprojection_error_px,
-            observed=fit.observed,
-        )))
-        expected.append((TOPIC_KEYPOINTS_2D, Keypoints2DMessage(
-            clip_id=clip.clip_id, subject_id=track.subject_id, frame=frame,
-            time_s=frame / clip.fps, keypoint_names=list(KEYPOINT_NAMES),
-            keypoints=person.keypoints, image_width=clip.width, image_height=clip.height,
-        )))
-    return expected
-
-
-def _mesh() -> tuple[np.ndarray, list[np.ndarray]]:
-    """A tetrahedron 3 m in front of the camera, moving 1 cm right per frame (OpenCV frame)."""
-    faces = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
-    rest = np.array([[0.0, 0.0, 3.0], [0.2, 0.0, 3.0], [0.0, 0.3, 3.0], [0.0, 0.0, 3.4]])
-    return faces, [rest + [0.01 * f, 0.0, 0.0] for f in range(N_FRAMES)]
-
-
-def _read_without_crcs(path: Path) -> list[tuple[str, object]]:
-    """What a plain mcap reader (CRC checks off, its default) would hand back, parsed."""
-    models = {TOPIC_BODY_PARAMS: BodyParamsMessage, TOPIC_KEYPOINTS_2D: Keypoints2DMessage}
+def _plain_read(path: Path) -> list[tuple[str, int, bytes]]:
+    """What a plain mcap reader (CRC checks off, its default) hands back."""
     with open(path, "rb") as handle:
-        return [
-            (channel.topic, models[channel.topic].model_validate_json(message.data))
-            for _, channel, message in make_reader(handle).iter_messages()
-        ]
+        return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(handle).iter_messages()]
 
 
 def _chunk_data_span(data: bytes) -> tuple[int, int, int]:
@@ -147,64 +92,92 @@ def _chunk_data_span(data: bytes) -> tuple[int, int, int]:
     return crc_at, start, start + data_len
 
 
-# --- MCAP -----------------------------------------------------------------------------------
+def test_mcap_round_trip(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    writer = _write(path, info)
 
-
-def test_mcap_round_trip(tmp_path, clip, track):
-    path = tmp_path / "subject.mcap"
-    summary = _write_shard(path, clip, track)
-
-    assert summary["messages"] == {TOPIC_BODY_PARAMS: N_FRAMES, TOPIC_KEYPOINTS_2D: N_FRAMES}
-    assert summary["bytes"] == path.stat().st_size
-    assert list(read_subject_mcap(path)) == _expected_messages(clip, track)
+    assert writer.counts[TOPIC_BODY_PARAMS] == writer.counts[TOPIC_JOINTS_3D] == N_FRAMES
+    assert writer.counts[TOPIC_CAMERA] == writer.counts[TOPIC_SCENE] == N_FRAMES
+    assert writer.counts[TOPIC_SUBJECT] == writer.counts[TOPIC_TF] == 1
+    expected = _expected(info)
+    assert writer.counts[TOPIC_KEYPOINTS_2D] == int(expected["has_keypoints"].sum()) < N_FRAMES
+    assert writer.entry.size == path.stat().st_size
+    arrays = read_session_mcap(path)
+    assert arrays.subject.subject_id == info.subject_id and list(arrays.subject.pose_bones) == list(info.pose_bones)
+    assert arrays.subject.fps == FPS and arrays.subject.first_frame == FIRST_FRAME
+    np.testing.assert_array_equal(arrays.frame, expected["frame"])
+    for name in ("global_orient", "transl", "body_pose", "joints3d", "reprojection_error_px"):
+        np.testing.assert_array_equal(getattr(arrays, name), expected[name].astype(np.float32), err_msg=name)
+    np.testing.assert_array_equal(arrays.observed, expected["observed"])
+    np.testing.assert_array_equal(arrays.has_keypoints, expected["has_keypoints"])
+    np.testing.assert_array_equal(arrays.keypoints2d, expected["keypoints2d"].astype(np.float32))  # NaN where absent
+    assert arrays.camera_k[0].tolist() == [600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0]
+    assert verify_session_mcap(path) == []
     assert not list(tmp_path.glob("*.incomplete"))
 
 
-def test_mcap_times_are_relative_to_the_clip_start(tmp_path, clip, track):
-    path = tmp_path / "subject.mcap"
-    _write_shard(path, clip, track)
+def test_mcap_times_are_relative_to_the_clip_start(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    rows = [(raw, message) for raw, message in iter_decoded(path)]
+    assert rows[0][0].topic == TOPIC_SUBJECT and rows[0][0].log_time == 0
+    for raw, message in rows:
+        assert raw.log_time == raw.publish_time
+        if raw.topic in (TOPIC_BODY_PARAMS, TOPIC_JOINTS_3D, TOPIC_KEYPOINTS_2D):
+            assert raw.log_time == frame_time_ns(message.frame, FPS)
+        if raw.topic == TOPIC_SCENE:
+            stamp = message.entities[0].timestamp
+            assert stamp.seconds * 10**9 + stamp.nanos == raw.log_time
+    assert [r.log_time for r, _ in rows] == sorted(r.log_time for r, _ in rows)
+    assert frame_time_ns(7, 10.0) == 700_000_000
+
+
+def test_mcap_is_protobuf_with_embedded_schemas_and_zstd_chunks(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    _write(path, info)
     with open(path, "rb") as handle:
         reader = make_reader(handle)
-        rows = [(c.topic, m.log_time, m.publish_time, json.loads(m.data)) for _, c, m in reader.iter_messages()]
-        statistics = reader.get_summary().statistics
-
-    assert rows[0][1] == 0 and statistics.message_start_time == 0
-    assert statistics.message_end_time == round((N_FRAMES - 1) / FPS * 1e9)
-    for _, log_time, publish_time, message in rows:
-        assert log_time == publish_time == round(message["frame"] / FPS * 1e9)
-        assert message["time_s"] == message["frame"] / FPS
-    assert [r[1] for r in rows] == sorted(r[1] for r in rows)
-
-
-def test_mcap_uses_zstd_chunks_and_embeds_json_schemas(tmp_path, clip, track):
-    path = tmp_path / "subject.mcap"
-    _write_shard(path, clip, track)
-    with open(path, "rb") as handle:
-        summary = make_reader(handle).get_summary()
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
 
     assert summary.chunk_indexes and {c.compression for c in summary.chunk_indexes} == {"zstd"}
-    schemas = {s.name: s for s in summary.schemas.values()}
-    for model in MESSAGE_MODELS:
-        assert schemas[model.SCHEMA_NAME].encoding == "jsonschema"
-        assert json.loads(schemas[model.SCHEMA_NAME].data) == message_json_schema(model)
-    assert {c.topic: c.message_encoding for c in summary.channels.values()} == {
-        TOPIC_BODY_PARAMS: "json", TOPIC_KEYPOINTS_2D: "json",
-    }
+    channels = {c.topic: c for c in summary.channels.values()}
+    assert set(channels) == set(TOPIC_SCHEMAS)
+    for topic, channel in channels.items():
+        schema = summary.schemas[channel.schema_id]
+        assert (channel.message_encoding, schema.encoding, schema.name) == ("protobuf", "protobuf", TOPIC_SCHEMAS[topic])
+        # The embedded descriptor set alone decodes the messages: no code of ours needed.
+        assert schema.name in message_classes(schema.data)
+    assert metadata["anonymizer"]["shard_schema_version"] == SHARD_SCHEMA_VERSION
+    ours = summary.schemas[channels[TOPIC_BODY_PARAMS].schema_id]
+    assert descriptor_pb2.FileDescriptorSet.FromString(ours.data) == descriptor_pb2.FileDescriptorSet.FromString(shard_descriptor_set())
 
 
-def test_mcap_is_deterministic(tmp_path, clip, track):
-    _write_shard(tmp_path / "a.mcap", clip, track)
-    _write_shard(tmp_path / "b.mcap", clip, track)
+def test_mcap_scene_draws_the_skeleton_in_the_camera_frame(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    expected = _expected(info)
+    scenes = [m for raw, m in iter_decoded(path) if raw.topic == TOPIC_SCENE]
+    line = scenes[4].entities[0].lines[0]
+    assert scenes[4].entities[0].frame_id == "camera"
+    points = np.array([[p.x, p.y, p.z] for p in line.points])
+    np.testing.assert_allclose(points, expected["joints3d"][4].astype(np.float32), atol=1e-6)
+    assert len(line.indices) % 2 == 0 and max(line.indices) < len(info.keypoint_names)
+
+
+def test_mcap_is_deterministic(tmp_path, info):
+    _write(tmp_path / "a.mcap", info, batch_size=5)
+    _write(tmp_path / "b.mcap", info, batch_size=7)
     assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
 
 
-def test_mcap_silent_corruption_is_caught_because_crcs_are_on(tmp_path, clip, track):
+def test_mcap_silent_corruption_is_caught_because_crcs_are_on(tmp_path, info):
     """Find a flipped bit in the compressed chunk that a CRC-off reader parses without a word,
     into different messages, and show that our reader refuses the file."""
-    path = tmp_path / "subject.mcap"
-    _write_shard(path, clip, track)
+    path = tmp_path / "session.mcap"
+    _write(path, info)
     original = path.read_bytes()
-    expected = _expected_messages(clip, track)
+    expected = _plain_read(path)
     _, start, end = _chunk_data_span(original)
 
     corrupt = tmp_path / "corrupt.mcap"
@@ -213,7 +186,7 @@ def test_mcap_silent_corruption_is_caught_because_crcs_are_on(tmp_path, clip, tr
         damaged[position] ^= 0x01
         corrupt.write_bytes(damaged)
         try:
-            if _read_without_crcs(corrupt) != expected:
+            if _plain_read(corrupt) != expected:
                 break
         except Exception:  # noqa: BLE001 - damage the plain reader does notice; keep looking
             continue
@@ -221,254 +194,94 @@ def test_mcap_silent_corruption_is_caught_because_crcs_are_on(tmp_path, clip, tr
         pytest.fail("no silently corrupting bit flip found in the chunk")
 
     with pytest.raises(VerificationError, match=re.escape(str(corrupt))) as caught:
-        list(read_subject_mcap(corrupt))
+        read_session_mcap(corrupt)
     assert "CRC" in str(caught.value)
 
 
-def test_mcap_reader_checks_the_chunk_crc(tmp_path, clip, track):
+def test_mcap_reader_checks_the_chunk_crc(tmp_path, info):
     """A wrong chunk CRC over intact data: invisible with CRCs off, refused by our reader."""
-    path = tmp_path / "subject.mcap"
-    _write_shard(path, clip, track)
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    expected = _plain_read(path)
     damaged = bytearray(path.read_bytes())
     crc_at, _, _ = _chunk_data_span(bytes(damaged))
     damaged[crc_at] ^= 0xFF
     path.write_bytes(damaged)
 
-    assert _read_without_crcs(path) == _expected_messages(clip, track)
+    assert _plain_read(path) == expected
     with pytest.raises(VerificationError, match="CRC"):
-        list(read_subject_mcap(path))
+        read_session_mcap(path)
 
 
-def test_mcap_every_flipped_byte_is_detected(tmp_path, clip, track):
-    path = tmp_path / "subject.mcap"
-    _write_shard(path, clip, track)
+def test_mcap_every_flipped_byte_is_detected(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    _write(path, info)
     original = path.read_bytes()
-    corrupt = tmp_path / "corrupt.mcap"
-    # Every 7th byte keeps the test fast while touching every record type.
-    for position in range(0, len(original), 7):
+    missed = []
+    for position in range(0, len(original), max(1, len(original) // 400)):
         damaged = bytearray(original)
-        damaged[position] ^= 0x80
-        corrupt.write_bytes(damaged)
-        with pytest.raises(VerificationError):
-            list(read_subject_mcap(corrupt))
+        damaged[position] ^= 0xFF
+        path.write_bytes(damaged)
+        if not verify_session_mcap(path):
+            missed.append(position)
+    assert missed == []
 
 
-def test_mcap_writer_refuses_bad_streams(tmp_path, clip, track):
-    frames = _fit_frames()
-    with pytest.raises(StageError, match="after frame"):
-        write_subject_mcap(tmp_path / "a.mcap", clip, track, [frames[1], frames[0]], [])
-    other = frames[0].model_copy(update={"track_id": 7})
-    with pytest.raises(StageError, match="track 7"):
-        write_subject_mcap(tmp_path / "b.mcap", clip, track, [other], [])
-    assert not list(tmp_path.iterdir()), "a failed write leaves nothing behind"
-
-
-# --- USD ------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("suffix", [".usdc", ".usda"])
-def test_usd_shard(tmp_path, suffix):
-    faces, frames = _mesh()
-    path = tmp_path / f"subject{suffix}"
-    summary = write_subject_usd(path, faces, iter(frames), FPS, "s0123456789abcd")
-    assert summary == {"frames": N_FRAMES, "bytes": path.stat().st_size}
-
-    stage = Usd.Stage.Open(str(path))
-    assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0
-    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
-    assert stage.GetTimeCodesPerSecond() == FPS
-    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, N_FRAMES - 1)
-    assert stage.GetDefaultPrim().GetPath() == "/Subject"
-    assert not stage.GetRootLayer().customLayerData
-
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Subject/Body"))
-    assert list(mesh.GetFaceVertexIndicesAttr().Get()) == faces.reshape(-1).tolist()
-    assert mesh.GetPointsAttr().GetTimeSamples() == list(range(N_FRAMES))
-    assert mesh.GetExtentAttr().GetTimeSamples() == list(range(N_FRAMES))
-
-    points = np.array(mesh.GetPointsAttr().Get(2))
-    expected = frames[2] * [1.0, -1.0, -1.0]  # OpenCV camera frame -> Y up (OpenGL camera frame)
-    np.testing.assert_allclose(points, expected, atol=1e-6)
-    np.testing.assert_allclose(
-        np.array(mesh.GetExtentAttr().Get(2)), [expected.min(0), expected.max(0)], atol=1e-6
-    )
-    assert validate_usd(path) == []
-
-
-def test_validate_usd_reports_errors(tmp_path):
-    bare = tmp_path / "bare.usda"
-    stage = Usd.Stage.CreateNew(str(bare))
-    stage.DefinePrim("/A", "Xform")
-    stage.GetRootLayer().Save()
-    problems = validate_usd(bare)
-    assert any("metersPerUnit" in p for p in problems)
-    assert any("upAxis" in p for p in problems)
-
-    garbage = tmp_path / "garbage.usdc"
-    garbage.write_bytes(b"not a crate file" * 8)
-    assert validate_usd(garbage) and str(garbage) in validate_usd(garbage)[0]
-
-
-# --- release --------------------------------------------------------------------------------
-
-CARD_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "$id": "https://anonymizer.invalid/schemas/anonymizer.Card/1.0.0",
-    "type": "object",
-    "required": ["$schema", "name"],
-    "properties": {"$schema": {"type": "string"}, "name": {"type": "string"}},
-    "additionalProperties": False,
-}
-
-
-@pytest.fixture
-def schema_dir(tmp_path) -> Path:
-    folder = tmp_path / "schemas"
-    folder.mkdir()
-    (folder / "card.schema.json").write_text(json.dumps(CARD_SCHEMA))
-    return folder
-
-
-@pytest.fixture
-def release(tmp_path, clip, track) -> Path:
-    root = tmp_path / "release"
-    shard = root / "subjects" / track.subject_id
-    shard.mkdir(parents=True)
-    _write_shard(shard / f"{clip.clip_id}.mcap", clip, track)
-    faces, frames = _mesh()
-    write_subject_usd(shard / f"{clip.clip_id}.usdc", faces, frames, FPS, track.subject_id)
-    (root / "card.json").write_text(json.dumps({"$schema": CARD_SCHEMA["$id"], "name": "toy"}))
-    (root / "README.md").write_text("A toy release.\n")
-    write_release_manifest(root, "toy", track.body_model, [track.subject_id], [clip.clip_id])
-    return root
-
-
-def _manifest(root: Path) -> ReleaseManifest:
-    return ReleaseManifest.model_validate_json((root / "manifest.json").read_text())
-
-
-def test_release_manifest_lists_every_file(release, schema_dir, clip, track):
-    manifest = _manifest(release)
-    paths = [f.path for f in manifest.files]
-    assert paths == sorted(paths, key=lambda p: Path(p).parts) and "manifest.json" not in paths
-    assert set(paths) == {
-        p.relative_to(release).as_posix() for p in release.rglob("*") if p.is_file()
-    } - {"manifest.json"}
-    assert manifest.schema_versions == {
-        "anonymizer.ReleaseManifest": "1.0.0", **{m.SCHEMA_NAME: m.SCHEMA_VERSION for m in MESSAGE_MODELS}
-    }
-    assert (manifest.subjects, manifest.clips) == ([track.subject_id], [clip.clip_id])
-    assert verify_release(release, schema_dir=schema_dir) == []
-
-
-def test_release_manifest_has_no_wall_clock_time(release):
-    text = (release / "manifest.json").read_text()
-    assert not re.search(r"\d{4}-\d{2}-\d{2}", text), "no dates"
-
-    def keys(node):
-        if isinstance(node, dict):
-            for key, value in node.items():
-                yield key
-                yield from keys(value)
-        elif isinstance(node, list):
-            for value in node:
-                yield from keys(value)
-
-    banned = re.compile(r"time|date|created|modified|generated|built", re.IGNORECASE)
-    assert not [k for k in keys(json.loads(text)) if banned.search(k)]
-    assert not [n for n in ReleaseManifest.model_fields if banned.search(n)]
-
-
-def test_release_flipped_byte_in_any_file_is_reported(release, schema_dir):
-    for entry in _manifest(release).files:
-        target = release / entry.path
-        original = target.read_bytes()
-        damaged = bytearray(original)
-        damaged[len(damaged) // 2] ^= 0x01
-        target.write_bytes(damaged)
-        problems = verify_release(release, schema_dir=schema_dir)
-        target.write_bytes(original)
-        assert any(p.startswith(f"{entry.path}: sha256") for p in problems), (entry.path, problems)
-    assert verify_release(release, schema_dir=schema_dir) == []
-
-
-def test_release_missing_and_unlisted_files_are_reported(release, schema_dir):
-    (release / "README.md").unlink()
-    (release / "notes.txt").write_text("not in the manifest\n")
-    problems = verify_release(release, schema_dir=schema_dir)
-    assert "README.md: missing" in problems
-    assert "notes.txt: not listed in the manifest" in problems
-
-
-def test_release_missing_or_invalid_manifest_is_reported(release, schema_dir):
-    (release / "manifest.json").write_text('{"dataset": "toy"}')
-    assert any(p.startswith("manifest.json: invalid") for p in verify_release(release, schema_dir))
-    (release / "manifest.json").unlink()
-    assert "manifest.json: missing" in verify_release(release, schema_dir)
-
-
-def test_release_damaged_mcap_is_reported_as_such(release, schema_dir, clip, track):
-    rel = f"subjects/{track.subject_id}/{clip.clip_id}.mcap"
-    target = release / rel
-    damaged = bytearray(target.read_bytes())
-    _, start, end = _chunk_data_span(bytes(damaged))
-    damaged[(start + end) // 2] ^= 0x01
-    target.write_bytes(damaged)
-    problems = verify_release(release, schema_dir=schema_dir)
-    assert f"{rel}: sha256 mismatch" in problems
-    assert any(p.startswith(f"{rel}: damaged MCAP") for p in problems), problems
-
-
-def test_release_mcap_message_against_embedded_schema(tmp_path):
-    root = tmp_path / "release"
-    root.mkdir()
-    with open(root / "bad.mcap", "wb") as handle:
-        writer = Writer(handle, compression=CompressionType.ZSTD)
-        writer.start()
-        schema_id = writer.register_schema(
-            BodyParamsMessage.SCHEMA_NAME, "jsonschema",
-            canonical_json(message_json_schema(BodyParamsMessage)),
-        )
-        channel = writer.register_channel(TOPIC_BODY_PARAMS, "json", schema_id)
-        writer.add_message(channel, log_time=0, publish_time=0, data=b'{"frame": -1}')
-        writer.finish()
-    write_release_manifest(root, "toy", "anny", [], [])
-    problems = verify_release(root, schema_dir=tmp_path / "absent")
-    assert any(p.startswith("bad.mcap: /body/params message at 0 ns") and "frame" in p for p in problems)
-
-
-def test_release_json_files_are_checked_against_their_schema(release, schema_dir):
-    (release / "card.json").write_text(json.dumps({"$schema": CARD_SCHEMA["$id"], "name": 3}))
-    (release / "other.json").write_text(json.dumps({"$schema": "https://example.invalid/x"}))
-    (release / "broken.json").write_text("{")
-    write_release_manifest(release, "toy", "anny", [], [])
-    problems = verify_release(release, schema_dir=schema_dir)
-    assert any(p.startswith("card.json: name:") for p in problems), problems
-    assert any(p.startswith("other.json: schema") and "not found" in p for p in problems)
-    assert any(p.startswith("broken.json: not valid JSON") for p in problems)
-    # Without a schema folder, JSON files are only parsed.
-    problems = verify_release(release, schema_dir=release / "no-such-folder")
-    assert [p for p in problems if not p.startswith("broken.json")] == []
+def test_mcap_writer_refuses_bad_streams(tmp_path, info):
+    batches = list(synthetic_batches(info, batch_size=5))
+    with pytest.raises(StageError, match="starts at frame"):
+        with SessionMcapWriter(tmp_path / "gap.mcap", info) as writer:
+            writer.write(batches[0])
+            writer.write(batches[2])
+    with pytest.raises(StageError, match="frames written"):
+        with SessionMcapWriter(tmp_path / "short.mcap", info) as writer:
+            writer.write(batches[0])
+    bad = batches[0]
+    broken = FrameBatch(**{**{k: getattr(bad, k) for k in FrameBatch.__dataclass_fields__}, "transl": bad.transl * np.nan})
+    with pytest.raises(StageError, match="non-finite"):
+        with SessionMcapWriter(tmp_path / "nan.mcap", info) as writer:
+            writer.write(broken)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 # --- golden files ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("model", MESSAGE_MODELS, ids=lambda m: m.SCHEMA_NAME)
-def test_golden_message_schema(model):
-    golden = GOLDEN / f"{model.SCHEMA_NAME}-{model.SCHEMA_VERSION}.schema.json"
-    schema = message_json_schema(model)
+def _golden_text(name: str, text: str) -> str:
+    golden = GOLDEN / name
     if UPDATE_GOLDEN:
         golden.parent.mkdir(exist_ok=True)
-        golden.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n")
-    assert schema == json.loads(golden.read_text()), (
-        f"{model.__name__} changed: bump SCHEMA_VERSION and regenerate (see module docstring)"
+        golden.write_text(text)
+    return golden.read_text()
+
+
+def test_golden_shard_descriptor():
+    text = text_format.MessageToString(shard_file_descriptor())
+    assert text == _golden_text(f"anonymizer.shard-{SHARD_SCHEMA_VERSION}.descriptor.txt", text), (
+        "the shard messages changed: bump SHARD_SCHEMA_VERSION and regenerate the golden files"
     )
 
 
-def test_golden_mcap_shard_still_reads(tmp_path, clip, track):
-    """A shard written by an earlier build must keep reading into the same messages."""
-    golden = GOLDEN / "subject-shard-1.0.0.mcap"
+def test_golden_frame_table_schema():
+    from anonymizer.body.anny_model import POSE_BONES
+    from anonymizer.core.records import KEYPOINT_NAMES
+    from anonymizer.package.synthetic import DEFAULT_PHENOTYPE
+
+    text = frame_schema(TableLayout(POSE_BONES, KEYPOINT_NAMES, tuple(DEFAULT_PHENOTYPE))).to_string(show_field_metadata=True) + "\n"
+    assert text == _golden_text(f"frame-table-{PARQUET_SCHEMA_VERSION}.schema.txt", text), (
+        "the frame table changed: bump PARQUET_SCHEMA_VERSION and regenerate the golden files"
+    )
+
+
+def test_golden_mcap_shard_still_reads(tmp_path, info):
+    """A shard written by an earlier build of this version still reads to the same values."""
+    golden = GOLDEN / f"session-shard-{SHARD_SCHEMA_VERSION}.mcap"
     if UPDATE_GOLDEN:
-        _write_shard(golden, clip, track)
-    assert list(read_subject_mcap(golden)) == _expected_messages(clip, track)
+        _write(golden, info)
+    arrays = read_session_mcap(golden)
+    expected = _expected(info)
+    np.testing.assert_array_equal(arrays.frame, expected["frame"])
+    np.testing.assert_array_equal(arrays.body_pose, expected["body_pose"].astype(np.float32))
+    np.testing.assert_array_equal(arrays.joints3d, expected["joints3d"].astype(np.float32))
+    decoded = [m for raw, m in iter_decoded(golden) if raw.schema_name == BODY_PARAMS]
+    assert len(decoded) == N_FRAMES

@@ -1,0 +1,360 @@
+"""Several people per frame with MediaPipe Tasks' PoseLandmarker, from the models in the wheel.
+
+The mediapipe 0.10.21 wheel ships BlazePose's two models (``pose_detection.tflite`` and
+``pose_landmark_full.tflite``) for its legacy single-person graph, but not the ``.task`` bundle
+the Tasks API loads, and nothing may be downloaded. A plain zip of the two files fails to load:
+the Tasks graph reads each model's input normalisation from TFLite metadata, which these files
+lack. :func:`ensure_pose_bundle` adds that metadata with the metadata writer shipped in the same
+wheel (the detector takes pixels scaled to [-1, 1], the landmark model to [0, 1], as the legacy
+graph feeds them) and zips both under the names the Tasks graph looks for. The bundle is built
+once per machine into ``$ANONYMIZER_CACHE_DIR/mediapipe/`` (default ``~/.cache/anonymizer``),
+named by a digest of everything it is made from, and written atomically.
+
+:class:`MediaPipePoseDetector` runs the landmarker in IMAGE mode (VIDEO mode's own tracking
+merged overlapping people; the project's tracker links frames instead) on several regions of
+each frame: crops around the people of the previous frame, the whole frame, and tiles; see
+:class:`~anonymizer.detect.config.MediaPipeConfig`. A pose whose landmarks reach a crop's inner
+edge may be cut by it, so it is kept only when no other region sees that person whole; repeats
+are recognised by OKS.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from anonymizer.core.errors import ModelFileError
+from anonymizer.core.records import Person2D
+from anonymizer.detect.base import DetectorBase, check_frame
+from anonymizer.detect.config import MediaPipeConfig
+from anonymizer.detect.layouts import Layout, keypoint_box, map_keypoints, person_from_points
+from anonymizer.detect.similarity import box_iou, oks
+
+logger = logging.getLogger(__name__)
+
+CACHE_ENV = "ANONYMIZER_CACHE_DIR"
+BUNDLE_VERSION = "1"
+# Names the Tasks PoseLandmarker graph looks up inside its bundle.
+DETECTOR_ENTRY = "pose_detector.tflite"
+LANDMARKS_ENTRY = "pose_landmarks_detector.tflite"
+# Wheel files and the input normalisation (mean, std over 0-255 pixels) each model was trained with.
+WHEEL_MODELS: dict[str, tuple[str, float, float]] = {
+    DETECTOR_ENTRY: ("modules/pose_detection/pose_detection.tflite", 127.5, 127.5),
+    LANDMARKS_ENTRY: ("modules/pose_landmark/pose_landmark_full.tflite", 0.0, 255.0),
+}
+# People found by an earlier pass are painted out along their skeleton: limbs this thick and a
+# head this wide, as shares of the person's height.
+LIMB_WIDTH = 0.09
+HEAD_WIDTH = 0.16
+# BlazePose landmark pairs drawn as limbs, and the torso's corners (shoulders, hips).
+_LIMBS = ((11, 13), (13, 15), (12, 14), (14, 16), (23, 25), (25, 27), (24, 26), (26, 28), (27, 31), (28, 32), (27, 29), (28, 30), (11, 12), (23, 24), (11, 23), (12, 24))
+_TORSO = (11, 12, 24, 23)
+# A pose whose landmarks come this close (share of the crop) to a crop's inner edge may be cut by it.
+EDGE_MARGIN = 0.02
+MASK_VALUE = 128
+# A pose found in a follow crop is taken for the followed person only when this alike.
+FOLLOW_MIN_IOU = 0.4
+FOLLOW_MAX_GROWTH = 1.25
+# Landmarks at least this likely to be in frame (presence) span a person's box.
+BOX_MIN_PRESENCE = 0.5
+
+
+def cache_root() -> Path:
+    """``$ANONYMIZER_CACHE_DIR``, default ``~/.cache/anonymizer``."""
+    root = os.environ.get(CACHE_ENV)
+    return Path(root) if root else Path.home() / ".cache" / "anonymizer"
+
+
+def _wheel_dir() -> Path:
+    try:
+        import mediapipe
+    except ImportError as exc:
+        raise ModelFileError("mediapipe", f"mediapipe cannot be imported ({exc})") from exc
+    return Path(mediapipe.__file__).parent
+
+
+def _bundle_name(wheel: Path) -> str:
+    import mediapipe
+
+    digest = hashlib.sha256(f"bundle {BUNDLE_VERSION} mediapipe {mediapipe.__version__}\n".encode())
+    for entry, (relative, mean, std) in sorted(WHEEL_MODELS.items()):
+        path = wheel / relative
+        if not path.is_file():
+            raise ModelFileError(path, "BlazePose model missing from the mediapipe wheel")
+        digest.update(f"{entry} {mean} {std} {path.stat().st_size}\n".encode())
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
+    return f"pose_landmarker-{digest.hexdigest()[:16]}.task"
+
+
+def _with_metadata(model: bytes, name: str, mean: float, std: float) -> bytes:
+    from mediapipe.tasks.python.metadata.metadata_writers import metadata_writer
+
+    writer = metadata_writer.MetadataWriter.create(bytearray(model))
+    writer.add_general_info(name, "BlazePose model from the mediapipe wheel, with input normalisation metadata")
+    writer.add_image_input(norm_mean=[mean], norm_std=[std])
+    with_metadata, _ = writer.populate()
+    return bytes(with_metadata)
+
+
+def _bundle_is_whole(path: Path) -> bool:
+    try:
+        with zipfile.ZipFile(path) as bundle:
+            return sorted(bundle.namelist()) == sorted(WHEEL_MODELS) and bundle.testzip() is None
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def ensure_pose_bundle(cache_dir: Path | None = None) -> Path:
+    """Path of the PoseLandmarker bundle built from the installed wheel; builds it if missing.
+
+    Args:
+        cache_dir: folder for the bundle; default ``cache_root() / "mediapipe"``.
+    Raises:
+        ModelFileError: mediapipe or its models are missing, or the bundle cannot be written.
+    """
+    wheel = _wheel_dir()
+    folder = Path(cache_dir) if cache_dir is not None else cache_root() / "mediapipe"
+    path = folder / _bundle_name(wheel)
+    if path.is_file() and _bundle_is_whole(path):
+        return path
+    from mediapipe.tasks.python.metadata.metadata_writers import model_asset_bundle_utils
+
+    logger.info("building the MediaPipe PoseLandmarker bundle from the installed wheel into %s", folder)
+    models = {
+        entry: _with_metadata((wheel / relative).read_bytes(), Path(entry).stem, mean, std)
+        for entry, (relative, mean, std) in WHEEL_MODELS.items()
+    }
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        # Several workers may build at once: each writes its own file and renames it into place.
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        model_asset_bundle_utils.create_model_asset_bundle(models, str(tmp))
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise ModelFileError(path, f"cannot write the PoseLandmarker bundle ({exc.strerror or exc})") from exc
+    return path
+
+
+@dataclass
+class _Candidate:
+    points: np.ndarray  # (23, 3) frame pixels, confidence
+    box: tuple[float, float, float, float]
+    score: float
+    on_tile_edge: bool  # reaches the inner edge of the crop it was found in
+
+
+def _like(box, previous) -> bool:
+    """Whether ``box`` could be the person of ``previous`` one frame on."""
+    growth = (box[3] - box[1]) / max(previous[3] - previous[1], 1.0)
+    iou = box_iou(np.array([box]), np.array([previous]))[0, 0]
+    return bool(iou >= FOLLOW_MIN_IOU and 1 / FOLLOW_MAX_GROWTH <= growth <= FOLLOW_MAX_GROWTH)
+
+
+def follow_region(box, width: int, height: int, padding: float) -> tuple[int, int, int, int]:
+    """Square region (x0, y0, x1, y1 pixels) around a box, its larger side times ``padding``,
+    shifted inside the frame where it can be; the landmarker letterboxes to a square, so a square
+    crop magnifies the person most."""
+    side = min(max(box[2] - box[0], box[3] - box[1]) * padding, width, height)
+    cx = min(max((box[0] + box[2]) / 2, side / 2), width - side / 2)
+    cy = min(max((box[1] + box[3]) / 2, side / 2), height - side / 2)
+    return (int(round(cx - side / 2)), int(round(cy - side / 2)), int(round(cx + side / 2)), int(round(cy + side / 2)))
+
+
+def tile_regions(width: int, height: int, grid: int, overlap: float) -> list[tuple[int, int, int, int]]:
+    """``grid`` x ``grid`` tiles (x0, y0, x1, y1 pixels) covering the frame, neighbours sharing ``overlap``."""
+    if grid <= 1:
+        return []
+    tile_w = width / (grid - (grid - 1) * overlap)
+    tile_h = height / (grid - (grid - 1) * overlap)
+    regions = []
+    for row in range(grid):
+        for col in range(grid):
+            x0, y0 = col * tile_w * (1 - overlap), row * tile_h * (1 - overlap)
+            regions.append((int(round(x0)), int(round(y0)), int(round(min(width, x0 + tile_w))), int(round(min(height, y0 + tile_h)))))
+    return regions
+
+
+class MediaPipePoseDetector(DetectorBase):
+    """Every person in a frame, with MediaPipe Tasks PoseLandmarker (IMAGE mode).
+
+    Args:
+        config: passes and thresholds.
+        min_detection_confidence: the person detector's score threshold.
+        min_keypoint_confidence: keypoint confidences (landmark visibility) below this become 0.
+        cache_dir: where the bundle is built; see :func:`ensure_pose_bundle`.
+    Raises:
+        ModelFileError: mediapipe, its models or the bundle are unusable.
+    """
+
+    def __init__(
+        self,
+        config: MediaPipeConfig | None = None,
+        *,
+        min_detection_confidence: float = 0.5,
+        min_keypoint_confidence: float = 0.0,
+        cache_dir: Path | None = None,
+    ):
+        self.config = config or MediaPipeConfig()
+        self.min_keypoint_confidence = min_keypoint_confidence
+        self.bundle_path = ensure_pose_bundle(cache_dir)
+        import mediapipe
+        from mediapipe.tasks.python import BaseOptions, vision
+
+        self._mp = mediapipe
+        options = vision.PoseLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(self.bundle_path)),
+            running_mode=vision.RunningMode.IMAGE,
+            num_poses=self.config.num_poses,
+            min_pose_detection_confidence=min_detection_confidence,
+            min_pose_presence_confidence=self.config.min_presence_confidence,
+            output_segmentation_masks=False,
+        )
+        try:
+            self._landmarker = vision.PoseLandmarker.create_from_options(options)
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise ModelFileError(self.bundle_path, f"MediaPipe cannot load the PoseLandmarker bundle ({exc})") from exc
+        self.reset()
+        logger.debug("PoseLandmarker ready from %s", self.bundle_path)
+
+    def _poses(self, image: np.ndarray) -> list[np.ndarray]:
+        """Each pose found: (33, 4) landmarks (x, y normalised to ``image``, visibility, presence)."""
+        result = self._landmarker.detect(self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image)))
+        return [np.array([(lm.x, lm.y, lm.visibility or 0.0, lm.presence or 0.0) for lm in pose]) for pose in result.pose_landmarks]
+
+    def reset(self) -> None:
+        """Forget the previous frame (call between clips)."""
+        self._previous = []
+        self._calls = 0
+
+    def detect(self, frame_rgb: np.ndarray) -> list[Person2D]:
+        """Every person found in one frame (frames of a clip in order; see :class:`MediaPipeConfig`).
+
+        Args:
+            frame_rgb: (H, W, 3) uint8 RGB.
+        Returns:
+            Boxes and keypoints in pixels of ``frame_rgb``; confidence = landmark visibility.
+        """
+        self._require_open()
+        height, width = check_frame(frame_rgb)
+        config = self.config
+        kept: list[_Candidate] = []
+        held: list[_Candidate] = []  # cut by a crop's edge: kept only if no other region saw them whole
+        work = np.array(frame_rgb, copy=True) if config.mask_found else frame_rgb
+        followed = sorted(self._previous, key=lambda box: -box[3]) if config.follow_previous else []
+        for box in followed:  # nearest (lowest in the frame) first, so it is painted out first
+            self._search(work, follow_region(box, width, height, config.follow_padding), kept, held, crop=True, follow=box)
+        self._search(work, (0, 0, width, height), kept, held, crop=False)
+        lost = any(not kept or box_iou(np.array([box]), np.array([c.box for c in kept])).max() < 0.3 for box in followed)
+        if lost or self._calls % config.tile_every == 0:
+            for region in tile_regions(width, height, config.tile_grid, config.tile_overlap):
+                self._search(work, region, kept, held, crop=True)
+        for candidate in sorted(held, key=lambda c: -c.score):
+            if not self._duplicate(candidate, kept):
+                kept.append(candidate)
+        self._previous = [c.box for c in kept]
+        self._calls += 1
+        return [
+            Person2D(box=c.box, score=c.score, keypoints=[tuple(map(float, p)) for p in c.points])
+            for c in kept
+        ]
+
+    def _search(
+        self,
+        work: np.ndarray,
+        region: tuple[int, int, int, int],
+        kept: list[_Candidate],
+        held: list[_Candidate],
+        crop: bool,
+        follow: tuple[float, float, float, float] | None = None,
+    ) -> None:
+        """Run the landmarker on one region of ``work``; keep new people and paint them out.
+
+        With ``follow`` (a box of the previous frame), only a pose like that person is taken:
+        overlapping it by :data:`FOLLOW_MIN_IOU` with a height within :data:`FOLLOW_MAX_GROWTH`.
+        A follow crop also holds whoever stands near, and BlazePose then sometimes joins one
+        person's upper body to another's legs; the other passes find the neighbours.
+        """
+        height, width = work.shape[:2]
+        x0, y0, x1, y1 = region
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return
+        for landmarks in self._poses(work[y0:y1, x0:x1]):
+            xy = np.column_stack([landmarks[:, 0] * (x1 - x0) + x0, landmarks[:, 1] * (y1 - y0) + y0])
+            # The box spans every landmark likely in frame, seen or occluded: visibility is often
+            # low on a child's legs seen side on, and a box of the upper body alone would not
+            # overlap the person's box in the next frame the same way.
+            box = keypoint_box(np.column_stack([xy, landmarks[:, 3]]), width, height, BOX_MIN_PRESENCE)
+            points = map_keypoints(np.column_stack([xy, landmarks[:, 2]]), Layout.BLAZEPOSE33)
+            person = person_from_points(points, width, height, box=box, min_keypoint_confidence=self.min_keypoint_confidence)
+            candidate = _Candidate(np.asarray(person.keypoints), person.box, person.score, False)
+            if follow is not None and not _like(person.box, follow):
+                continue
+            if crop:
+                # Every landmark counts here, even those predicted beyond the crop: a person the
+                # crop cuts has landmarks past its edge, however unsure.
+                extent = (xy[:, 0].min(), xy[:, 1].min(), xy[:, 0].max(), xy[:, 1].max())
+                candidate.on_tile_edge = self._touches_inner_edge(extent, region, width, height)
+            if self._duplicate(candidate, kept):
+                continue
+            if candidate.on_tile_edge:
+                held.append(candidate)
+                continue
+            kept.append(candidate)
+            if self.config.mask_found:
+                self._paint_out(work, xy, box)
+
+    def _duplicate(self, candidate: _Candidate, kept: list[_Candidate]) -> bool:
+        """Whether ``candidate`` is a person already kept; a better-scored repeat replaces it."""
+        if not kept:
+            return False
+        area = np.array([(k.box[2] - k.box[0]) * (k.box[3] - k.box[1]) for k in kept])
+        similarity = oks(np.stack([k.points for k in kept]), candidate.points[None], area)[:, 0]
+        best = int(np.argmax(similarity))
+        if similarity[best] < self.config.duplicate_oks:
+            return False
+        if candidate.score > kept[best].score and not candidate.on_tile_edge:
+            kept[best] = candidate
+        return True
+
+    @staticmethod
+    def _touches_inner_edge(box, region, width: int, height: int) -> bool:
+        x0, y0, x1, y1 = region
+        margin_x, margin_y = EDGE_MARGIN * (x1 - x0), EDGE_MARGIN * (y1 - y0)
+        return bool(
+            (x0 > 0 and box[0] <= x0 + margin_x)
+            or (y0 > 0 and box[1] <= y0 + margin_y)
+            or (x1 < width and box[2] >= x1 - margin_x)
+            or (y1 < height and box[3] >= y1 - margin_y)
+        )
+
+    @staticmethod
+    def _paint_out(image: np.ndarray, xy: np.ndarray, box) -> None:
+        """Paint a found person's skeleton (limbs, torso, head) flat grey in ``image``, in place.
+
+        Neither its box nor its segmentation: both would also hide whoever stands just in front
+        or behind (BlazePose's segmentation is of people, not of this person), and an occluded
+        child beside the one found is exactly who the next pass must still see.
+        """
+        import cv2
+
+        height = max(box[3] - box[1], 1.0)
+        points = np.round(xy).astype(np.int32)  # (33, 2) frame pixels
+        limb = max(2, int(LIMB_WIDTH * height))
+        for a, b in _LIMBS:
+            cv2.line(image, tuple(map(int, points[a])), tuple(map(int, points[b])), (MASK_VALUE,) * 3, limb)
+        cv2.fillConvexPoly(image, points[list(_TORSO)], (MASK_VALUE,) * 3)
+        head = points[:11].mean(0)
+        cv2.circle(image, tuple(map(int, head)), max(2, int(HEAD_WIDTH * height / 2)), (MASK_VALUE,) * 3, -1)
+
+    def close(self) -> None:
+        landmarker = getattr(self, "_landmarker", None)
+        if landmarker is not None:
+            landmarker.close()
+            self._landmarker = None
+        super().close()

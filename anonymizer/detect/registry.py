@@ -1,0 +1,61 @@
+"""Make the detector a keypoints config names: :data:`DETECTORS` maps each frame detector's
+:class:`~anonymizer.detect.config.DetectorKind` to its factory."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
+
+from anonymizer.core.errors import ConfigError
+from anonymizer.detect.base import PoseDetector
+from anonymizer.detect.config import DetectorKind
+
+if TYPE_CHECKING:
+    from anonymizer.keypoints.config import KeypointsConfig
+
+
+def _mediapipe_multipose(config: "KeypointsConfig") -> PoseDetector:
+    from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
+
+    return MediaPipePoseDetector(
+        config.mediapipe,
+        min_detection_confidence=config.min_detection_confidence,
+        min_keypoint_confidence=config.min_keypoint_confidence,
+    )
+
+
+def _mediapipe_blazepose(config: "KeypointsConfig") -> PoseDetector:
+    from anonymizer.keypoints.blazepose import BlazePoseDetector
+
+    return BlazePoseDetector(config)
+
+
+def _onnx_topdown(config: "KeypointsConfig") -> PoseDetector:
+    from anonymizer.detect.onnx_topdown import OnnxTopDownDetector
+
+    if config.onnx is None:
+        raise ConfigError("detector 'onnx-topdown' needs a [keypoints.onnx] section with the model files")
+    return OnnxTopDownDetector(
+        config.onnx,
+        min_detection_confidence=config.min_detection_confidence,
+        min_keypoint_confidence=config.min_keypoint_confidence,
+    )
+
+
+DETECTORS: dict[DetectorKind, Callable[["KeypointsConfig"], PoseDetector]] = {
+    DetectorKind.MEDIAPIPE_MULTIPOSE: _mediapipe_multipose,
+    DetectorKind.MEDIAPIPE_BLAZEPOSE: _mediapipe_blazepose,
+    DetectorKind.ONNX_TOPDOWN: _onnx_topdown,
+}
+
+
+def create_detector(config: "KeypointsConfig") -> PoseDetector:
+    """The detector ``config.detector`` names, ready to use (close it when done).
+
+    Raises:
+        ConfigError: the name is unknown, or names the importer (which reads files, not frames).
+        ModelFileError: the detector's model files are unusable.
+    """
+    kind = DetectorKind(config.detector)
+    if kind not in DETECTORS:
+        raise ConfigError(f"detector {kind.value!r} reads keypoint files; it has no frame detector")
+    return DETECTORS[kind](config)

@@ -1,0 +1,264 @@
+"""The documents of a release filled from the templates in the repository's ``release/`` folder.
+
+- ``README.md``: the dataset card, with Hugging Face front matter (``README.md.tmpl``);
+- ``LICENSE.md``: the data licence and the body model's terms (``LICENSE.md.tmpl``);
+- ``croissant.json``: Croissant 1.0 JSON-LD with the responsible-AI fields (``croissant.json``),
+  its distribution (every Parquet shard with its SHA-256) and record set (the frame columns)
+  added here.
+
+The body model decides the licence section (``licences/<body model>.md``): anny's assets are
+CC0 and its code Apache-2.0; SMPL-A parameters carry the SMPL and SMIL terms. A body model with
+no licence text is refused. Texts a :class:`~anonymizer.package.config.CardConfig` leaves unset
+come from ``card-defaults.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import string
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from anonymizer.core.artifacts import FileEntry
+from anonymizer.package.config import PackageConfig
+from anonymizer.package.errors import ReleaseError
+
+TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "release"
+CARD_TEMPLATE = "README.md.tmpl"
+LICENSE_TEMPLATE = "LICENSE.md.tmpl"
+CROISSANT_TEMPLATE = "croissant.json"
+CARD_DEFAULTS = "card-defaults.json"
+LICENCE_DIR = "licences"
+# Body models whose parameters are usable without a licensed model file.
+FREE_BODY_MODELS = frozenset({"anny"})
+_RAI_KEYS = ("description", "data_collection", "personal_information", "limitations", "biases", "use_cases", "citation")
+_SIZE_CATEGORIES = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
+                    (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"))  # fmt: skip
+
+LOADING_EXAMPLE = '''import anonymizer.release
+release = anonymizer.release.open("path/to/release")
+subject = next(iter(release.subjects.values()))
+session = next(iter(subject.sessions.values()))
+motion = session.arrays()  # numpy: motion["body_pose"] is (frames, bones, 3)'''
+
+
+@dataclass(frozen=True)
+class ReleaseStats:
+    """What the documents say about the release's contents."""
+
+    body_model: str
+    n_subjects: int
+    n_sessions: int
+    n_frames: int
+    seconds: float
+    fps: tuple[float, ...]
+    ages: tuple[float, ...]
+    pose_bones: tuple[str, ...]
+    keypoint_names: tuple[str, ...]
+    phenotype_labels: tuple[str, ...]
+    formats: tuple[str, ...]  # of usd, bvh, gltf, video
+    waived: dict[str, list[str]]  # subject -> waived gate checks
+    override_reason: str | None
+
+
+def template_files(template_dir: Path = TEMPLATE_DIR) -> list[Path]:
+    """Every template file, for the release's build key."""
+    return sorted(p for p in template_dir.rglob("*") if p.is_file())
+
+
+def _texts(config: PackageConfig, template_dir: Path) -> dict[str, str]:
+    defaults = json.loads((template_dir / CARD_DEFAULTS).read_text(encoding="utf-8"))
+    given = config.card.model_dump()
+    return {key: given.get(key) or defaults[key] for key in _RAI_KEYS}
+
+
+def licence_text(body_model: str, template_dir: Path = TEMPLATE_DIR) -> str:
+    path = template_dir / LICENCE_DIR / f"{body_model}.md"
+    if not path.is_file():
+        raise ReleaseError(f"no licence text for body model {body_model!r} ({path.name} in {template_dir})")
+    return path.read_text(encoding="utf-8").strip()
+
+
+def size_category(n_rows: int) -> str:
+    for limit, name in _SIZE_CATEGORIES:
+        if n_rows < limit:
+            return name
+    return "n>1T"
+
+
+def _duration(seconds: float) -> str:
+    hours, rest = divmod(round(seconds), 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{hours} h {minutes:02d} min" if hours else f"{minutes} min {secs:02d} s"
+
+
+def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> dict[str, str]:
+    texts = _texts(config, template_dir)
+    optional = {
+        "usd": "subjects/<subject>/<session>.usdc   UsdSkel skeleton, animation and skinned mesh (metres, Y up)",
+        "bvh": "subjects/<subject>/<session>.bvh    skeleton animation (metres, Y up)",
+        "gltf": "subjects/<subject>/<session>.glb    skinned mesh with animation (glTF 2.0 binary)",
+        "video": "clips/<session>/mesh.mp4           the mesh-only video (H.264, no audio)",
+    }
+    if stats.waived:
+        waivers = "; ".join(f"`{s}`: {', '.join(c)}" for s, c in sorted(stats.waived.items()))
+        gate = (
+            f"**The steward waived checks for some subjects** ({waivers}), giving as reason: "
+            f"{stats.override_reason}. The manifest records every waiver."
+        )
+    else:
+        gate = "No check was waived."
+    license_extra = ""
+    if config.license == "other":
+        license_extra = "license_name: release-terms\nlicense_link: LICENSE.md"
+    ages = f"{min(stats.ages):.1f} to {max(stats.ages):.1f} years" if stats.ages else "not estimated"
+    return {
+        "pretty_name": config.dataset_name,
+        "version": config.version,
+        "license": config.license,
+        "license_extra": license_extra,
+        "body_model": stats.body_model,
+        "size_category": size_category(stats.n_frames),
+        "split": config.split,
+        "n_subjects": str(stats.n_subjects),
+        "n_sessions": str(stats.n_sessions),
+        "n_frames": f"{stats.n_frames:,}",
+        "duration": _duration(stats.seconds),
+        "fps_text": ", ".join(f"{f:g}" for f in stats.fps) or "-",
+        "age_text": ages,
+        "optional_files": "\n".join(optional[f] for f in stats.formats if f in optional),
+        "phenotype_labels": ", ".join(stats.phenotype_labels),
+        "n_bones": str(len(stats.pose_bones)),
+        "pose_bones": ", ".join(stats.pose_bones),
+        "n_keypoints": str(len(stats.keypoint_names)),
+        "loading_example": LOADING_EXAMPLE,
+        "mesh_note": "" if stats.body_model in FREE_BODY_MODELS else " (this needs the licensed model files)",
+        "body_model_licence": licence_text(stats.body_model, template_dir),
+        "gate_text": gate,
+        **texts,
+    }
+
+
+def render_card(config: PackageConfig, stats: ReleaseStats, template_dir: Path = TEMPLATE_DIR) -> str:
+    """The dataset card, ``README.md``."""
+    template = string.Template((template_dir / CARD_TEMPLATE).read_text(encoding="utf-8"))
+    return template.substitute(_context(config, stats, template_dir))
+
+
+def render_licence(config: PackageConfig, stats: ReleaseStats, template_dir: Path = TEMPLATE_DIR) -> str:
+    """``LICENSE.md``."""
+    template = string.Template((template_dir / LICENSE_TEMPLATE).read_text(encoding="utf-8"))
+    return template.substitute(_context(config, stats, template_dir))
+
+
+def _fill(node: Any, values: dict[str, str]) -> Any:
+    """Substitute ``${key}`` in every string of a JSON tree (values are never re-parsed)."""
+    if isinstance(node, str):
+        return string.Template(node).substitute(values)
+    if isinstance(node, list):
+        return [_fill(v, values) for v in node]
+    if isinstance(node, dict):
+        return {k: _fill(v, values) for k, v in node.items()}
+    return node
+
+
+# Croissant data types of the frame columns (arrays are repeated floats).
+_COLUMN_TYPES: tuple[tuple[str, str, bool, str], ...] = (
+    ("subject_id", "sc:Text", False, "pseudonymous subject id"),
+    ("session_id", "sc:Text", False, "pseudonymous session id"),
+    ("frame", "sc:Integer", False, "frame index in the clip"),
+    ("time_s", "sc:Float", False, "seconds from the clip start"),
+    ("body_model", "sc:Text", False, "body model of the parameters"),
+    ("phenotype", "sc:Float", True, "body-model shape parameters"),
+    ("global_orient", "sc:Float", True, "axis-angle of the body, radians, camera frame"),
+    ("transl", "sc:Float", True, "translation, metres, camera frame"),
+    ("body_pose", "sc:Float", True, "axis-angle per posed bone (bones x 3), radians"),
+    ("joints3d", "sc:Float", True, "3D keypoints (keypoints x 3), metres, camera frame"),
+    ("keypoints2d", "sc:Float", True, "2D keypoints (keypoints x 3): x px, y px, confidence"),
+    ("has_keypoints", "sc:Boolean", False, "the subject was detected in the frame"),
+    ("observed", "sc:Boolean", False, "False where the frame was interpolated"),
+    ("reprojection_error_px", "sc:Float", False, "mean 2D reprojection error, pixels"),
+    ("fx", "sc:Float", False, "focal length, pixels"),
+    ("fy", "sc:Float", False, "focal length, pixels"),
+    ("cx", "sc:Float", False, "principal point, pixels"),
+    ("cy", "sc:Float", False, "principal point, pixels"),
+    ("image_width", "sc:Integer", False, "pixels"),
+    ("image_height", "sc:Integer", False, "pixels"),
+)
+
+
+def render_croissant(
+    config: PackageConfig,
+    stats: ReleaseStats,
+    shards: list[FileEntry],
+    template_dir: Path = TEMPLATE_DIR,
+) -> dict[str, Any]:
+    """Croissant JSON-LD of the release: the template's metadata, the shards and their columns."""
+    context = _context(config, stats, template_dir)
+    licence_url = (
+        f"https://spdx.org/licenses/{config.license.upper()}.html" if config.license != "other" else "LICENSE.md"
+    )
+    values = {
+        "name": config.dataset_name,
+        "version": config.version,
+        "license_url": licence_url,
+        "url": f"https://huggingface.co/datasets/{config.dataset_name}",
+        **{k: context[k] for k in ("body_model", *_RAI_KEYS)},
+    }
+    document = _fill(json.loads((template_dir / CROISSANT_TEMPLATE).read_text(encoding="utf-8")), values)
+    distribution = [
+        {
+            "@type": "cr:FileObject",
+            "@id": entry.path,
+            "name": entry.path,
+            "contentUrl": entry.path,
+            "contentSize": f"{entry.size} B",
+            "encodingFormat": "application/x-parquet",
+            "sha256": entry.sha256,
+        }
+        for entry in shards
+    ]
+    distribution.append({
+        "@type": "cr:FileSet",
+        "@id": "parquet-shards",
+        "name": "parquet-shards",
+        "description": "the frame table, one row per frame (the FileObjects above)",
+        "encodingFormat": "application/x-parquet",
+        "includes": f"data/{config.split}-*.parquet",
+    })
+    fields = []
+    for name, kind, repeated, description in _COLUMN_TYPES:
+        field: dict[str, Any] = {
+            "@type": "cr:Field",
+            "@id": f"frames/{name}",
+            "name": name,
+            "description": description,
+            "dataType": kind,
+            "source": {"fileSet": {"@id": "parquet-shards"}, "extract": {"column": name}},
+        }
+        if repeated:
+            field["repeated"] = True
+        fields.append(field)
+    document["distribution"] = distribution
+    document["recordSet"] = [{
+        "@type": "cr:RecordSet",
+        "@id": "frames",
+        "name": "frames",
+        "description": "one record per frame of every released session",
+        "field": fields,
+    }]
+    return document
+
+
+def croissant_problems(path: Path) -> list[str]:
+    """mlcroissant's validation findings on a Croissant file (errors only)."""
+    import mlcroissant
+
+    try:
+        mlcroissant.Dataset(jsonld=str(path))
+    except mlcroissant.ValidationError as exc:
+        return [f"{path.name}: Croissant: {line}" for line in str(exc).splitlines() if line.strip()]
+    except (OSError, ValueError) as exc:
+        return [f"{path.name}: Croissant: {exc}"]
+    return []

@@ -1,0 +1,348 @@
+"""Who each track is: a roster of subjects, per-clip overrides, and proposals from apparent age.
+
+Every track ends in a :class:`~anonymizer.core.records.TrackRole`; packaging releases only a
+track that is a confirmed, consented child (:func:`releasable`).
+
+**Roster** (one per study; CSV with a header row, or TOML with one ``[[subject]]`` table each):
+
+=============  ===========================================================================
+``label``      the steward's code for the subject (``C01``); never written to any output
+``role``       ``child``, ``adult`` or ``other``
+``age_months`` age at the session, whole months (optional)
+``sex``        ``f``, ``m`` or ``x`` (optional)
+``height_cm``  measured standing height (optional)
+``consent``    ``yes``/``no`` (``true``/``false``, ``1``/``0``): consent to release
+=============  ===========================================================================
+
+**Override** (one per clip, ``<overrides_dir>/<clip_id>.toml``, written by the steward after
+looking at the tracks; :func:`override_template` drafts one)::
+
+    clip = "<clip_id>"          # optional; checked when given
+    [[track]]
+    id = 0
+    subject = "C01"             # a roster label: role and consent come from the roster
+    [[track]]
+    id = 2
+    role = "adult"              # or a role alone (an unlisted adult, a robot, a poster: "other")
+
+How a track gets its role, first rule that applies:
+
+1. the override names it: basis ``override``, confirmed; consent only from a roster subject;
+2. the roster has exactly one subject whose age (within ``roster_age_tolerance_years``) and
+   measured height (within ``roster_height_tolerance_m``) fit the track, and that subject fits
+   no other track: basis ``roster``. An adult or other is confirmed (leaving someone out is
+   safe); a child is not: two children of one age look alike to the pipeline, and releasing the
+   wrong one would breach consent, so a child needs the override;
+3. otherwise a proposal from the apparent age (adult from ``adult_min_age_years``) or, without
+   one, the standing height (adult from ``adult_min_height_m``): basis ``proposed``, unconfirmed;
+4. with neither: ``unassigned``, basis ``none``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from anonymizer.core.errors import InputError
+from anonymizer.core.records import Role, RoleBasis, TrackRole
+from anonymizer.track.config import RolesConfig
+
+_TRUE = {"yes", "y", "true", "1"}
+_FALSE = {"no", "n", "false", "0", ""}
+ROSTER_COLUMNS = ("label", "role", "age_months", "sex", "height_cm", "consent")
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class RosterSubject(_Frozen):
+    label: str = Field(min_length=1)
+    role: Literal[Role.CHILD, Role.ADULT, Role.OTHER]
+    age_months: int | None = Field(None, ge=0, le=1500)
+    sex: Literal["f", "m", "x"] | None = None
+    height_cm: float | None = Field(None, gt=20, lt=260)
+    consent: bool = False
+
+    @property
+    def age_years(self) -> float | None:
+        return None if self.age_months is None else self.age_months / 12.0
+
+
+class Roster(_Frozen):
+    subjects: list[RosterSubject]
+
+    def get(self, label: str) -> RosterSubject | None:
+        return next((s for s in self.subjects if s.label == label), None)
+
+
+class TrackOverride(_Frozen):
+    id: int = Field(ge=0)
+    subject: str | None = Field(None, min_length=1)
+    role: Literal[Role.CHILD, Role.ADULT, Role.OTHER] | None = None
+
+
+class ClipOverrides(_Frozen):
+    clip: str | None = None
+    track: list[TrackOverride] = Field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TrackEvidence:
+    """What the pipeline knows of one track when roles are given."""
+
+    track_id: int
+    subject_id: str
+    apparent_age_years: float | None = None  # from the fitted body model
+    height_m: float | None = None  # fitted standing height
+
+
+@dataclass(frozen=True)
+class RoleDecision:
+    """A track's role, and the roster label behind it: the label is the steward's private
+    knowledge and must never reach an output (keep it beside the pseudonym map)."""
+
+    role: TrackRole
+    label: str | None
+
+
+def _problems(exc: ValidationError, prefix: str) -> list[str]:
+    return [f"{prefix}{'.'.join(str(p) for p in issue['loc'])}: {issue['msg']}" for issue in exc.errors()]
+
+
+def _bool(value: Any) -> Any:
+    if isinstance(value, str):
+        lowered = value.strip().lower()
+        if lowered in _TRUE:
+            return True
+        if lowered in _FALSE:
+            return False
+    return value
+
+
+def _clean_row(row: dict[str, Any]) -> dict[str, Any]:
+    cleaned = {k.strip() if isinstance(k, str) else k: (v.strip() if isinstance(v, str) else v) for k, v in row.items()}
+    for key in ("age_months", "height_cm", "sex"):
+        if cleaned.get(key) == "":
+            cleaned[key] = None
+    if isinstance(cleaned.get("sex"), str):
+        cleaned["sex"] = cleaned["sex"].lower()
+    if isinstance(cleaned.get("role"), str):
+        cleaned["role"] = cleaned["role"].lower()
+    if "consent" in cleaned:
+        cleaned["consent"] = _bool(cleaned["consent"])
+    return cleaned
+
+
+def load_roster(path: str | Path) -> Roster:
+    """Read a CSV or TOML roster (by suffix); every problem is reported with its row and field.
+
+    Raises:
+        InputError: unreadable, malformed, or a duplicate label.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".csv", ".toml"):
+        raise InputError(path, "a roster is a .csv or .toml file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise InputError(path, f"cannot read the roster ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise InputError(path, "the roster is not UTF-8 text") from exc
+    problems: list[str] = []
+    if path.suffix.lower() == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(path, f"not valid TOML ({exc})") from exc
+        rows = data.get("subject")
+        if not isinstance(rows, list) or set(data) - {"subject"}:
+            raise InputError(path, "a TOML roster holds only [[subject]] tables")
+        where = [f"subject[{i}]." for i in range(len(rows))]
+    else:
+        reader = csv.DictReader(io.StringIO(text))
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        unknown = sorted(set(header) - set(ROSTER_COLUMNS))
+        if "label" not in header or "role" not in header or unknown:
+            raise InputError(path, f"the header must name label and role and only {', '.join(ROSTER_COLUMNS)}" + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
+        rows = list(reader)
+        where = [f"row {i + 2} " for i in range(len(rows))]
+    subjects = []
+    for prefix, row in zip(where, rows):
+        if not isinstance(row, dict):
+            problems.append(f"{prefix}: expected a table")
+            continue
+        try:
+            subjects.append(RosterSubject.model_validate(_clean_row(row)))
+        except ValidationError as exc:
+            problems.extend(_problems(exc, prefix))
+    labels = [str(row.get("label", "")).strip() for row in rows if isinstance(row, dict)]
+    problems.extend(f"label {label!r} appears more than once" for label in sorted({l for l in labels if labels.count(l) > 1}))
+    if problems:
+        raise InputError(path, "; ".join(problems))
+    return Roster(subjects=subjects)
+
+
+def overrides_path(overrides_dir: Path, clip_id: str) -> Path:
+    return Path(overrides_dir) / f"{clip_id}.toml"
+
+
+def load_overrides(path: str | Path, clip_id: str | None = None) -> ClipOverrides:
+    """Read one clip's override file.
+
+    Raises:
+        InputError: unreadable or malformed, a track named twice, an entry with both or neither
+            of ``subject`` and ``role``, or ``clip`` naming another clip.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(path, f"cannot read the override file ({exc.strerror or exc})") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid TOML ({exc})") from exc
+    try:
+        overrides = ClipOverrides.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(path, "; ".join(_problems(exc, ""))) from exc
+    problems = []
+    if clip_id is not None and overrides.clip is not None and overrides.clip != clip_id:
+        problems.append(f"clip: names {overrides.clip!r}, the file is for {clip_id!r}")
+    ids = [t.id for t in overrides.track]
+    problems.extend(f"track {i} is named more than once" for i in sorted({i for i in ids if ids.count(i) > 1}))
+    for index, entry in enumerate(overrides.track):
+        if (entry.subject is None) == (entry.role is None):
+            problems.append(f"track[{index}]: give exactly one of subject and role")
+    if problems:
+        raise InputError(path, "; ".join(problems))
+    return overrides
+
+
+def propose_role(evidence: TrackEvidence, config: RolesConfig) -> Role:
+    """Child or adult from apparent age, else height; unassigned with neither."""
+    if evidence.apparent_age_years is not None:
+        return Role.ADULT if evidence.apparent_age_years >= config.adult_min_age_years else Role.CHILD
+    if evidence.height_m is not None:
+        return Role.ADULT if evidence.height_m >= config.adult_min_height_m else Role.CHILD
+    return Role.UNASSIGNED
+
+
+def _fits(subject: RosterSubject, evidence: TrackEvidence, config: RolesConfig) -> bool:
+    checked = False
+    if subject.age_years is not None and evidence.apparent_age_years is not None:
+        if abs(subject.age_years - evidence.apparent_age_years) > config.roster_age_tolerance_years:
+            return False
+        checked = True
+    if subject.height_cm is not None and evidence.height_m is not None:
+        if abs(subject.height_cm / 100.0 - evidence.height_m) > config.roster_height_tolerance_m:
+            return False
+        checked = True
+    return checked
+
+
+def assign_roles(
+    evidence: Sequence[TrackEvidence],
+    config: RolesConfig,
+    roster: Roster | None = None,
+    overrides: ClipOverrides | None = None,
+    *,
+    overrides_file: Path | None = None,
+) -> list[RoleDecision]:
+    """A role for every track, by the rules of the module docstring, in ``evidence`` order.
+
+    Raises:
+        InputError: the override names a track the clip lacks or a label the roster lacks
+            (``overrides_file`` is the file named in the message).
+    """
+    by_track = {e.track_id: e for e in evidence}
+    decided: dict[int, RoleDecision] = {}
+    problems = []
+    for entry in overrides.track if overrides else []:
+        if entry.id not in by_track:
+            problems.append(f"track {entry.id} is not a track of this clip (tracks: {sorted(by_track)})")
+            continue
+        track = by_track[entry.id]
+        if entry.subject is not None:
+            subject = roster.get(entry.subject) if roster else None
+            if subject is None:
+                problems.append(f"track {entry.id}: subject {entry.subject!r} is not in the roster")
+                continue
+            role, consented, label = subject.role, subject.consent, subject.label
+        else:
+            role, consented, label = entry.role, False, None
+        decided[entry.id] = RoleDecision(
+            TrackRole(track_id=entry.id, subject_id=track.subject_id, role=role, basis=RoleBasis.OVERRIDE, confirmed=True, consented=consented, apparent_age_years=track.apparent_age_years),
+            label,
+        )
+    if problems:
+        raise InputError(overrides_file or "override file", "; ".join(problems))
+    if roster is not None:
+        open_tracks = [e for e in evidence if e.track_id not in decided]
+        taken = {d.label for d in decided.values() if d.label}
+        free = [s for s in roster.subjects if s.label not in taken]
+        fits = {e.track_id: [s for s in free if _fits(s, e, config)] for e in open_tracks}
+        for track in open_tracks:
+            candidates = fits[track.track_id]
+            if len(candidates) != 1:
+                continue
+            subject = candidates[0]
+            if sum(subject in c for c in fits.values()) != 1:
+                continue
+            confirmed = subject.role != Role.CHILD
+            decided[track.track_id] = RoleDecision(
+                TrackRole(track_id=track.track_id, subject_id=track.subject_id, role=subject.role, basis=RoleBasis.ROSTER, confirmed=confirmed, consented=subject.consent and confirmed, apparent_age_years=track.apparent_age_years),
+                subject.label,
+            )
+    out = []
+    for track in evidence:
+        if track.track_id not in decided:
+            role = propose_role(track, config)
+            basis = RoleBasis.NONE if role == Role.UNASSIGNED else RoleBasis.PROPOSED
+            decided[track.track_id] = RoleDecision(
+                TrackRole(track_id=track.track_id, subject_id=track.subject_id, role=role, basis=basis, confirmed=False, consented=False, apparent_age_years=track.apparent_age_years),
+                None,
+            )
+        out.append(decided[track.track_id])
+    return out
+
+
+def releasable(role: TrackRole) -> bool:
+    """Only a confirmed, consented child is released."""
+    return role.role == Role.CHILD and role.confirmed and role.consented
+
+
+def needs_steward(roles: Sequence[TrackRole]) -> list[TrackRole]:
+    """Tracks a steward must look at: unconfirmed or unassigned (for the audit report)."""
+    return [r for r in roles if not r.confirmed or r.role == Role.UNASSIGNED]
+
+
+def override_template(clip_id: str, roles: Sequence[TrackRole]) -> str:
+    """A draft override file for a clip, one entry per track, for the steward to edit.
+
+    Confirmed roles are written as they stand; every other entry is commented out, so that
+    nothing is confirmed until the steward has looked and uncommented it.
+    """
+    lines = [f'clip = "{clip_id}"', ""]
+    for role in roles:
+        age = f", apparent age {role.apparent_age_years:.1f} y" if role.apparent_age_years is not None else ""
+        state = "confirmed" if role.confirmed else "unconfirmed"
+        lines.append(f"# track {role.track_id}: {role.role.value} ({role.basis.value}, {state}{age})")
+        entry = ["[[track]]", f"id = {role.track_id}", f'role = "{role.role.value}"  # or: subject = "<roster label>"']
+        if not role.confirmed or role.role == Role.UNASSIGNED:
+            entry = ["# " + line for line in entry]
+        lines += entry + [""]
+    return "\n".join(lines)
+
+
+def load_clip_overrides(overrides_dir: Path | None, clip_id: str) -> ClipOverrides | None:
+    """The override file of one clip in the steward's folder, or None when it has none."""
+    if overrides_dir is None:
+        return None
+    path = overrides_path(Path(overrides_dir), clip_id)
+    return load_overrides(path, clip_id) if path.is_file() else None

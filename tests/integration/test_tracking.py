@@ -1,0 +1,130 @@
+"""Two anny children cross paths in front of an adult: detection and tracking against ground truth.
+
+The clip (4 s, 25 fps, 640 x 480) is rendered with :mod:`anonymizer.detect.synthetic`: a
+6-year-old walks right in front, an 8-year-old walks left behind, and they cross mid-clip; the
+6-year-old then passes in front of an adult who shuffles left at the back. Frames go through the
+default MediaPipe multi-person detector and the tracker, then are scored with ``motmetrics``,
+matching a tracked person to a true one by keypoints (OKS >= 0.5, as pose-tracking benchmarks
+do), flagged observations included: they are tracked, only kept out of the fit.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from anonymizer.core.records import FrameDetections
+from anonymizer.detect.similarity import box_iou, oks
+from anonymizer.track.clip import TrackFlag, track_clip, tracked_frames
+from anonymizer.track.config import TrackConfig
+
+pytestmark = pytest.mark.slow
+
+N_FRAMES = 100
+MIN_OKS = 0.5
+# A true person counts (can be missed) when this much of them shows; "found" is scored where
+# more than half shows.
+COUNTED_VISIBLE = 0.2
+FOUND_VISIBLE = 0.5
+
+
+@pytest.fixture(scope="module")
+def clip():
+    from anonymizer.detect.config import MediaPipeConfig
+    from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
+    from anonymizer.detect.synthetic import SceneSynth, Walker
+
+    walkers = [
+        Walker(age_years=6.0, start=(-1.7, 3.6), velocity=(0.85, 0.0), yaw_deg=60, gait_hz=1.7, seed=1),
+        Walker(age_years=8.0, start=(1.7, 4.3), velocity=(-0.85, 0.0), yaw_deg=-60, gait_hz=1.6, gender=0.9, seed=2),
+        Walker(age_years=35.0, start=(2.2, 5.6), velocity=(-0.15, 0.0), yaw_deg=-20, gait_hz=0.8, gender=0.2, seed=3),
+    ]
+    truth, detections = [], []
+    with SceneSynth(walkers, fps=25.0) as synth, MediaPipePoseDetector(MediaPipeConfig()) as detector:
+        for frame in synth.frames(N_FRAMES):
+            truth.append(frame.people)
+            detections.append(FrameDetections(frame=frame.index, persons=detector.detect(frame.image)))
+    result = track_clip(detections, TrackConfig())
+    return {"truth": truth, "detections": detections, "result": result, "tracked": list(tracked_frames(detections, result, include_flagged=True))}
+
+
+def _accumulate(clip):
+    import motmetrics
+
+    accumulator = motmetrics.MOTAccumulator(auto_id=False)
+    for people, tracked in zip(clip["truth"], clip["tracked"]):
+        shown = [p for p in people if p.visible_fraction > COUNTED_VISIBLE]
+        truth_points = np.array([np.column_stack([p.keypoints_px, np.ones(23)]) for p in shown]).reshape(-1, 23, 3)
+        area = np.array([(p.box[2] - p.box[0]) * (p.box[3] - p.box[1]) for p in shown])
+        found_points = np.array([t.person.keypoints for t in tracked.persons]).reshape(-1, 23, 3)
+        distance = np.full((len(shown), len(tracked.persons)), np.nan)
+        if len(shown) and len(tracked.persons):
+            distance = 1.0 - oks(truth_points, found_points, area)
+            distance[distance > 1.0 - MIN_OKS] = np.nan
+        accumulator.update([p.person for p in shown], [t.track_id for t in tracked.persons], distance, frameid=tracked.frame)
+    return accumulator
+
+
+def test_no_identity_switch_and_everyone_found(clip):
+    import motmetrics
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # motmetrics' pandas idioms warn under pandas 3
+        accumulator = _accumulate(clip)
+        metrics = motmetrics.metrics.create().compute(accumulator, metrics=["mota", "idf1", "num_switches", "num_misses", "num_false_positives"], name="crossing")
+    row = metrics.iloc[0]
+    print(f"\ncrossing clip: MOTA {row['mota']:.3f}  IDF1 {row['idf1']:.3f}  ID switches {int(row['num_switches'])}  misses {int(row['num_misses'])}  false positives {int(row['num_false_positives'])}")
+    assert int(row["num_switches"]) == 0
+    events = accumulator.mot_events
+    matched = events[events.Type.isin(["MATCH", "SWITCH"])]
+    for person in range(3):
+        ids = set(matched[matched.OId == person].HId)
+        assert len(ids) == 1, f"person {person} carried track ids {sorted(ids)}"
+        frames_shown = [t for t, people in enumerate(clip["truth"]) if people[person].visible_fraction > FOUND_VISIBLE]
+        found_in = set(matched[matched.OId == person].index.get_level_values(0))
+        share = np.mean([t in found_in for t in frames_shown])
+        print(f"person {person}: track {int(ids.pop())}, found in {share:.0%} of the {len(frames_shown)} frames it is more than half visible")
+        assert share >= 0.95
+    assert row["mota"] > 0.8 and row["idf1"] > 0.85
+
+
+def test_what_the_fit_gets_is_right_and_the_crossing_is_flagged(clip):
+    """Observations written for the fit are the right person's; those of the crossing are flagged."""
+    summary = clip["result"].summary
+    people_tracks = [t for t in summary.tracks if not t.is_fragment]
+    assert len(people_tracks) == 3 and all(t.first_frame <= 1 and t.last_frame == N_FRAMES - 1 for t in people_tracks)
+    # Which true person each track is: the one its observations match most often.
+    owner = {}
+    for track in people_tracks:
+        votes = np.zeros(3)
+        for people, tracked in zip(clip["truth"], clip["tracked"]):
+            for t in tracked.persons:
+                if t.track_id == track.track_id:
+                    votes[int(np.argmax(_oks_to_truth(people, t.person)))] += 1
+        owner[track.track_id] = int(np.argmax(votes))
+    assert sorted(owner.values()) == [0, 1, 2]
+    written = list(tracked_frames(clip["detections"], clip["result"]))
+    good = [(w.frame, p) for w in written for p in w.persons]
+    right = [_oks_to_truth(clip["truth"][frame], p.person)[owner[p.track_id]] >= MIN_OKS for frame, p in good]
+    print(f"\nobservations written for the fit: {len(good)}, right person's keypoints: {np.mean(right):.1%}")
+    assert np.mean(right) >= 0.97
+    for track in people_tracks:
+        flagged = {f.frame for f in track.flagged}
+        in_file = {w.frame for w in written for p in w.persons if p.track_id == track.track_id}
+        assert not flagged & in_file and len(in_file) == track.good_frames
+    # Frames where the children overlap most (true boxes IoU >= 0.6): both observations are flagged.
+    crossing = [t for t, people in enumerate(clip["truth"]) if box_iou(np.array([people[0].box]), np.array([people[1].box]))[0, 0] >= 0.6]
+    children = [tid for tid, person in owner.items() if person in (0, 1)]
+    overlap_flags = {(f.frame, t.track_id) for t in people_tracks for f in t.flagged if TrackFlag.OVERLAP in f.reasons}
+    seen_together = [t for t in crossing if all(any(p.track_id == c for p in clip["tracked"][t].persons) for c in children)]
+    print(f"crossing frames {crossing[0]}-{crossing[-1]}, both children detected in {len(seen_together)}")
+    assert crossing and all((t, c) in overlap_flags for t in seen_together for c in children)
+
+
+def _oks_to_truth(people, person) -> np.ndarray:
+    """(3,) OKS of one detection against each true person of its frame."""
+    truth = np.array([np.column_stack([p.keypoints_px, np.ones(23)]) for p in people])
+    area = np.array([(p.box[2] - p.box[0]) * (p.box[3] - p.box[1]) for p in people])
+    return oks(truth, np.array([person.keypoints]), area)[:, 0]

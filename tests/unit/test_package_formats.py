@@ -1,0 +1,266 @@
+"""Skeleton formats and the frame table against the body model itself.
+
+Every skeleton format is checked the way a downstream tool would read it, with code that shares
+nothing with the writer: UsdSkel skins the USD stage, an independent forward-kinematics pass
+reads the BVH, pygltflib reads the GLB and a plain linear-blend skinning reproduces the mesh;
+each must give anny's own vertices or joints. The Parquet shards are loaded by ``datasets``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from pxr import Usd, UsdGeom, UsdSkel
+from scipy.spatial.transform import Rotation
+
+from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
+from anonymizer.core.errors import StageError
+from anonymizer.package.bvh import SessionBvhWriter, read_bvh, verify_bvh
+from anonymizer.package.gltf import SessionGltfWriter, verify_glb
+from anonymizer.package.parquet_shard import SessionParquetWriter, reshard, shard_name, verify_parquet
+from anonymizer.package.rig import CV_TO_Y_UP, SkeletonRig
+from anonymizer.package.session import FrameBatch
+from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.package.usd_shard import SessionUsdWriter, skinned_points, validate_usd
+
+N_FRAMES = 40
+FPS = 25.0
+
+
+@pytest.fixture(scope="module")
+def body():
+    return AnnyBody(dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def info():
+    return synthetic_session(N_FRAMES, first_frame=2, fps=FPS)
+
+
+@pytest.fixture(scope="module")
+def rig(body, info):
+    return SkeletonRig.from_anny(body, info.phenotype, info.pose_bones)
+
+
+@pytest.fixture(scope="module")
+def frames(info) -> FrameBatch:
+    return next(synthetic_batches(info, batch_size=N_FRAMES))
+
+
+def _anny(body, info, frames, index: int) -> dict[str, np.ndarray]:
+    """anny's own vertices and bone poses of one frame (OpenCV camera frame)."""
+    pheno = torch.tensor([[info.phenotype[k] for k in PHENOTYPE_LABELS]], dtype=torch.float64)
+    args = [torch.tensor(getattr(frames, n)[index:index + 1]) for n in ("global_orient", "transl", "body_pose")]
+    verts = body(pheno, *args, vertices=True)["vertices"][0].numpy()
+    deltas = body._delta_transforms(*args)
+    _, poses = body._model.get_bone_transforms(deltas, body._rest(pheno)["rest_bone_poses"])
+    return {"vertices": verts, "poses": poses[0].numpy()}
+
+
+def _write(writer_type, path, info, batches, *args):
+    with writer_type(path, info, *args) as writer:
+        for batch in batches:
+            writer.write(batch)
+    return writer
+
+
+def test_rig_reproduces_anny_forward_kinematics_and_skinning(body, info, rig, frames):
+    local = rig.local_transforms(frames.global_orient[:3], frames.transl[:3], frames.body_pose[:3])
+    world = rig.world_transforms(local)
+    verts = rig.skin(world)
+    for i in range(3):
+        expected = _anny(body, info, frames, i)
+        np.testing.assert_allclose(world[i], expected["poses"], atol=1e-10)
+        np.testing.assert_allclose(verts[i], expected["vertices"], atol=1e-10)
+    # Bones the fit does not pose keep their reference local transform in every frame.
+    still = np.setdiff1d(np.arange(rig.n_joints), rig.animated)
+    parent = world[:, rig.parents[still]]
+    np.testing.assert_allclose(np.linalg.inv(parent) @ world[:, still], np.broadcast_to(rig.reference_local[still], parent.shape), atol=1e-10)
+
+
+def test_rig_refuses_bones_the_body_model_lacks(body, info):
+    with pytest.raises(StageError, match="not bones"):
+        SkeletonRig.from_anny(body, info.phenotype, ("tail",))
+
+
+def test_usdskel_shard_skins_to_the_body_model(tmp_path, body, info, rig, frames):
+    path = tmp_path / "session.usdc"
+    writer = _write(SessionUsdWriter, path, info, synthetic_batches(info, batch_size=16), rig)
+    assert writer.entry.size == path.stat().st_size
+    assert validate_usd(path) == []
+    stage = Usd.Stage.Open(str(path))
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0 and UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    assert stage.GetTimeCodesPerSecond() == FPS
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (2, 2 + N_FRAMES - 1)
+    animation = UsdSkel.Animation(stage.GetPrimAtPath("/Subject/Motion"))
+    assert len(animation.GetJointsAttr().Get()) == len(info.pose_bones) + 1
+    assert animation.GetRotationsAttr().GetNumTimeSamples() == N_FRAMES
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Subject/Body"))
+    assert mesh.GetPointsAttr().GetNumTimeSamples() == 0  # the mesh is stored once
+    for index in (0, 17, N_FRAMES - 1):
+        expected = _anny(body, info, frames, index)["vertices"] @ CV_TO_Y_UP[:3, :3].T
+        np.testing.assert_allclose(skinned_points(path, 2 + index), expected, atol=2e-5)
+
+
+def test_usdskel_costs_well_under_a_kilobyte_per_frame(tmp_path, info, rig):
+    short, long = with_ids(synthetic_session(50), "s1", "c1"), with_ids(synthetic_session(550), "s1", "c2")
+    sizes = []
+    for session in (short, long):
+        path = tmp_path / f"{session.session_id}.usdc"
+        _write(SessionUsdWriter, path, session, synthetic_batches(session), rig)
+        sizes.append(path.stat().st_size)
+    per_frame = (sizes[1] - sizes[0]) / 500
+    assert 100 < per_frame < 1000, per_frame
+
+
+def test_validate_usd_reports_problems(tmp_path):
+    assert validate_usd(tmp_path / "absent.usdc") == [f"{tmp_path / 'absent.usdc'}: missing"]
+    garbage = tmp_path / "garbage.usda"
+    garbage.write_text("#usda 1.0\n(\n  this is not usd\n")
+    assert any("cannot open" in p or "garbage" in p for p in validate_usd(garbage))
+    stage = Usd.Stage.CreateNew(str(tmp_path / "bare.usda"))
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.GetRootLayer().Save()
+    problems = validate_usd(tmp_path / "bare.usda")
+    assert any("no default prim" in p for p in problems) and any("SkelRoot" in p for p in problems)
+
+
+def _bvh_forward_kinematics(data, row: np.ndarray) -> np.ndarray:
+    """Joint positions of one BVH frame, by the BVH rules alone."""
+    positions = np.zeros((len(data.names), 3))
+    rotations = [np.eye(3)] * len(data.names)
+    column = 0
+    for j, channels in enumerate(data.channels):
+        values = row[column:column + len(channels)]
+        column += len(channels)
+        rotation, offset = np.eye(3), data.offsets[j].copy()
+        for name, value in zip(channels, values):
+            if name.endswith("position"):
+                offset["XYZ".index(name[0])] = value
+            else:
+                rotation = rotation @ Rotation.from_euler(name[0].lower(), value, degrees=True).as_matrix()
+        parent = data.parents[j]
+        if parent < 0:
+            rotations[j], positions[j] = rotation, offset
+        else:
+            rotations[j] = rotations[parent] @ rotation
+            positions[j] = positions[parent] + rotations[parent] @ data.offsets[j]
+    return positions
+
+
+def test_bvh_replays_the_body_models_joints(tmp_path, body, info, rig, frames):
+    path = tmp_path / "session.bvh"
+    _write(SessionBvhWriter, path, info, synthetic_batches(info, batch_size=16), rig)
+    data = read_bvh(path)
+    assert data.names[0] == "root" and set(data.names[1:]) == set(info.pose_bones)
+    assert data.motion.shape == (N_FRAMES, 6 + 3 * len(info.pose_bones))
+    assert data.frame_time == pytest.approx(1 / FPS)
+    index_of = {name: j for j, name in enumerate(rig.joint_names)}
+    for index in (0, 23):
+        poses = _anny(body, info, frames, index)["poses"]
+        expected = np.array([poses[index_of[n], :3, 3] for n in data.names]) @ CV_TO_Y_UP[:3, :3].T
+        np.testing.assert_allclose(_bvh_forward_kinematics(data, data.motion[index]), expected, atol=5e-6)
+    assert verify_bvh(path, N_FRAMES) == []
+    assert "frames" in verify_bvh(path, N_FRAMES + 1)[0]
+    text = path.read_text()
+    path.write_text(text.replace("CHANNELS 3", "CHANNELS 2", 1))
+    assert "invalid BVH" in verify_bvh(path)[0]
+
+
+def test_gltf_skins_to_the_body_model(tmp_path, body, info, rig, frames):
+    import pygltflib
+
+    path = tmp_path / "session.glb"
+    _write(SessionGltfWriter, path, info, synthetic_batches(info, batch_size=16), rig)
+    assert verify_glb(path, N_FRAMES) == []
+    assert not list(tmp_path.glob("*.parts"))
+    gltf = pygltflib.GLTF2().load(str(path))
+    blob = gltf.binary_blob()
+
+    def accessor(index):
+        acc = gltf.accessors[index]
+        view = gltf.bufferViews[acc.bufferView]
+        dtype = {5126: np.float32, 5123: np.uint16, 5125: np.uint32}[acc.componentType]
+        width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
+        return np.frombuffer(blob, dtype, acc.count * width, (view.byteOffset or 0) + (acc.byteOffset or 0)).reshape(acc.count, width)
+
+    index = 31
+    trs = {i: [np.array(n.translation or [0.0] * 3), np.array(n.rotation or [0.0, 0.0, 0.0, 1.0])] for i, n in enumerate(gltf.nodes)}
+    animation = gltf.animations[0]
+    times = accessor(animation.samplers[0].input)[:, 0]
+    assert times[index] == pytest.approx((2 + index) / FPS)
+    for channel in animation.channels:
+        value = accessor(animation.samplers[channel.sampler].output)[index]
+        trs[channel.target.node][0 if channel.target.path == "translation" else 1] = value
+    parents = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
+
+    def world(i):
+        local = np.eye(4)
+        local[:3, :3] = Rotation.from_quat(trs[i][1]).as_matrix()
+        local[:3, 3] = trs[i][0]
+        return local if i not in parents else world(parents[i]) @ local
+
+    skin = gltf.skins[0]
+    inverse_bind = accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
+    joints = np.array([world(j) @ inverse_bind[k] for k, j in enumerate(skin.joints)])
+    attributes = gltf.meshes[0].primitives[0].attributes
+    rest = accessor(attributes.POSITION).astype(np.float64)
+    skinned = np.zeros_like(rest)
+    for s in range(3):
+        ids = accessor(getattr(attributes, f"JOINTS_{s}")).astype(int)
+        weights = accessor(getattr(attributes, f"WEIGHTS_{s}")).astype(np.float64)
+        for c in range(4):
+            m = joints[ids[:, c]]
+            skinned += weights[:, c:c + 1] * (np.einsum("vij,vj->vi", m[:, :3, :3], rest) + m[:, :3, 3])
+    expected = _anny(body, info, frames, index)["vertices"] @ CV_TO_Y_UP[:3, :3].T
+    np.testing.assert_allclose(skinned, expected, atol=2e-5)
+
+
+def test_verify_glb_finds_structural_damage(tmp_path, info, rig):
+    path = tmp_path / "session.glb"
+    _write(SessionGltfWriter, path, info, synthetic_batches(info), rig)
+    data = bytearray(path.read_bytes())
+    data[8] ^= 0x01  # the total length in the header
+    path.write_bytes(data)
+    assert "invalid GLB" in verify_glb(path)[0]
+
+
+def test_parquet_shards_load_with_datasets(tmp_path):
+    import datasets
+
+    sessions = [with_ids(synthetic_session(n), f"s{k}", f"c{k}") for k, n in enumerate((30, 50, 25))]
+    parts = []
+    for k, session in enumerate(sessions):
+        part = tmp_path / "parts" / f"{k}.parquet"
+        _write(SessionParquetWriter, part, session, synthetic_batches(session, batch_size=8, seed=k))
+        parts.append(part)
+    shards = reshard(parts, tmp_path / "release" / "data", rows_per_shard=40)
+    assert [p.name for p in shards] == [shard_name("train", k, 3) for k in range(3)] == [
+        "train-00000-of-00003.parquet", "train-00001-of-00003.parquet", "train-00002-of-00003.parquet",
+    ]
+    assert [pq.ParquetFile(str(p)).metadata.num_rows for p in shards] == [40, 40, 25]
+    assert all(verify_parquet(p) == [] for p in shards)
+
+    loaded = datasets.load_dataset(
+        "parquet", data_files={"train": str(tmp_path / "release" / "data" / "train-*.parquet")},
+        cache_dir=str(tmp_path / "hf-cache"),
+    )["train"]
+    assert loaded.num_rows == 105
+    assert loaded.features["body_pose"].length == len(sessions[0].pose_bones)
+    rows = loaded.with_format("numpy")[30:35]
+    expected = next(synthetic_batches(sessions[1], batch_size=5, seed=1))
+    assert list(rows["subject_id"]) == ["s1"] * 5
+    np.testing.assert_array_equal(rows["body_pose"], expected.body_pose.astype(np.float32))
+    np.testing.assert_array_equal(rows["frame"], expected.frame)
+
+
+def test_parquet_page_checksums_catch_a_flipped_byte(tmp_path):
+    session = synthetic_session(200)
+    path = tmp_path / "part.parquet"
+    _write(SessionParquetWriter, path, session, synthetic_batches(session))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0x10  # inside a data page
+    path.write_bytes(data)
+    assert verify_parquet(path) != []

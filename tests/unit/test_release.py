@@ -1,0 +1,312 @@
+"""A whole release: layout, manifest, card, Croissant, verification, and the loader on top of it."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import anonymizer.release
+from anonymizer.package.assemble import packaged_sessions
+from anonymizer.package.card import ReleaseStats, render_card
+from anonymizer.package.config import PackageConfig
+from anonymizer.package.errors import ReleaseError
+from anonymizer.package.release import build_release, verify_release
+from anonymizer.package.stage import write_session
+from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.pipeline.schemas import validate_record
+
+REPO = Path(__file__).resolve().parents[2]
+SESSIONS = (("s0000000000000aaa", "c00000000000000a1", 40), ("s0000000000000aaa", "c00000000000000a2", 25), ("s0000000000000bbb", "c00000000000000b1", 30))
+CONFIG = PackageConfig(dataset_name="kids-motion", version="1.2.0", parquet_rows_per_shard=60)
+
+
+def _session_infos():
+    return [with_ids(synthetic_session(n, first_frame=5 * k), s, c) for k, (s, c, n) in enumerate(SESSIONS)]
+
+
+def _build(root: Path, config: PackageConfig = CONFIG, build: str = "build-1") -> Path:
+    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.package.rig import SkeletonRig
+
+    body = AnnyBody(dtype=torch.float64)
+    sessions = []
+    for k, info in enumerate(_session_infos()):
+        work = root / "work" / f"package-{k}"
+        rig = SkeletonRig.from_anny(body, info.phenotype, info.pose_bones)
+        write_session(info, synthetic_batches(info, batch_size=16, seed=k), work, config, rig)
+        sessions.extend(packaged_sessions(work, {}))
+    release = build_release(config, sessions, root / "release", build=build)
+    assert release is not None
+    return release
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    return _build(tmp_path_factory.mktemp("release"))
+
+
+@pytest.fixture
+def release(built, tmp_path) -> Path:
+    """A private copy the test may damage."""
+    copy = tmp_path / "kids-motion" / "1.2.0"
+    shutil.copytree(built, copy)
+    return copy
+
+
+def _manifest(release: Path) -> dict:
+    return json.loads((release / "manifest.json").read_text())
+
+
+# --- layout, manifest, documents ------------------------------------------------------------
+
+
+def test_layout_and_manifest(built):
+    assert built.parts[-2:] == ("kids-motion", "1.2.0")
+    files = {p.relative_to(built).as_posix() for p in built.rglob("*") if p.is_file()}
+    manifest = _manifest(built)
+    assert {e["path"] for e in manifest["files"]} == files - {"manifest.json"}
+    assert {"README.md", "LICENSE.md", "croissant.json"} <= files
+    assert {f"data/train-0000{k}-of-00002.parquet" for k in range(2)} <= files
+    for subject, session, _ in SESSIONS:
+        for suffix in (".mcap", ".usdc", ".bvh", ".glb"):
+            assert f"subjects/{subject}/{session}{suffix}" in files
+        assert f"subjects/{subject}/subject.json" in files
+    assert manifest["subjects"] == sorted({s for s, _, _ in SESSIONS})
+    assert manifest["frames"] == sum(n for _, _, n in SESSIONS)
+    assert manifest["body_model"] == "anny" and manifest["license"] == "other"
+    assert validate_record("release-manifest", manifest, REPO / "schemas") == []
+    assert not any(re.search(r"20\d\d-\d\d-\d\d", (built / f).read_text(errors="ignore")) for f in files if not f.endswith((".parquet", ".mcap", ".usdc", ".glb")))
+
+
+def test_release_verifies(built):
+    assert verify_release(built) == []
+    assert verify_release(built.parents[1]) == []  # the run's release root holds <name>/<version>/
+
+
+def test_dataset_card_front_matter_and_licence(built):
+    text = (built / "README.md").read_text()
+    front = yaml.safe_load(text.split("---\n")[1])
+    assert front["license"] == "other" and front["license_link"] == "LICENSE.md"
+    assert front["configs"][0]["data_files"][0] == {"split": "train", "path": "data/train-*.parquet"}
+    assert front["size_categories"] == ["n<1K"] and "anny" in front["tags"]
+    assert "CC0-1.0" in text and "Apache-2.0" in text and "SMPL" not in text
+    assert "**2 subjects** in **3 sessions**, **95 frames**" in text
+    assert "$" not in text.split("```python")[0].replace("$schema", "")  # every template field filled
+
+
+def test_card_licence_follows_the_body_model():
+    stats = ReleaseStats(
+        body_model="smpl-a", n_subjects=1, n_sessions=1, n_frames=10, seconds=1.0, fps=(10.0,), ages=(),
+        pose_bones=("a",), keypoint_names=("k",), phenotype_labels=("beta0",), formats=(), waived={}, override_reason=None,
+    )
+    text = " ".join(render_card(PackageConfig(), stats).split())
+    assert "SMPL Model License" in text and "SMIL Model License" in text and "CC0" not in text
+    with pytest.raises(ReleaseError, match="no licence text"):
+        render_card(PackageConfig(), ReleaseStats(**{**stats.__dict__, "body_model": "mystery"}))
+
+
+def test_croissant_validates_with_mlcroissant_and_reads_records(built):
+    import mlcroissant
+
+    document = json.loads((built / "croissant.json").read_text())
+    for key in ("rai:dataCollection", "rai:personalSensitiveInformation", "rai:dataLimitations", "rai:dataBiases"):
+        assert len(document[key]) > 40, key
+    dataset = mlcroissant.Dataset(jsonld=str(built / "croissant.json"))
+    metadata = dataset.metadata
+    assert metadata.data_collection and metadata.data_biases and metadata.data_limitations
+    assert metadata.personal_sensitive_information
+    shards = {d["contentUrl"]: d["sha256"] for d in document["distribution"] if d["@type"] == "cr:FileObject"}
+    assert set(shards) == {f"data/train-0000{k}-of-00002.parquet" for k in range(2)}
+    records = list(itertools.islice(dataset.records("frames"), 3))
+    assert len(records) == 3 and len(records[0]["frames/body_pose"]) == 16
+
+
+def test_datasets_loads_the_release(built, tmp_path):
+    import datasets
+
+    loaded = datasets.load_dataset("parquet", data_dir=str(built / "data"), cache_dir=str(tmp_path / "hf"))["train"]
+    assert loaded.num_rows == 95
+    assert sorted(set(loaded["session_id"])) == sorted(c for _, c, _ in SESSIONS)
+
+
+# --- verification -----------------------------------------------------------------------------
+
+KINDS = (".mcap", ".usdc", ".bvh", ".glb", ".parquet", "subject.json", "croissant.json", "README.md", "LICENSE.md", ".schema.json")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_flipped_byte_in_any_kind_of_file_fails_verification(release, kind):
+    target = next(p for p in sorted(release.rglob("*")) if p.is_file() and p.name.endswith(kind))
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x20
+    target.write_bytes(bytes(data))
+    rel = target.relative_to(release).as_posix()
+    problems = verify_release(release)
+    assert f"{rel}: sha256 mismatch" in problems
+
+
+@pytest.mark.parametrize(("kind", "where"), [(".mcap", 0.5), (".parquet", 0.3), (".glb", 8 / 1e9), (".bvh", 0.0), ("subject.json", 0.0), ("croissant.json", 0.0)])
+def test_content_checks_catch_damage_even_with_a_matching_manifest(release, kind, where):
+    """Damage written before the manifest was hashed (a bad disk, a buggy writer): the
+    checksums agree, the formats' own checks must not."""
+    from anonymizer.core.artifacts import list_files
+
+    target = next(p for p in sorted(release.rglob("*")) if p.is_file() and p.name.endswith(kind))
+    data = bytearray(target.read_bytes())
+    data[int(len(data) * where)] ^= 0x01 if kind != ".bvh" else 0x0F
+    target.write_bytes(bytes(data))
+    manifest = _manifest(release)
+    manifest["files"] = [e.model_dump() for e in list_files(release)]
+    (release / "manifest.json").write_text(json.dumps(manifest))
+    rel = target.relative_to(release).as_posix()
+    problems = verify_release(release)
+    assert any(p.startswith(rel) for p in problems), problems
+
+
+def test_missing_unlisted_and_manifest_problems(release):
+    shard = next(release.rglob("*.bvh"))
+    shard.unlink()
+    (release / "extra.txt").write_text("not listed")
+    problems = verify_release(release)
+    assert f"{shard.relative_to(release).as_posix()}: missing" in problems
+    assert "extra.txt: not listed in the manifest" in problems
+    (release / "manifest.json").write_text("{}")
+    assert any(p.startswith("manifest.json: invalid") for p in verify_release(release))
+    assert verify_release(release / "nowhere") == [f"{release / 'nowhere'}: not a folder"]
+
+
+def test_a_subject_document_against_its_schema(release):
+    path = next(release.rglob("subject.json"))
+    document = json.loads(path.read_text())
+    document["sessions"][0]["fps"] = -1
+    path.write_text(json.dumps(document))
+    assert any("subject.json" in p and "fps" in p for p in verify_release(release))
+
+
+# --- builds ---------------------------------------------------------------------------------
+
+
+def test_a_rebuild_of_the_same_inputs_touches_nothing(tmp_path):
+    release = _build(tmp_path)
+    before = {p: p.stat().st_mtime_ns for p in release.rglob("*")}
+    sessions = [s for k in range(3) for s in packaged_sessions(tmp_path / "work" / f"package-{k}", {})]
+    assert build_release(CONFIG, sessions, tmp_path / "release", build="build-1") == release
+    assert {p: p.stat().st_mtime_ns for p in release.rglob("*")} == before
+    build_release(CONFIG, sessions[:1], tmp_path / "release", build="build-2")
+    assert _manifest(release)["sessions"] == [SESSIONS[0][1]] and verify_release(release) == []
+    # Everyone refused (a withdrawn consent): the release goes, it does not linger.
+    assert build_release(CONFIG, [], tmp_path / "release", build="build-3") is None
+    assert not release.exists()
+
+
+# --- the loader -----------------------------------------------------------------------------
+
+
+def test_open_gives_subjects_sessions_and_arrays(built):
+    release = anonymizer.release.open(built)
+    assert anonymizer.release.open(built.parents[1]).path == built
+    assert sorted(release.subjects) == sorted({s for s, _, _ in SESSIONS})
+    infos = {i.session_id: i for i in _session_infos()}
+    for k, (subject_id, session_id, n) in enumerate(SESSIONS):
+        session = release.subjects[subject_id].sessions[session_id]
+        arrays = session.arrays()
+        expected = next(synthetic_batches(infos[session_id], batch_size=1000, seed=k))
+        assert arrays["body_pose"].shape == (n, 16, 3) and arrays["joints3d"].shape == (n, 23, 3)
+        np.testing.assert_array_equal(arrays["frame"], expected.frame)
+        np.testing.assert_array_equal(arrays["body_pose"], expected.body_pose.astype(np.float32))
+        np.testing.assert_array_equal(arrays["has_keypoints"], expected.has_keypoints)
+        mcap = session.read_mcap()
+        np.testing.assert_array_equal(mcap.body_pose, arrays["body_pose"])
+        np.testing.assert_array_equal(mcap.keypoints2d, arrays["keypoints2d"])
+    frames = list(release.subjects[SESSIONS[1][0]].sessions[SESSIONS[1][1]].frames())
+    assert len(frames) == 25 and frames[0].frame == 5 and frames[0].body_pose.shape == (16, 3)
+    assert release.verify() == [] and anonymizer.release.verify(built) == []
+
+
+def test_open_refuses_what_is_not_one_release(built, tmp_path):
+    with pytest.raises(ReleaseError, match="expected one release"):
+        anonymizer.release.open(tmp_path)
+    shutil.copytree(built, tmp_path / "kids-motion" / "1.3.0")
+    shutil.copytree(built, tmp_path / "kids-motion" / "1.2.0")
+    with pytest.raises(ReleaseError, match="expected one release"):
+        anonymizer.release.open(tmp_path)
+
+
+def test_torch_dataset_of_frames_and_windows(built):
+    from torch.utils.data import DataLoader
+
+    release = anonymizer.release.open(built)
+    frames = release.torch_dataset()
+    assert len(frames) == 95
+    item = frames[40]
+    assert item["body_pose"].shape == (16, 3) and item["body_pose"].dtype == torch.float32
+    windows = release.torch_dataset(window=20, stride=5)
+    assert len(windows) == sum((n - 20) // 5 + 1 for _, _, n in SESSIONS)
+    batch = next(iter(DataLoader(windows, batch_size=4)))
+    assert batch["joints3d"].shape == (4, 20, 23, 3)
+    arrays = release.subjects[SESSIONS[0][0]].sessions[SESSIONS[0][1]].arrays()
+    torch.testing.assert_close(windows[1]["transl"], torch.from_numpy(arrays["transl"][5:25]))
+    assert all(w["session_id"] == windows[i]["session_id"] for i, w in enumerate(windows))
+    assert len(release.torch_dataset(window=41)) == 0
+
+
+def test_meshes_are_regenerated_with_the_body_model(built):
+    from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
+
+    session = anonymizer.release.open(built).sessions[0]
+    vertices = session.vertices(slice(3, 6))
+    arrays = session.arrays()
+    body = AnnyBody()
+    pheno = torch.tensor([[session.phenotype[k] for k in PHENOTYPE_LABELS]])
+    expected = body(pheno, torch.from_numpy(arrays["global_orient"][3:6]), torch.from_numpy(arrays["transl"][3:6]),
+                    torch.from_numpy(arrays["body_pose"][3:6]), vertices=True)["vertices"].numpy()
+    assert vertices.shape == (3, 13718, 3)
+    np.testing.assert_allclose(vertices, expected, atol=1e-5)
+    assert session.faces.shape[1] == 3 and session.faces.max() == vertices.shape[1] - 1
+
+
+def test_licensed_body_models_say_what_they_need():
+    from anonymizer.release.meshes import body_mesh_model
+
+    with pytest.raises(ReleaseError, match="SMPL"):
+        body_mesh_model("smpl-a")
+    with pytest.raises(ReleaseError, match="unknown body model"):
+        body_mesh_model("mystery")
+
+
+def _run_example(code: str, release: Path) -> dict:
+    code = code.replace('"path/to/release"', repr(str(release)))
+    scope: dict = {}
+    exec(compile(code, "<example>", "exec"), scope)  # noqa: S102 - the documented example, run as users would
+    return scope
+
+
+def _python_block(text: str) -> str:
+    return re.search(r"```python\n(.*?)```", text, re.S).group(1)
+
+
+def test_the_documented_loading_example_runs(built):
+    block = _python_block(anonymizer.release.__doc__)
+    assert len(block.strip().splitlines()) == 5
+    scope = _run_example(block, built)
+    assert scope["motion"]["body_pose"].shape[1:] == (16, 3)
+    card_block = _python_block((built / "README.md").read_text())
+    assert card_block == block
+    _run_example(card_block, built)
+
+
+def test_the_readme_loading_example_runs(built):
+    readme = (REPO / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "anonymizer.release.open" in b]
+    if not blocks:
+        pytest.skip("README.md has no loading example yet (the lead pastes anonymizer.release's docstring example)")
+    scope = _run_example(blocks[0], built)
+    assert "motion" in scope or "release" in scope
