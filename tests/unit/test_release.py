@@ -283,7 +283,7 @@ def test_licensed_body_models_say_what_they_need():
 
 
 def _run_example(code: str, release: Path) -> dict:
-    code = code.replace('"path/to/release"', repr(str(release)))
+    code = re.sub(r'anonymizer\.release\.open\("[^"]*"\)', f"anonymizer.release.open({str(release)!r})", code)
     scope: dict = {}
     exec(compile(code, "<example>", "exec"), scope)  # noqa: S102 - the documented example, run as users would
     return scope
@@ -306,7 +306,6 @@ def test_the_documented_loading_example_runs(built):
 def test_the_readme_loading_example_runs(built):
     readme = (REPO / "README.md").read_text()
     blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "anonymizer.release.open" in b]
-    if not blocks:
-        pytest.skip("README.md has no loading example yet (the lead pastes anonymizer.release's docstring example)")
+    assert blocks, "README.md must show how to load a release with anonymizer.release.open"
     scope = _run_example(blocks[0], built)
     assert "motion" in scope or "release" in scope
