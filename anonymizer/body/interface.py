@@ -16,13 +16,7 @@ import torch
 
 from anonymizer.core.errors import ConfigError
 
-# COCO-17 in its own order, then the foot points in the order anny's COCO regressor uses.
-KEYPOINT_NAMES: tuple[str, ...] = (
-    "nose", "left_eye", "right_eye", "left_ear", "right_ear",
-    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
-    "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
-    "left_big_toe", "right_big_toe", "left_small_toe", "right_small_toe", "left_heel", "right_heel",
-)  # fmt: skip
+from anonymizer.core.records import KEYPOINT_NAMES  # noqa: F401 - the layout every body model regresses
 
 BodyModelName = Literal["anny", "smpl-a"]
 

@@ -185,13 +185,9 @@ def _initial_translation(
         c = conf[i]
         sole = [k for k in _SOLE_POINTS + (15, 16) if c[k] > 0]
         if floor is not None and sole:
-            n, d = torch.as_tensor(floor[0], dtype=body.dtype), float(floor[1])
-            pix = kp[i, sole].mean(0)
-            ray = torch.tensor([(float(pix[0]) - camera.cx) / camera.fx, (float(pix[1]) - camera.cy) / camera.fy, 1.0], dtype=body.dtype)
-            denom = float(n @ ray)
-            if denom < -1e-6:  # the ray goes down to the floor (n points up)
-                foot = ray * (-d / denom)
-                out[i] = foot - joints[i, sole].mean(0)
+            foot = floor_point(kp[i, sole].mean(0).double().cpu().numpy(), camera, floor)
+            if foot is not None:
+                out[i] = torch.as_tensor(foot, dtype=body.dtype) - joints[i, sole].mean(0)
                 continue
         ok = all(c[k] > 0 for k in (_L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP))
         if ok:
@@ -248,12 +244,21 @@ def _soft_min(values: torch.Tensor, temperature: float) -> torch.Tensor:
     return -temperature * torch.logsumexp(-values / temperature, dim=-1)
 
 
+def floor_point(pixel: np.ndarray, camera: Camera, floor) -> np.ndarray | None:
+    """(3,) camera-frame point where the ray through ``pixel`` (x, y) meets the floor, or None
+    when the ray does not go down to it. ``floor`` is (n, d): height above it = n . x + d."""
+    n = np.asarray(floor[0], dtype=np.float64)
+    ray = np.array([(float(pixel[0]) - camera.cx) / camera.fx, (float(pixel[1]) - camera.cy) / camera.fy, 1.0])
+    denom = float(n @ ray)
+    if denom >= -1e-6:  # n points up: a ray reaching the floor goes against it
+        return None
+    return ray * (-float(floor[1]) / denom)
+
+
 def _floor_scale(body: AnnyBody, orient, transl, pose, pheno_logit, kp, conf, camera: Camera, floor) -> float | None:
     """How much farther (>1) or nearer the body's lowest sole point is than the floor under its
     pixel: the median over frames of (depth where that pixel's ray meets the floor) / (fitted
     depth of that point). None when no frame shows a sole point over the floor."""
-    n = np.asarray(floor[0], dtype=np.float64)
-    d = float(floor[1])
     with torch.no_grad():
         joints = body(torch.sigmoid(pheno_logit), orient, transl, pose)["keypoints"].double().cpu().numpy()
     ratios = []
@@ -262,12 +267,10 @@ def _floor_scale(body: AnnyBody, orient, transl, pose, pheno_logit, kp, conf, ca
         if not visible:
             continue
         lowest = max(visible, key=lambda k: float(kp[i, k, 1]))  # lowest in the image
-        pix = kp[i, lowest].double().cpu().numpy()
-        ray = np.array([(pix[0] - camera.cx) / camera.fx, (pix[1] - camera.cy) / camera.fy, 1.0])
-        denom = float(n @ ray)
-        if denom >= -1e-6 or joints[i, lowest, 2] <= 0:
+        on_floor = floor_point(kp[i, lowest].double().cpu().numpy(), camera, floor)
+        if on_floor is None or joints[i, lowest, 2] <= 0:
             continue
-        ratios.append(float(ray[2] * (-d / denom)) / float(joints[i, lowest, 2]))
+        ratios.append(float(on_floor[2]) / float(joints[i, lowest, 2]))
     return float(np.median(ratios)) if ratios else None
 
 
@@ -421,20 +424,15 @@ def fit_track(
 def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor, height: float) -> float:
     """Height SD from the floor cue: the spread over frames of the scale that would put each
     frame's observed sole exactly on the floor, plus the calibration's own error."""
-    n = np.asarray(floor[0], dtype=np.float64)
-    d = float(floor[1])
     ratios = []
     for i in range(joints.shape[0]):
         visible = [k for k in _SOLE_POINTS if conf[i, k] > 0]
         if not visible:
             continue
-        pix = kp[i, visible].double().cpu().numpy().mean(0)
-        ray = np.array([(pix[0] - camera.cx) / camera.fx, (pix[1] - camera.cy) / camera.fy, 1.0])
-        denom = float(n @ ray)
+        on_floor = floor_point(kp[i, visible].double().cpu().numpy().mean(0), camera, floor)
         fitted = joints[i, visible].double().cpu().numpy().mean(0)
-        if denom >= -1e-6 or fitted[2] <= 0:
+        if on_floor is None or fitted[2] <= 0:
             continue
-        on_floor = ray * (-d / denom)
         ratios.append(on_floor[2] / fitted[2])
     if len(ratios) < 2:
         return 0.05 * height

@@ -117,12 +117,12 @@ class _Caller:
         raise AssertionError("unreachable")
 
 
-class ReliableDescriber:
-    """A describer with the response cache, retries and the concurrency limit."""
+class _Reliable:
+    """An adapter wrapped with the response cache, retries and the concurrency limit."""
 
     def __init__(
         self,
-        inner: Describer,
+        inner: Describer | Judge,
         policy: CallPolicy,
         cache: ResponseCache | None = None,
         settings: dict[str, Any] | None = None,
@@ -139,6 +139,10 @@ class ReliableDescriber:
     @property
     def calls(self) -> int:
         return self._caller.calls
+
+
+class ReliableDescriber(_Reliable):
+    """A describer with the response cache, retries and the concurrency limit."""
 
     def describe(self, frames: Sequence[JpegFrame], prompt: str, *, repeat: int = 0) -> str:
         """Describe ``frames``; ``repeat`` > 0 asks again for an independent description (its own cache entry)."""
@@ -153,28 +157,8 @@ class ReliableDescriber:
         return text
 
 
-class ReliableJudge:
+class ReliableJudge(_Reliable):
     """A judge with the response cache, retries and the concurrency limit."""
-
-    def __init__(
-        self,
-        inner: Judge,
-        policy: CallPolicy,
-        cache: ResponseCache | None = None,
-        settings: dict[str, Any] | None = None,
-        sleep: Callable[[float], None] = time.sleep,
-    ):
-        self.inner = inner
-        self.policy = policy
-        self.name = inner.name
-        self.model = inner.model
-        self.cache = cache or ResponseCache(None)
-        self.settings = dict(settings or {})
-        self._caller = _Caller(inner.name, policy, sleep)
-
-    @property
-    def calls(self) -> int:
-        return self._caller.calls
 
     def judge(self, first: str, second: str, prompt: str) -> Judgement:
         key = self.cache.key("judge", self.name, self.model, prompt, [first.encode("utf-8"), second.encode("utf-8")], self.settings)
