@@ -74,7 +74,7 @@ def _setup_logging(quiet: bool) -> None:
 
 
 def _fail(exc: AnonymizerError) -> None:
-    console.print(f"[bold red]error:[/] {exc}")
+    console.print(f"[bold red]error:[/] {exc}", soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -97,7 +97,8 @@ def _print_run(result) -> None:
     if result.failures:
         console.print(f"[bold red]{len(result.failures)} input(s) failed:[/]")
         for failure in result.failures:
-            console.print(f"  [red]{failure.source}[/] ({failure.stage}): {failure.problem}")
+            # One line per input, never wrapped: a steward greps and copies these.
+            console.print(f"  [red]{failure.source}[/] ({failure.stage}): {failure.problem}", soft_wrap=True)
 
 
 @app.command()

@@ -28,22 +28,10 @@ SUITE = {
 CUES = ("keypoints", "roster_age", "camera_floor")
 
 
-def height_param_for(body, age: float, z: float) -> float:
-    """anny height parameter giving the WHO median height for ``age`` shifted by ``z`` SD."""
-    from anonymizer.fit.aionhmr import initial_phenotype
-    from anonymizer.fit.config import FitConfig
-    from anonymizer.fit.cues import SubjectPrior
-    from anonymizer.fit.growth import height_for_age
-
-    median, sd = height_for_age(age * 12)
-    pheno = initial_phenotype(body, SubjectPrior(age_months=age * 12, height_m=median + z * sd), FitConfig())
-    return float(pheno[0, 4])
-
-
 def run_clip(body, detector, age, action, distance, z, frames, config):
     import torch
 
-    from anonymizer.demo.synth import SynthSpec, iter_frames, synth_calibration
+    from anonymizer.demo.synth import SynthSpec, iter_frames, synth_calibration, who_height_param
     from anonymizer.fit.aionhmr import fit_track
     from anonymizer.fit.cues import SubjectPrior
     from anonymizer.fit.losses import project
@@ -52,7 +40,7 @@ def run_clip(body, detector, age, action, distance, z, frames, config):
 
     # Subjects as tall as the WHO median for their age (anny's average-height child is taller),
     # shifted by +-0.5 SD between the two distances, so heights vary as in a real cohort.
-    height_param = height_param_for(body, age, z)
+    height_param = who_height_param(body, age, z)
     spec = SynthSpec(age_years=age, action=action, distance_m=distance, seconds=frames * 3 / 25, fps=25, width=640, height=480, seed=int(age * 10 + distance), height_param=height_param)
     calibration = synth_calibration(spec)
     camera = calibration.camera(spec.width, spec.height)

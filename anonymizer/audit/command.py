@@ -24,6 +24,9 @@ def audit_command(
     key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
     describer: Optional[str] = typer.Option(None, "--describer", help="override [audit.action.describer].adapter, e.g. fake-motion"),
     judge: Optional[str] = typer.Option(None, "--judge", help="override [audit.action.judge].adapter, e.g. embedding-minilm"),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="the run's calibrated camera, as given to `anonymizer run`"),
+    roster: Optional[Path] = typer.Option(None, "--roster", help="the run's roster, as given to `anonymizer run`"),
+    overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="the run's override files, as given to `anonymizer run`"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
 ) -> None:
     """Measure action preservation and re-identification risk; write report/audit.html and audit-full.json."""
@@ -43,7 +46,10 @@ def audit_command(
         config = config.model_copy(update={"audit": config.audit.model_copy(update={"action": action})})
         secret = load_secret(key_file)
         with cli.RichProgress(not quiet) as progress:
-            outcome = run_audit(config, read_labels(labels), out, private_dir, secret, progress=progress)
+            from anonymizer.fit.stage import make_fit_cues
+
+            cues = make_fit_cues(camera, roster, overrides_dir)
+            outcome = run_audit(config, read_labels(labels), out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:
         cli._fail(exc)
     report = outcome.report

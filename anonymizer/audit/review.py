@@ -214,6 +214,7 @@ def run_audit(
     progress=None,
     executor=None,
     cache_dir: Path | None = None,
+    fit_cues=None,
 ) -> AuditOutcome:
     """Run (or reuse) the pipeline over the labelled sources and write the full audit report.
 
@@ -237,7 +238,7 @@ def run_audit(
 
     out_dir = Path(out_dir)
     sources = list(dict.fromkeys(Path(l.source) for l in labels))
-    run = run_pipeline(config, sources, out_dir, private_dir, secret, progress=progress, executor=executor)
+    run = run_pipeline(config, sources, out_dir, private_dir, secret, progress=progress, executor=executor, fit_cues=fit_cues)
     store = StageStore(out_dir / WORK_DIR)
     clip_of = {str(Path(p).resolve()): c for c, p in run.clips.items()}
     failed_sources = {str(Path(f.source).resolve()) for f in run.failures}

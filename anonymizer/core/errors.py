@@ -13,7 +13,20 @@ if TYPE_CHECKING:
 
 
 class AnonymizerError(Exception):
-    """Root of every error the library raises on purpose."""
+    """Root of every error the library raises on purpose.
+
+    Errors cross process boundaries (a unit fails in a worker, the driver reports it), so each
+    one pickles with the arguments it was made with, whatever its subclass's ``__init__`` takes.
+    """
+
+    def __new__(cls, *args, **kwargs):
+        self = super().__new__(cls, *args)
+        self._made_with = (args, kwargs)
+        return self
+
+    def __reduce__(self):
+        args, kwargs = self._made_with
+        return (_rebuild_error, (type(self), args, kwargs))
 
 
 class ConfigError(AnonymizerError):
@@ -67,6 +80,10 @@ class VerificationError(AnonymizerError):
 
 class PrivacyError(AnonymizerError):
     """Something that identifies a source was about to reach, or was found in, an output."""
+
+
+def _rebuild_error(cls, args, kwargs):
+    return cls(*args, **kwargs)
 
 
 def format_validation_error(exc: "ValidationError") -> str:

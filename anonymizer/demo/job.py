@@ -73,15 +73,25 @@ def run_demo(
     if config is None:
         config = load_pipeline(pipeline_path) if pipeline_path is not None and Path(pipeline_path).is_file() else PipelineConfig()
     secret = _demo_secret(private_dir)
-    spec = SynthSpec(action=action, seconds=seconds, width=width, height=height)
+    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.demo.synth import who_height_param
+
+    # A child as tall as the WHO median for its age, like the roster's height prior expects.
+    spec = SynthSpec(action=action, seconds=seconds, width=width, height=height, height_param=round(who_height_param(AnnyBody(), 6.0), 4))
     source_dir = private_dir / "sources"
     source_dir.mkdir(parents=True, exist_ok=True)
     stem = f"demo-child-{action}-{width}x{height}-{seconds:g}s"
     video = source_dir / f"{stem}.mp4"
     truth_path = source_dir / f"{stem}.truth.json"
+    truth = None
     if video.is_file() and truth_path.is_file():
-        truth = GroundTruth.model_validate_json(truth_path.read_text(encoding="utf-8"))
-    else:
+        try:
+            truth = GroundTruth.model_validate_json(truth_path.read_text(encoding="utf-8"))
+        except ValueError:
+            truth = None
+        if truth is not None and truth.spec != spec:
+            truth = None  # made by another version of the demo: make it again
+    if truth is None:
         logger.info("synthesising the demo clip: an anny child (%.0f y) doing '%s', %g s at %dx%d", spec.age_years, action, seconds, width, height)
         truth = synthesize_clip(spec, video, truth_path)
     cues = write_demo_roster(private_dir, video, secret, spec)

@@ -439,6 +439,19 @@ def _room(spec: SynthSpec, camera: Camera, rng: np.random.Generator) -> list[Sur
 # --- the clip ----------------------------------------------------------------------------------
 
 
+def who_height_param(body: AnnyBody, age_years: float, z: float = 0.0) -> float:
+    """anny height parameter that makes a subject of ``age_years`` as tall as the WHO growth
+    reference's median shifted by ``z`` SD (anny's average child is taller than the median)."""
+    from anonymizer.fit.aionhmr import initial_phenotype
+    from anonymizer.fit.config import FitConfig
+    from anonymizer.fit.cues import SubjectPrior
+    from anonymizer.fit.growth import height_for_age
+
+    median, sd = height_for_age(age_years * 12)
+    pheno = initial_phenotype(body, SubjectPrior(age_months=age_years * 12, height_m=median + z * sd), FitConfig())
+    return float(pheno[0, 4])
+
+
 def child_phenotype(spec: SynthSpec) -> torch.Tensor:
     """(1, 6) anny phenotype: the spec's gender, age and height parameter, the others average."""
     age = float(years_to_age_param(torch.tensor(spec.age_years, dtype=torch.float64)))

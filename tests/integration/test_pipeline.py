@@ -146,3 +146,60 @@ def test_fit_accuracy_against_ground_truth(workspace):
     # Measured 40-60 mm on this 20-frame clip; 90 mm leaves room for CPU-to-CPU differences in
     # L-BFGS while still failing a broken fit (an unfitted T-pose scores well over 100 mm).
     assert accuracy["pa_mpjpe_mm"] < 90.0
+
+
+def test_cli_reports_bad_inputs_and_finishes_the_good_ones(workspace, tmp_path):
+    """One clear line per bad input naming the file; the still image and the video finish."""
+    from typer.testing import CliRunner
+
+    from anonymizer.cli import app
+    from anonymizer.demo.synth import iter_frames
+    from PIL import Image
+
+    key = tmp_path / "steward.key"
+    key.write_bytes(SECRET)
+    still = workspace["private"] / "camera7-lab-sessions" / "still-frame.png"
+    image, _ = next(iter_frames(workspace["truth"].spec, [5]))
+    Image.fromarray(image).save(still)
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    notes = tmp_path / "notes.mp4"
+    notes.write_text("not a video at all\n" * 20)
+    truncated = tmp_path / "truncated.mp4"
+    truncated.write_bytes(workspace["source"].read_bytes()[: workspace["source"].stat().st_size // 2])
+    private = workspace["private"]
+    args = ["run", str(REPO / "pipelines" / "default.toml"), "--out", str(workspace["out"]), "--private-dir", str(private),
+            "--key-file", str(key), "--roster", str(private / "roster.csv"), "--overrides-dir", str(private / "overrides"), "--quiet"]
+    for path in (workspace["source"], still, empty, notes, truncated):
+        args += ["--input", str(path)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 1, result.output
+    output = " ".join(result.output.split())
+    assert "3 input(s) failed" in output
+    for bad, problem in ((empty, "empty"), (notes, "not a readable video"), (truncated, "truncated")):
+        line = next(l for l in result.output.splitlines() if bad.name in l)
+        assert problem in line.lower(), line
+    assert "Traceback" not in result.output
+    # The still image was fitted as one frame.
+    from anonymizer.core.pseudonym import clip_pseudonym
+    from anonymizer.fit.stage import load_fit
+    from anonymizer.metrics.evaluate import find_fit_dirs
+    from anonymizer.pipeline.runner import source_digest
+
+    (fit_dir, *_) = find_fit_dirs(workspace["out"] / WORK_DIR, clip_pseudonym(SECRET, source_digest(still)))
+    _, tracks, frames = load_fit(fit_dir)
+    assert len(tracks) == 1 and [f.frame for f in frames] == [0]
+
+
+def test_cli_eval_prints_the_metrics(workspace, tmp_path):
+    from typer.testing import CliRunner
+
+    from anonymizer.cli import app
+
+    key = tmp_path / "steward.key"
+    key.write_bytes(SECRET)
+    truth = workspace["private"] / "truth.json"
+    result = CliRunner().invoke(app, ["eval", str(workspace["out"]), "--source", str(workspace["source"]), "--truth", str(truth), "--key-file", str(key)])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads(result.output.strip().splitlines()[-1])
+    assert metrics["frames"] >= 15 and metrics["pa_mpjpe_mm"] < 90.0 and "roster_age" in metrics["scale_cues"]

@@ -123,3 +123,28 @@ def test_private_map_must_lie_outside_output(tmp_path):
     assert data["clips"] == {"c1": "/data/kid.mp4", "c2": "/data/kid2.mp4"}
     assert data["subjects"]["s1"] == [{"clip_id": "c1", "track_id": 0}, {"clip_id": "c2", "track_id": 3}]
     assert oct(os.stat(pm.path).st_mode & 0o777) == "0o600"
+
+
+def test_every_error_survives_a_process_boundary():
+    """A unit's error is pickled from the worker to the driver: every subclass must round-trip."""
+    import pickle
+
+    import anonymizer.audit.adapters.base  # noqa: F401 - registers its subclasses
+    import anonymizer.package.errors  # noqa: F401
+    import anonymizer.render.offscreen  # noqa: F401
+    import anonymizer.render.video  # noqa: F401
+    from anonymizer.core.errors import AnonymizerError, InputError, StageError
+
+    error = InputError("/data/kid.mp4", "file is empty (0 bytes)")
+    back = pickle.loads(pickle.dumps(error))
+    assert type(back) is InputError and back.file == "/data/kid.mp4" and back.problem == "file is empty (0 bytes)"
+    assert str(back) == str(error)
+    staged = pickle.loads(pickle.dumps(StageError("fit", "c1", "track 2: no keypoints")))
+    assert (staged.stage, staged.unit, staged.problem) == ("fit", "c1", "track 2: no keypoints")
+
+    def subclasses(cls):
+        for sub in cls.__subclasses__():
+            yield sub
+            yield from subclasses(sub)
+
+    assert len(list(subclasses(AnonymizerError))) >= 8
