@@ -71,6 +71,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    from anonymizer.demo.job import write_demo_roster
     from anonymizer.demo.synth import SynthSpec, synthesize_clip
     from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
     from anonymizer.pipeline.runner import run_pipeline
@@ -84,9 +85,13 @@ def main() -> None:
         synthesize_clip(spec, source, root / "private" / "truth.json")
         print(f"synthesised {spec.seconds:g} s at {spec.width}x{spec.height} in {time.perf_counter() - started:.1f} s")
         config = PipelineConfig(executor=ExecutorConfig(kind="inline", threads_per_worker=args.threads))
+        secret = b"benchmark-secret-0123456789abcdef"
+        # The demo's roster and override, so the release gate lets the child through and the
+        # package stage does its real work.
+        cues = write_demo_roster(root / "private", source, secret, spec)
         with PeakSampler() as sampler:
             started = time.perf_counter()
-            result = run_pipeline(config, [source], root / "out", root / "private", b"benchmark-secret-0123456789abcdef", progress=sampler)
+            result = run_pipeline(config, [source], root / "out", root / "private", secret, progress=sampler, fit_cues=cues)
             total_s = time.perf_counter() - started
         if result.failures:
             raise SystemExit(f"pipeline failed: {result.failures}")
