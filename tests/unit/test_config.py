@@ -48,3 +48,20 @@ def test_executors_run_units_report_progress_and_errors(executor):
     assert {i: r for i, (r, e) in results.items() if e is None} == {0: 1, 1: 4, 3: 16}
     assert isinstance(results[2][1], ValueError)
     assert sorted(seen) == [(0, 1), (1, 1), (2, 1), (3, 1)]
+
+
+def _die_on_two(x, progress):
+    import os
+
+    if x == 2:
+        os._exit(3)  # a worker killed by a native crash
+    return x * 10
+
+
+def test_a_dying_worker_fails_only_its_own_unit():
+    from anonymizer.pipeline.executor import WorkerDied
+
+    results = {i: (r, e) for i, r, e in ProcessExecutor(workers=2, threads_per_worker=1).run(_die_on_two, [1, 2, 3, 4], lambda i, n: None)}
+    assert sorted(results) == [0, 1, 2, 3]
+    assert isinstance(results[1][1], WorkerDied)
+    assert {i: r for i, (r, e) in results.items() if e is None} == {0: 10, 2: 30, 3: 40}
