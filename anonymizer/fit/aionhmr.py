@@ -145,21 +145,18 @@ def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) ->
 
 
 @functools.lru_cache(maxsize=8)
-def _stature_table(body: AnnyBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(age parameters, standing heights m, nose heights above the soles m) of anny at average
-    phenotype, for reading an age off a measured nose height."""
+def _stature_table(body: AnnyBody) -> tuple[np.ndarray, np.ndarray]:
+    """(age parameters, standing heights m) of anny at average phenotype, for reading an age off
+    a height."""
     ages = np.linspace(0.0, 0.8, 33)
-    heights, noses = [], []
+    heights = []
     with torch.no_grad():
         for a in ages:
             pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype)
             pheno[0, _AGE] = float(a)
-            out = body(pheno, torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, len(body.pose_bones), 3, dtype=body.dtype), vertices=True)
-            z = out["vertices"][0, :, 2]
-            heights.append(float(z.max() - z.min()))
-            noses.append(float(out["keypoints"][0, 0, 2] - z.min()))
+            heights.append(float(body.height(pheno)[0]))
     # Stature stops growing in adulthood; keep the table increasing for interpolation.
-    return ages, np.maximum.accumulate(np.array(heights)), np.maximum.accumulate(np.array(noses))
+    return ages, np.maximum.accumulate(np.array(heights))
 
 
 def _rest_points(body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
@@ -374,7 +371,7 @@ def fit_track(
             factor = _floor_scale(body, orient.detach(), transl.detach(), pose.detach(), pheno_logit.detach(), kp, conf, camera, floor)
             if factor is not None:
                 with torch.no_grad():
-                    ages, heights, _ = _stature_table(body)
+                    ages, heights = _stature_table(body)
                     target_height = float(body.height(torch.sigmoid(pheno_logit))[0]) * factor
                     restart = torch.sigmoid(pheno_logit).clone()
                     restart[0, _AGE] = float(np.interp(target_height, heights, ages))

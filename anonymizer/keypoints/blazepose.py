@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 
 from anonymizer.core.errors import ModelFileError
 from anonymizer.core.records import Person2D
-from anonymizer.detect.base import check_frame
+from anonymizer.detect.base import DetectorBase, check_frame
 from anonymizer.detect.layouts import (  # noqa: F401 - the table and padding are re-exported
     BLAZEPOSE33_TO_KEYPOINTS,
     BOX_PADDING,
@@ -61,7 +60,7 @@ def landmarks_to_person(
     )
 
 
-class BlazePoseDetector:
+class BlazePoseDetector(DetectorBase):
     """MediaPipe BlazePose on single frames (``static_image_mode``), at most one person each.
 
     Use as a context manager, or call :meth:`close`, to free the MediaPipe graph.
@@ -115,14 +114,3 @@ class BlazePoseDetector:
         if self._pose is not None:
             self._pose.close()
             self._pose = None
-
-    def __enter__(self) -> "BlazePoseDetector":
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()
