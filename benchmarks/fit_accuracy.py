@@ -1,13 +1,16 @@
 """Fit accuracy over a generated suite of anny subjects, poses, distances and scale cues.
 
 Each clip is rendered (textured room, skin and clothes), run through the real keypoint detector
-(MediaPipe BlazePose) and fitted under each cue setting: keypoints only (as the paper), roster
-age, and calibrated camera + floor. Prints a table and, as the last line, one JSON object
+(by default the keypoint stage's default, MediaPipe multi-person with follow crops; ``--detector
+blazepose`` for the legacy single-person graph) and fitted under each cue setting: keypoints only
+(as the paper), roster age, and calibrated camera + floor. ``--oracle-2d`` fits the true 2D
+keypoints instead (every point, confidence 1): the gap between the two runs is what the detector
+costs, the rest is the fit's own error. Prints a table and, as the last line, one JSON object
 {"<cue>": {"<age group>": {"pa_mpjpe_mm", "mpjpe_mm", "aphd_pct", "ahd_m", "pck05", "pck10", "clips"}}}.
 Targets: PA-MPJPE <= 30 mm for every age group; |APHD| <= 3 % with camera + floor; <= 8 % with
 roster age alone.
 
-    .venv/bin/python benchmarks/fit_accuracy.py [--frames 6] [--quick]
+    .venv/bin/python benchmarks/fit_accuracy.py [--frames 6] [--quick] [--detector stage|blazepose] [--oracle-2d]
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ SUITE = {
 CUES = ("keypoints", "roster_age", "camera_floor")
 
 
-def run_clip(body, detector, age, action, distance, z, frames, config):
+def run_clip(body, detector, age, action, distance, z, frames, config, oracle_2d=False):
     import torch
 
     from anonymizer.demo.synth import SynthSpec, iter_frames, synth_calibration, who_height_param
@@ -45,10 +48,18 @@ def run_clip(body, detector, age, action, distance, z, frames, config):
     calibration = synth_calibration(spec)
     camera = calibration.camera(spec.width, spec.height)
     observed, truths = [], []
+    if hasattr(detector, "reset"):
+        detector.reset()
     for image, truth in iter_frames(spec, list(range(0, frames * 3, 3))):
+        if oracle_2d:
+            observed.append(np.column_stack([np.asarray(truth.keypoints2d), np.ones(len(truth.keypoints2d))]))
+            truths.append(truth)
+            continue
         people = detector.detect(image)
         if people:
-            observed.append(np.asarray(people[0].keypoints))
+            # The subject is the only person in the clip: take the largest detection.
+            largest = max(people, key=lambda p: (p.box[2] - p.box[0]) * (p.box[3] - p.box[1]))
+            observed.append(np.asarray(largest.keypoints))
             truths.append(truth)
     if len(observed) < 2:
         return None
@@ -87,6 +98,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=6, help="frames per clip")
     parser.add_argument("--quick", action="store_true", help="one pose and one distance per age group")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--detector", choices=("stage", "blazepose"), default="stage", help="the keypoint stage's default detector, or the legacy single-person graph")
+    parser.add_argument("--oracle-2d", action="store_true", help="fit the true 2D keypoints instead of detections")
     args = parser.parse_args()
 
     import torch
@@ -94,7 +107,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from anonymizer.body.anny_model import AnnyBody
     from anonymizer.fit.config import FitConfig
-    from anonymizer.keypoints.blazepose import BlazePoseDetector
+    from anonymizer.detect.config import DetectorKind
+    from anonymizer.detect.registry import create_detector
     from anonymizer.keypoints.config import KeypointsConfig
 
     body = AnnyBody()
@@ -102,11 +116,13 @@ def main() -> None:
     per_cue: dict[str, dict[str, list[dict]]] = {c: {g: [] for g in SUITE} for c in CUES}
     started = time.perf_counter()
     print(f"{'group':<8} {'pose':<8} {'dist':>5} {'det':>4}  " + "  ".join(f"{c:>26}" for c in CUES))
-    with BlazePoseDetector(KeypointsConfig()) as detector:
+    keypoints_config = KeypointsConfig() if args.detector == "stage" else KeypointsConfig(detector=DetectorKind.MEDIAPIPE_BLAZEPOSE)
+    print(f"2D input: {'true keypoints (oracle)' if args.oracle_2d else keypoints_config.detector.value}")
+    with create_detector(keypoints_config) as detector:
         for group, (age, poses, distances) in SUITE.items():
             for pose in poses[:1] if args.quick else poses:
                 for k, distance in enumerate(distances[:1] if args.quick else distances):
-                    clip = run_clip(body, detector, age, pose, distance, (-0.5, 0.5)[k % 2], args.frames, config)
+                    clip = run_clip(body, detector, age, pose, distance, (-0.5, 0.5)[k % 2], args.frames, config, args.oracle_2d)
                     if clip is None:
                         print(f"{group:<8} {pose:<8} {distance:5.1f}    0  (person not detected; clip left out)")
                         continue

@@ -32,9 +32,16 @@ class MediaPipeConfig(_Frozen):
 
     1. with ``follow_previous``, a square crop around each person found in the previous frame
        (nearest first), so people stay found from frame to frame at a higher magnification;
-    2. the whole frame, for people who just came in;
-    3. every ``tile_every``-th frame, and whenever a followed person was not found again,
-       ``tile_grid`` x ``tile_grid`` overlapping tiles, for small people nobody found yet.
+    2. every ``full_frame_every``-th frame, the whole frame, for people who just came in;
+    3. every ``tile_every``-th frame, ``tile_grid`` x ``tile_grid`` overlapping tiles, for small
+       people nobody found yet.
+
+    Passes 2 and 3 also run whenever a followed person was not found again, or nobody was
+    followed. Each pass costs one run of the person detector (about 13 ms on a 2-core laptop) and
+    one run of the landmark model per person it finds (about 20 ms), so the schedule sets the
+    speed: following one person with the whole frame every 3rd frame and tiles every 6th costs
+    about 1.8 detector runs a frame instead of 2.8. A person who walks in is found within
+    ``full_frame_every`` frames, which the tracker's birth threshold waits longer than.
 
     The detector remembers only the previous frame's boxes, never an identity: linking frames is
     the tracker's job. Call ``reset()`` between clips.
@@ -46,7 +53,10 @@ class MediaPipeConfig(_Frozen):
     tile_overlap: float = Field(
         0.5, ge=0, lt=1, description="share of a tile overlapping its neighbour; 0.5 keeps anyone under half a tile whole in some tile"
     )
-    tile_every: int = Field(5, ge=1, description="run the tile pass on every n-th frame (and when someone followed is lost)")
+    tile_every: int = Field(6, ge=1, description="run the tile pass on every n-th frame (and when someone followed is lost)")
+    full_frame_every: int = Field(
+        3, ge=1, description="run the whole-frame pass on every n-th frame (and when someone followed is lost or nobody is followed)"
+    )
     follow_previous: bool = Field(True, description="search a crop around each person of the previous frame first")
     follow_padding: float = Field(1.6, ge=1.0, description="side of a follow crop, as a multiple of the person's larger box side")
     mask_found: bool = Field(True, description="paint out people found by earlier passes before the next")

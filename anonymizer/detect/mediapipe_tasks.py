@@ -249,9 +249,12 @@ class MediaPipePoseDetector(DetectorBase):
         followed = sorted(self._previous, key=lambda box: -box[3]) if config.follow_previous else []
         for box in followed:  # nearest (lowest in the frame) first, so it is painted out first
             self._search(work, follow_region(box, width, height, config.follow_padding), kept, held, crop=True, follow=box)
-        self._search(work, (0, 0, width, height), kept, held, crop=False)
         lost = any(not kept or box_iou(np.array([box]), np.array([c.box for c in kept])).max() < 0.3 for box in followed)
-        if lost or self._calls % config.tile_every == 0:
+        # The tile pass is offset from the whole-frame pass so that their costs fall on different frames.
+        tiles_due = lost or self._calls == 0 or self._calls % config.tile_every == config.tile_every // 2
+        if lost or tiles_due or not followed or self._calls % config.full_frame_every == 0:
+            self._search(work, (0, 0, width, height), kept, held, crop=False)
+        if tiles_due:
             for region in tile_regions(width, height, config.tile_grid, config.tile_overlap):
                 self._search(work, region, kept, held, crop=True)
         for candidate in sorted(held, key=lambda c: -c.score):
