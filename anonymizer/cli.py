@@ -101,6 +101,22 @@ def _print_run(result) -> None:
             console.print(f"  [red]{failure.source}[/] ({failure.stage}): {failure.problem}", soft_wrap=True)
 
 
+def _with_model_files(config, model_path: Path | None, kid_template: Path | None, vposer: Path | None):
+    """The pipeline config with the user's model files from the command line: paths are
+    machine-specific, so a shared TOML need not name them. Giving SMPL files selects SMPL-A,
+    giving VPoser selects it as the pose prior; the fit config is validated again."""
+    if model_path is None and kid_template is None and vposer is None:
+        return config
+    from anonymizer.fit.config import FitConfig
+
+    fields = dict(config.fit)  # every field, the paths included (a dump leaves them out)
+    if model_path is not None or kid_template is not None:
+        fields.update(body_model="smpl-a", model_path=model_path or fields["model_path"], kid_template_path=kid_template or fields["kid_template_path"])
+    if vposer is not None:
+        fields.update(pose_prior="vposer", vposer_path=vposer)
+    return config.model_copy(update={"fit": FitConfig(**fields)})
+
+
 @app.command()
 def run(
     pipeline: Path = typer.Argument(..., help="pipeline TOML file"),
@@ -111,6 +127,9 @@ def run(
     camera: Optional[Path] = typer.Option(None, "--camera", help="calibrated camera with floor plane (TOML/JSON): a scale cue"),
     roster: Optional[Path] = typer.Option(None, "--roster", help="steward's roster (CSV/TOML): roles, consent, age, sex, height"),
     overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="steward's <clip_id>.toml files naming each track"),
+    body_model_path: Optional[Path] = typer.Option(None, "--body-model-path", help="SMPL-format .pkl/.npz: fit SMPL-A (fit.model_path in the TOML)"),
+    kid_template: Optional[Path] = typer.Option(None, "--kid-template", help="AGORA kid template .npy for SMPL-A (fit.kid_template_path)"),
+    vposer: Optional[Path] = typer.Option(None, "--vposer", help="VPoser v2 checkpoint: use it as the pose prior (fit.vposer_path)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
 ) -> None:
     """Run a pipeline over the inputs."""
@@ -120,7 +139,7 @@ def run(
     from anonymizer.pipeline.runner import run_pipeline
 
     try:
-        config = load_pipeline(pipeline)
+        config = _with_model_files(load_pipeline(pipeline), body_model_path, kid_template, vposer)
         secret = load_secret(key_file)
         from anonymizer.fit.stage import make_fit_cues
 

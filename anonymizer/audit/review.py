@@ -315,9 +315,9 @@ def run_audit(
     reid = None
     if len(features) >= 2:
         if body is None:
-            from anonymizer.body.anny_model import AnnyBody
+            from anonymizer.fit.body import build_body
 
-            body = AnnyBody(device=config.fit.device)
+            body = build_body(config.fit)
         reid = measure_reidentification(features, entries, config.audit.reid, body, config.audit.min_keypoint_confidence)
         if all(r.probes == 0 for r in reid.before):
             extra_missing.append("re-identification: no child appears in two labelled clips")

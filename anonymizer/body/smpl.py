@@ -68,6 +68,15 @@ SMPL_KEYPOINT_VERTEX_IDS: dict[str, int] = {
     "left_heel": 3387, "right_heel": 6787,
 }  # fmt: skip
 
+# Render regions of SMPL's joints (a vertex's region is its heaviest joint's), as anny's bones map.
+_SMPL_JOINT_REGIONS: dict[str, str] = {
+    "neck": "head", "head": "head",
+    "left_collar": "upper_arms", "right_collar": "upper_arms", "left_shoulder": "upper_arms", "right_shoulder": "upper_arms",
+    "left_elbow": "hands", "right_elbow": "hands", "left_wrist": "hands", "right_wrist": "hands",
+    "left_hand": "hands", "right_hand": "hands",
+    "left_ankle": "feet", "right_ankle": "feet", "left_foot": "feet", "right_foot": "feet",
+}  # fmt: skip
+
 REQUIRED_KEYS: tuple[str, ...] = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "f")
 MODEL_SUFFIXES = (".pkl", ".npz")
 
@@ -580,6 +589,13 @@ class SMPLABody:
     def camera_facing_orient(self, batch: int) -> torch.Tensor:
         """(B, 3) global orientation that stands the body upright facing a camera."""
         return torch.tensor(_CAMERA_FACING_ROTVEC, dtype=self.dtype, device=self.device).expand(batch, 3).clone()
+
+    def vertex_regions(self) -> np.ndarray:
+        """(V,) body region of each vertex by its heaviest joint, in the regions anny's
+        :func:`~anonymizer.body.anny_model.bone_region` names (SMPL has no separate eyes)."""
+        heaviest = self._weights.argmax(1).cpu().numpy()
+        names = np.array([_SMPL_JOINT_REGIONS.get(n, "trunk") for n in SMPL_JOINT_NAMES])
+        return names[heaviest]
 
     def regress_joints(self, vertices: torch.Tensor) -> torch.Tensor:
         """(B, 24, 3) SMPL joints of (B, V, 3) meshes (e.g. ground-truth meshes in evaluation)."""

@@ -34,6 +34,7 @@ from anonymizer.core.records import Person2D
 from anonymizer.detect.base import DetectorBase, check_frame
 from anonymizer.detect.config import MediaPipeConfig
 from anonymizer.detect.layouts import Layout, keypoint_box, map_keypoints, person_from_points
+from anonymizer.detect.native_output import native_stderr_to_log
 from anonymizer.detect.similarity import box_iou, oks
 
 logger = logging.getLogger(__name__)
@@ -216,7 +217,8 @@ class MediaPipePoseDetector(DetectorBase):
             output_segmentation_masks=False,
         )
         try:
-            self._landmarker = vision.PoseLandmarker.create_from_options(options)
+            with native_stderr_to_log(logger):
+                self._landmarker = vision.PoseLandmarker.create_from_options(options)
         except (RuntimeError, ValueError, OSError) as exc:
             raise ModelFileError(self.bundle_path, f"MediaPipe cannot load the PoseLandmarker bundle ({exc})") from exc
         self.reset()

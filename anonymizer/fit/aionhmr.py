@@ -1,10 +1,13 @@
 """AionHMR-a on one track: two-stage L-BFGS of a body model to 2D keypoints, with scale cues.
 
 Stage 1 optimises each frame's global orientation and translation from the torso, head and
-ankles; stage 2 adds the per-bone rotations, one phenotype shared by every frame of the track
-and, optionally, a camera scale. The phenotype starts at a child (``init_age_years``), as the
-paper initialises SMPL-A's alpha at the child end. Keypoints alone leave size and distance traded
+ankles; stage 2 adds the per-bone rotations, one shape shared by every frame of the track
+and, optionally, a camera scale. The shape starts at a child: SMPL-A's alpha at 1, as the paper
+initialises it, or anny at ``init_age_years``. Keypoints alone leave size and distance traded
 off against each other; the scale cues of :mod:`anonymizer.fit.cues` fix that.
+
+The optimiser is the same for every body model; what depends on the model's shape parameters
+is in :mod:`anonymizer.fit.shape`, and the pose prior is pluggable (:mod:`anonymizer.fit.priors`).
 
 Long tracks are fitted in windows (:func:`fit_sequence`): the shape first, on frames spread over
 the whole track, then the poses window by window, each warm-started from the last and blended
@@ -13,7 +16,6 @@ over their overlap so no jump appears at a border.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -22,24 +24,21 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody, age_param_to_years, years_to_age_param
+from anonymizer.body.interface import BodyModel
 from anonymizer.body.kernels import rotmat_to_rotvec, rotvec_to_rotmat
 from anonymizer.core.records import Camera
+from anonymizer.fit.body import build_pose_prior
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import ScaleCue, SubjectPrior, combine_sd
-from anonymizer.fit.growth import height_for_age
 from anonymizer.fit.losses import bisquare, geman_mcclure, project, smoothness, weighted_error_px
-from anonymizer.fit.priors import joint_limit_penalty
+from anonymizer.fit.priors import PosePrior
+from anonymizer.fit.shape import ShapeSpace, height_target, initial_phenotype, shape_space
 
 logger = logging.getLogger(__name__)
 
 _L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP = 5, 6, 11, 12
 _STAGE1_POINTS = (0, 5, 6, 11, 12, 15, 16)  # nose, shoulders, hips, ankles
 _SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels
-_PHENO_EPS = 1e-3
-_AGE = PHENOTYPE_LABELS.index("age")
-_GENDER = PHENOTYPE_LABELS.index("gender")
-_HEIGHT = PHENOTYPE_LABELS.index("height")
 _CALIBRATION_REL_SD = 0.01  # relative scale error a lab calibration leaves
 
 
@@ -53,11 +52,11 @@ def default_camera(width: int, height: int, config: FitConfig) -> Camera:
 class TrackFitResult:
     """Fitted parameters of one track over the frames given (numpy, float64)."""
 
-    phenotype: np.ndarray  # (6,) in PHENOTYPE_LABELS order
+    phenotype: np.ndarray  # (K,) shape parameters, in body.shape_labels order
     height_m: float
     height_sd_m: float
     cues: list[ScaleCue]
-    age_years: float
+    age_years: float | None  # None for a body model without an age (SMPL-A)
     global_orient: np.ndarray  # (T, 3) axis-angle
     transl: np.ndarray  # (T, 3) metres
     body_pose: np.ndarray  # (T, NB, 3) axis-angle
@@ -67,53 +66,16 @@ class TrackFitResult:
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # (T,) indices into the input
 
 
-def _logit(p: torch.Tensor) -> torch.Tensor:
-    p = p.clamp(_PHENO_EPS, 1 - _PHENO_EPS)
-    return torch.log(p / (1 - p))
-
-
 def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
     if config.robust_loss == "bisquare":
         return bisquare(residual_sq, config.robust_sigma_px, config.bisquare_c)
     return geman_mcclure(residual_sq, config.robust_sigma_px)
 
 
-def _height_target(prior: SubjectPrior | None, config: FitConfig) -> tuple[float, float, ScaleCue] | None:
-    if prior is None:
-        return None
-    if prior.height_m is not None:
-        return prior.height_m, config.measured_height_sd_m, ScaleCue.MEASURED_HEIGHT
-    if prior.age_months is not None:
-        median, sd = height_for_age(prior.age_months, prior.sex)
-        return median, sd, ScaleCue.ROSTER_AGE
-    return None
+__all__ = ["TrackFitResult", "default_camera", "fit_sequence", "fit_track", "floor_point", "initial_phenotype"]
 
 
-def initial_phenotype(body: AnnyBody, prior: SubjectPrior | None, config: FitConfig) -> torch.Tensor:
-    """(1, 6) start phenotype: the roster's age and sex when known, else a child of
-    ``init_age_years``; the height parameter matched to the expected height when one is known."""
-    pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype, device=body.device)
-    years = prior.age_months / 12 if prior is not None and prior.age_months is not None else config.init_age_years
-    pheno[0, _AGE] = float(years_to_age_param(torch.tensor(years, dtype=torch.float64)))
-    if prior is not None and prior.sex is not None:
-        pheno[0, _GENDER] = 1.0 if prior.sex == "female" else 0.0  # anny: 0 male, 1 female
-    target = _height_target(prior, config)
-    if target is not None:
-        lo, hi = 0.0, 1.0
-        with torch.no_grad():
-            for _ in range(14):
-                mid = (lo + hi) / 2
-                trial = pheno.clone()
-                trial[0, _HEIGHT] = mid
-                if float(body.height(trial)[0]) < target[0]:
-                    lo = mid
-                else:
-                    hi = mid
-        pheno[0, _HEIGHT] = (lo + hi) / 2
-    return pheno.clamp(_PHENO_EPS, 1 - _PHENO_EPS)
-
-
-def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
+def _facing_orientation(body: BodyModel, space: ShapeSpace, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
     """(T, 3) start orientations from the 2D layout of each frame.
 
     Upright facing the camera, or turned away where the person's left shoulder and hip appear
@@ -123,9 +85,7 @@ def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) ->
     facing = rotvec_to_rotmat(body.camera_facing_orient(1).to(body.dtype))[0]
     turn = rotvec_to_rotmat(torch.tensor([0.0, math.pi, 0.0], dtype=body.dtype))
     away = turn @ facing
-    # anny axes (x left, y back, z up) -> camera axes, head along +x or -x of the image, belly down.
-    prone_right = torch.tensor([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], dtype=body.dtype)
-    prone_left = torch.tensor([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]], dtype=body.dtype)
+    prone_right, prone_left = space.prone_rotations(body.dtype)
     out = []
     for i in range(kp.shape[0]):
         c = conf[i]
@@ -144,22 +104,7 @@ def _facing_orientation(body: AnnyBody, kp: torch.Tensor, conf: torch.Tensor) ->
     return rotmat_to_rotvec(torch.stack(out))
 
 
-@functools.lru_cache(maxsize=8)
-def _stature_table(body: AnnyBody) -> tuple[np.ndarray, np.ndarray]:
-    """(age parameters, standing heights m) of anny at average phenotype, for reading an age off
-    a height."""
-    ages = np.linspace(0.0, 0.8, 33)
-    heights = []
-    with torch.no_grad():
-        for a in ages:
-            pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype)
-            pheno[0, _AGE] = float(a)
-            heights.append(float(body.height(pheno)[0]))
-    # Stature stops growing in adulthood; keep the table increasing for interpolation.
-    return ages, np.maximum.accumulate(np.array(heights))
-
-
-def _rest_points(body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
+def _rest_points(body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
     """(T, 23, 3) keypoints of the unposed body under each start orientation, at the origin."""
     with torch.no_grad():
         zeros = torch.zeros(orient.shape[0], 3, dtype=body.dtype)
@@ -168,7 +113,7 @@ def _rest_points(body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor) -> t
 
 
 def _initial_translation(
-    body: AnnyBody, pheno: torch.Tensor, orient: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera,
+    body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera,
     floor: tuple[np.ndarray, float] | None,
 ) -> torch.Tensor:
     """(T, 3) start translations.
@@ -252,12 +197,12 @@ def floor_point(pixel: np.ndarray, camera: Camera, floor) -> np.ndarray | None:
     return ray * (-float(floor[1]) / denom)
 
 
-def _floor_scale(body: AnnyBody, orient, transl, pose, pheno_logit, kp, conf, camera: Camera, floor) -> float | None:
+def _floor_scale(body: BodyModel, orient, transl, pose, shape, kp, conf, camera: Camera, floor) -> float | None:
     """How much farther (>1) or nearer the body's lowest sole point is than the floor under its
     pixel: the median over frames of (depth where that pixel's ray meets the floor) / (fitted
     depth of that point). None when no frame shows a sole point over the floor."""
     with torch.no_grad():
-        joints = body(torch.sigmoid(pheno_logit), orient, transl, pose)["keypoints"].double().cpu().numpy()
+        joints = body(shape, orient, transl, pose)["keypoints"].double().cpu().numpy()
     ratios = []
     for i in range(kp.shape[0]):
         visible = [k for k in _SOLE_POINTS + (15, 16) if conf[i, k] > 0]
@@ -272,7 +217,7 @@ def _floor_scale(body: AnnyBody, orient, transl, pose, pheno_logit, kp, conf, ca
 
 
 def fit_track(
-    body: AnnyBody,
+    body: BodyModel,
     camera: Camera,
     keypoints: np.ndarray,
     config: FitConfig,
@@ -281,6 +226,7 @@ def fit_track(
     floor: tuple[np.ndarray, float] | None = None,
     phenotype: np.ndarray | None = None,
     init: dict[str, np.ndarray] | None = None,
+    pose_prior: PosePrior | None = None,
 ) -> TrackFitResult:
     """Fit one track (or one window of it).
 
@@ -291,9 +237,11 @@ def fit_track(
         config: fit settings.
         prior: the roster's age, sex and height of this subject, if known.
         floor: (n, d) of the floor in the camera frame (height above it = n . x + d), if known.
-        phenotype: (6,) a shape to keep fixed (windows after the shape fit); else it is fitted.
+        phenotype: (K,) shape parameters to keep fixed (windows after the shape fit); else
+            the shape is fitted.
         init: start values ``global_orient`` (T, 3), ``transl`` (T, 3), ``body_pose`` (T, NB, 3),
             for any subset of the frames marked by ``init["mask"]`` (T,) bool.
+        pose_prior: the pose prior; by default the one ``config`` names.
     """
     dtype = body.dtype
     kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=body.device)
@@ -302,12 +250,15 @@ def fit_track(
     batch = kp.shape[0]
     n_bones = len(body.pose_bones)
     fit_shape = phenotype is None
+    space = shape_space(body)
+    pose_prior = pose_prior if pose_prior is not None else build_pose_prior(config, body)
 
-    start_pheno = initial_phenotype(body, prior, config) if fit_shape else torch.as_tensor(phenotype[None], dtype=dtype)
-    pheno_logit = _logit(start_pheno).clone().requires_grad_(fit_shape)
+    start_pheno = space.start(body, prior, config) if fit_shape else torch.as_tensor(phenotype[None], dtype=dtype)
+    # The free shape parameters L-BFGS moves (anny: logits of its phenotype; SMPL-A: betas, alpha).
+    pheno_logit = space.to_free(start_pheno).clone().requires_grad_(fit_shape)
     start_logit = pheno_logit.detach().clone()
 
-    orient0 = _facing_orientation(body, kp, conf)
+    orient0 = _facing_orientation(body, space, kp, conf)
     transl0 = _initial_translation(body, start_pheno, orient0, kp, conf, camera, floor)
     pose0 = torch.zeros(batch, n_bones, 3, dtype=dtype)
     if init is not None:
@@ -322,7 +273,7 @@ def fit_track(
 
     stage1_conf = torch.zeros_like(conf)
     stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
-    target = _height_target(prior, config)
+    target = height_target(prior, config)
     cues: list[ScaleCue] = []
     if target is not None:
         cues.append(target[2])
@@ -331,13 +282,13 @@ def fit_track(
         floor_n = torch.as_tensor(floor[0], dtype=dtype)
         floor_d = float(floor[1])
         with torch.no_grad():
-            # How far anny's sole keypoints sit above the mesh's lowest point, standing.
+            # How far the sole keypoints sit above the mesh's lowest point, standing.
             rest = body(start_pheno, body.camera_facing_orient(1).to(dtype), torch.zeros(1, 3, dtype=dtype), torch.zeros(1, n_bones, 3, dtype=dtype), vertices=True)
             lowest = float(rest["vertices"][0, :, 1].max())  # y points down in the camera frame
             sole_offset = max(0.0, lowest - float(rest["keypoints"][0, list(_SOLE_POINTS), 1].max()))
 
     def loss_fn(weights: torch.Tensor, stage2: bool, with_floor: bool) -> torch.Tensor:
-        pheno = torch.sigmoid(pheno_logit)
+        pheno = space.to_shape(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
         scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
         uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
@@ -351,11 +302,12 @@ def fit_track(
             below = torch.relu(sole_offset * 0.5 - heights) / 0.01
             total = total + config.weight_floor_contact * contact.sum() + config.weight_floor_penetration * (below ** 2).sum()
         if stage2:
-            total = total + config.weight_pose * (pose ** 2).sum() + config.weight_joint_limits * joint_limit_penalty(pose, body.pose_bones).sum()
+            for term in pose_prior.terms(pose):
+                total = total + term
             if fit_shape:
                 total = total + config.weight_shape * batch * ((pheno_logit - start_logit) ** 2).sum() / 10
-                if prior is not None and prior.age_months is not None:
-                    years = age_param_to_years(pheno[0, _AGE])
+                years = space.age_years(pheno) if (prior is not None and prior.age_months is not None) else None
+                if years is not None:
                     total = total + batch * config.weight_age_prior * ((years - prior.age_months / 12) / config.age_prior_sd_years) ** 2
                 if target is not None:
                     height = body.height(pheno)[0]
@@ -366,17 +318,14 @@ def fit_track(
     if floor is not None:
         if fit_shape and (prior is None or (prior.age_months is None and prior.height_m is None)):
             # No roster: the floor says how far the feet are, hence how much larger or smaller
-            # the body must be than the start shape. Restart the shape at that size (through
-            # anny's age-stature curve), scaling the translations so the image stays the same.
-            factor = _floor_scale(body, orient.detach(), transl.detach(), pose.detach(), pheno_logit.detach(), kp, conf, camera, floor)
+            # the body must be than the start shape. Restart the shape at that size (anny: its
+            # age-stature curve; SMPL-A: alpha), scaling the translations so the image stays.
+            with torch.no_grad():
+                current = space.to_shape(pheno_logit.detach())
+            factor = _floor_scale(body, orient.detach(), transl.detach(), pose.detach(), current, kp, conf, camera, floor)
             if factor is not None:
                 with torch.no_grad():
-                    ages, heights = _stature_table(body)
-                    target_height = float(body.height(torch.sigmoid(pheno_logit))[0]) * factor
-                    restart = torch.sigmoid(pheno_logit).clone()
-                    restart[0, _AGE] = float(np.interp(target_height, heights, ages))
-                    restart[0, _HEIGHT] = 0.5
-                    pheno_logit.copy_(_logit(restart))
+                    pheno_logit.copy_(space.to_free(space.resized(body, space.to_shape(pheno_logit), factor)))
                     start_logit.copy_(pheno_logit)
                     transl.mul_(factor)
         # The floor enters once the 2D layout has set the orientation: pulling the feet down
@@ -388,12 +337,13 @@ def fit_track(
     _lbfgs(params, lambda: loss_fn(conf, True, floor is not None), config.stage2_iterations, config)
 
     with torch.no_grad():
-        pheno = torch.sigmoid(pheno_logit)
+        pheno = space.to_shape(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
         focal_scale = float(torch.exp(log_focal)) if (config.optimise_camera_scale and floor is None) else 1.0
         error = weighted_error_px(project(joints, camera.fx * focal_scale, camera.fy * focal_scale, camera.cx, camera.cy), kp, conf)
         height = float(body.height(pheno)[0])
-        age_years = float(age_param_to_years(pheno[0, _AGE].double()))
+        years = space.age_years(pheno.double())
+        age_years = float(years) if years is not None else None
     sds = []
     if target is not None:
         sds.append(target[1])
@@ -403,7 +353,7 @@ def fit_track(
         cues.append(ScaleCue.KEYPOINTS)
         sds.append(config.keypoints_only_height_rel_sd * height)
     return TrackFitResult(
-        phenotype=pheno[0].double().cpu().numpy(),
+        phenotype=pheno[0].detach().double().cpu().numpy(),
         height_m=height,
         height_sd_m=combine_sd(*sds),
         cues=cues,
@@ -438,7 +388,7 @@ def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor,
 
 
 def fit_sequence(
-    body: AnnyBody,
+    body: BodyModel,
     camera: Camera,
     keypoints: np.ndarray,
     config: FitConfig,
@@ -454,12 +404,13 @@ def fit_sequence(
     """
     total = len(keypoints)
     window = config.window_frames
+    pose_prior = build_pose_prior(config, body)
     if window == 0 or total <= window:
-        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor)
+        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor, pose_prior=pose_prior)
         return
     overlap = min(config.window_overlap, window // 2)
     pick = np.unique(np.linspace(0, total - 1, min(config.shape_frames, total)).round().astype(int))
-    shape = fit_track(body, camera, keypoints[pick], config, prior=prior, floor=floor)
+    shape = fit_track(body, camera, keypoints[pick], config, prior=prior, floor=floor, pose_prior=pose_prior)
     phenotype = shape.phenotype
     step = window - overlap
     pending: TrackFitResult | None = None  # the previous window's last `overlap` frames, not yet final
@@ -477,7 +428,7 @@ def fit_sequence(
                 "transl": _pad(pending.transl, length),
                 "body_pose": _pad(pending.body_pose, length),
             }
-        piece = fit_track(body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init)
+        piece = fit_track(body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init, pose_prior=pose_prior)
         piece = _shift(piece, start)
         piece.height_m, piece.height_sd_m, piece.cues, piece.age_years = shape.height_m, shape.height_sd_m, shape.cues, shape.age_years
         if pending is not None:

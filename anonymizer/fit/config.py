@@ -1,24 +1,43 @@
-"""Configuration of the fit stage (AionHMR-a on the anny body model)."""
+"""Configuration of the fit stage (AionHMR-a on the anny or the SMPL-A body model)."""
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validator
+
+from anonymizer.core.errors import ConfigError, ModelFileError
+from anonymizer.core.hashing import sha256_file
 
 
 class FitConfig(BaseModel):
     """Two-stage L-BFGS fit of a body model to tracked 2D keypoints.
 
     Stage 1 optimises global orientation and root translation; stage 2 adds body pose and the
-    phenotype (one shape per track over the clip) and, optionally, a camera scale. The data term
+    shape (one per track over the clip: anny's phenotype, SMPL-A's betas and alpha) and,
+    optionally, a camera scale. The data term
     is a robust 2D reprojection loss weighted by keypoint confidence. Scale cues (a calibrated
     camera with its floor, a roster's age, sex and height) are given per run, not here.
+
+    The user-supplied model files (``model_path``, ``kid_template_path``, ``vposer_path``) are
+    machine-specific paths: they are left out of every dump of the config (so out of stage keys
+    and manifests); :attr:`model_files` puts each file's SHA-256 there instead, so another file
+    refits and a moved one does not. Relative paths are relative to the working directory.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    body_model: Literal["anny"] = "anny"
+    body_model: Literal["anny", "smpl-a"] = Field(
+        "anny", description="anny (embedded, the default) or smpl-a (SMPL + AGORA kid direction, user files)"
+    )
+    model_path: Path | None = Field(None, exclude=True, description="smpl-a: SMPL-format .pkl or .npz (user-supplied)")
+    kid_template_path: Path | None = Field(None, exclude=True, description="smpl-a: AGORA kid template .npy (user-supplied)")
+    pose_prior: Literal["l2_limits", "vposer"] = Field(
+        "l2_limits", description="l2_limits: free L2 + joint limits; vposer: VPoser encoder mean (smpl-a only) + joint limits"
+    )
+    vposer_path: Path | None = Field(None, exclude=True, description="vposer: VPoser v2 checkpoint (.ckpt or state-dict .pt)")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1 ...")
     focal_length_px: float | None = Field(None, gt=0, description="pinhole focal length; default from fov_deg")
     fov_deg: float = Field(60.0, gt=1, lt=179, description="horizontal field of view used without a focal length")
@@ -34,13 +53,16 @@ class FitConfig(BaseModel):
     robust_sigma_px: float = Field(100.0, gt=0, description="robust-loss scale in pixels")
     bisquare_c: float = Field(4.6851, gt=0, description="Tukey bisquare tuning constant, in units of the scale")
     weight_data: float = Field(0.001, ge=0)
-    weight_pose: float = Field(0.04, ge=0, description="L2 prior on per-bone rotations")
+    weight_pose: float = Field(
+        0.04, ge=0, description="pose prior: L2 on per-bone rotations (l2_limits) or squared VPoser latent mean (vposer)"
+    )
     weight_joint_limits: float = Field(1.0, ge=0, description="penalty past anatomical joint ranges")
-    weight_shape: float = Field(0.05, ge=0, description="L2 prior of the phenotype towards its start")
+    weight_shape: float = Field(0.05, ge=0, description="L2 prior of the shape parameters towards their start")
     weight_smooth: float = Field(5.0, ge=0, description="joint smoothness over consecutive frames, per m^2")
     weight_smooth_stage2: float | None = Field(None, ge=0, description="stage 2's smoothness weight when it differs")
     optimise_camera_scale: bool = Field(False, description="stage 2 also scales the focal length (the paper's camera scale)")
-    init_age_years: float = Field(6.0, ge=0, le=90, description="age the phenotype starts from without a roster (a child)")
+    init_age_years: float = Field(6.0, ge=0, le=90, description="anny: age the phenotype starts from without a roster (a child)")
+    init_alpha: float = Field(1.0, description="smpl-a: kid-direction weight the shape starts from without a height cue (paper: 1)")
     min_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below count as missing")
     min_visible_keypoints: int = Field(6, ge=1, description="frames with fewer usable keypoints are interpolated")
     # Scale cues (used only when the run provides them).
@@ -58,3 +80,51 @@ class FitConfig(BaseModel):
     window_frames: int = Field(600, ge=0, description="fit poses in windows of this many frames (0: whole track at once)")
     window_overlap: int = Field(16, ge=0, description="frames shared by consecutive windows, blended")
     shape_frames: int = Field(48, ge=1, description="frames, spread over the track, that fit the shared shape")
+
+    @model_validator(mode="after")
+    def _files_match_models(self) -> "FitConfig":
+        problems = []
+        if self.body_model == "smpl-a":
+            missing = [n for n in ("model_path", "kid_template_path") if getattr(self, n) is None]
+            if missing:
+                problems.append(f"body_model 'smpl-a' needs {' and '.join(missing)} (user-supplied SMPL files)")
+        elif self.model_path is not None or self.kid_template_path is not None:
+            problems.append(f"body_model {self.body_model!r} is embedded: give no model_path or kid_template_path")
+        if self.pose_prior == "vposer":
+            if self.body_model != "smpl-a":
+                problems.append(f"pose_prior 'vposer' is a prior over SMPL body poses; body_model {self.body_model!r} needs 'l2_limits'")
+            if self.vposer_path is None:
+                problems.append("pose_prior 'vposer' needs vposer_path (the user's VPoser checkpoint)")
+        elif self.vposer_path is not None:
+            problems.append("vposer_path is given but pose_prior is not 'vposer'")
+        if problems:
+            # A ConfigError passes through pydantic unwrapped, so the caller sees this message.
+            raise ConfigError("[fit] " + "; ".join(problems))
+        for name in ("model_path", "kid_template_path", "vposer_path"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ModelFileError(path, f"({name}) does not exist" if not Path(path).exists() else f"({name}) is not a file")
+        return self
+
+    @computed_field(description="SHA-256 of each user-supplied model file, by field name (what stage keys see of them)")
+    @property
+    def model_files(self) -> dict[str, str]:
+        return {
+            name: _file_digest(Path(path).resolve(), *_stat(Path(path)))
+            for name in ("model_path", "kid_template_path", "vposer_path")
+            if (path := getattr(self, name)) is not None
+        }
+
+
+def _stat(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+@functools.lru_cache(maxsize=16)
+def _file_digest(path: Path, size: int, mtime_ns: int) -> str:
+    """SHA-256 of a model file, cached per (path, size, mtime): keys are computed per clip."""
+    try:
+        return sha256_file(path)
+    except OSError as exc:
+        raise ModelFileError(path, f"cannot be read ({exc.strerror or exc})") from exc

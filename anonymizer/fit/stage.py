@@ -17,12 +17,13 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
+from anonymizer.body.interface import BodyModel
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
 from anonymizer.core.pseudonym import roster_subject_pseudonym, subject_pseudonym
 from anonymizer.core.records import Camera, FitFrame, FitTrack, TrackedFrame, read_jsonl
 from anonymizer.fit.aionhmr import TrackFitResult, default_camera, fit_sequence
+from anonymizer.fit.body import build_body
 from anonymizer.fit.cues import CalibratedCamera, SubjectPrior
 from anonymizer.ingest.stage import load_clip
 from anonymizer.track.roles import ClipOverrides, Roster, TrackEvidence, assign_roles
@@ -96,7 +97,7 @@ def _interpolate(frames: np.ndarray, known: np.ndarray, values: np.ndarray) -> n
     return out.reshape((len(frames),) + values.shape[1:])
 
 
-def _records(body: AnnyBody, track_id: int, known: np.ndarray, pieces: Iterator[TrackFitResult]) -> Iterator[FitFrame]:
+def _records(body: BodyModel, track_id: int, known: np.ndarray, pieces: Iterator[TrackFitResult]) -> Iterator[FitFrame]:
     """FitFrame records of every frame from a track's first to its last usable frame.
 
     Frames without a usable detection are interpolated between their fitted neighbours and
@@ -171,7 +172,7 @@ def run(spec, folder: Path, progress) -> dict:
         for tracked in frame.persons:
             per_track.setdefault(tracked.track_id, {})[frame.frame] = np.asarray(tracked.person.keypoints)
 
-    body = AnnyBody(device=config.device)
+    body = build_body(config)
     tracks: list[FitTrack] = []
     part_files: list[Path] = []
     for track_id in sorted(per_track):
@@ -215,7 +216,7 @@ def run(spec, folder: Path, progress) -> dict:
                 subject_id=_subject_id(spec, cues, track_id),
                 body_model=body.name,
                 pose_bones=list(body.pose_bones),
-                phenotype={k: float(v) for k, v in zip(PHENOTYPE_LABELS, last_piece.phenotype)},
+                phenotype={k: float(v) for k, v in zip(body.shape_labels, last_piece.phenotype)},
                 age_years=last_piece.age_years,
                 height_m=last_piece.height_m,
                 height_sd_m=last_piece.height_sd_m,

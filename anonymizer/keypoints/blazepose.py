@@ -28,6 +28,7 @@ from anonymizer.detect.layouts import (  # noqa: F401 - the table and padding ar
     map_keypoints,
     person_from_points,
 )
+from anonymizer.detect.native_output import native_stderr_to_log
 from anonymizer.keypoints.config import KeypointsConfig
 
 logger = logging.getLogger(__name__)
@@ -82,14 +83,16 @@ class BlazePoseDetector(DetectorBase):
             if not (modules / name).is_file():
                 raise ModelFileError(modules / name, "BlazePose model missing from the mediapipe wheel")
         try:
-            self._pose = mp_pose.Pose(
-                static_image_mode=True,
-                model_complexity=self.config.model_complexity,
-                enable_segmentation=False,
-                min_detection_confidence=self.config.min_detection_confidence,
-            )
+            with native_stderr_to_log(logger):
+                self._pose = mp_pose.Pose(
+                    static_image_mode=True,
+                    model_complexity=self.config.model_complexity,
+                    enable_segmentation=False,
+                    min_detection_confidence=self.config.min_detection_confidence,
+                )
         except (RuntimeError, ValueError, OSError) as exc:
             raise ModelFileError(modules / _MODEL_FILES[1], f"MediaPipe cannot load BlazePose ({exc})") from exc
+        self._started = False
         logger.debug("BlazePose ready (model complexity %d)", self.config.model_complexity)
 
     def detect(self, frame_rgb: np.ndarray) -> list[Person2D]:
@@ -104,7 +107,12 @@ class BlazePoseDetector(DetectorBase):
             raise RuntimeError("the BlazePose detector is closed")
         height, width = check_frame(frame_rgb)
         # MediaPipe reads the buffer in place and refuses strided views (flips, crops).
-        result = self._pose.process(np.ascontiguousarray(frame_rgb))
+        if self._started:
+            result = self._pose.process(np.ascontiguousarray(frame_rgb))
+        else:  # the legacy graph starts its models, and logs natively, on the first frame
+            with native_stderr_to_log(logger):
+                result = self._pose.process(np.ascontiguousarray(frame_rgb))
+            self._started = True
         if result.pose_landmarks is None:
             return []
         landmarks = np.array([(lm.x, lm.y, lm.visibility) for lm in result.pose_landmarks.landmark])

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
+from anonymizer.body.anny_model import AnnyBody
+from anonymizer.fit.body import build_body
 from anonymizer.fit.stage import load_fit
 from anonymizer.ingest.stage import load_clip
 from anonymizer.render.offscreen import MeshRenderer
@@ -24,7 +25,7 @@ VIDEO_FILE = "mesh.mp4"
 
 def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.ndarray:
     """(N, V, 3) full meshes of a track's FitFrame records, camera frame, metres."""
-    pheno = torch.tensor([[phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype)
+    pheno = torch.tensor([[phenotype[k] for k in body.shape_labels]], dtype=body.dtype)
     orient = torch.tensor([r.global_orient for r in records], dtype=body.dtype)
     transl = torch.tensor([r.transl for r in records], dtype=body.dtype)
     pose = torch.tensor([r.body_pose for r in records], dtype=body.dtype).reshape(len(records), -1, 3)
@@ -57,7 +58,7 @@ def region_colours(base: tuple[float, float, float], regions: np.ndarray, tints:
 def run(spec, folder: Path, progress) -> dict:
     clip = load_clip(spec.input_dir("ingest"))
     camera, tracks, frames = load_fit(spec.input_dir("fit"))
-    body = AnnyBody(device=spec.pipeline.fit.device)
+    body = build_body(spec.pipeline.fit)
     faces = body.faces.numpy()
     palette = spec.config.palette
     regions = body.vertex_regions()
