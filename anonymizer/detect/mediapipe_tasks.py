@@ -35,7 +35,7 @@ from anonymizer.detect.base import DetectorBase, check_frame
 from anonymizer.detect.config import MediaPipeConfig
 from anonymizer.detect.layouts import Layout, keypoint_box, map_keypoints, person_from_points
 from anonymizer.detect.native_output import native_stderr_to_log
-from anonymizer.detect.similarity import box_iou, oks
+from anonymizer.detect.similarity import box_iou, mirrored, oks
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +62,10 @@ MASK_VALUE = 128
 # A pose found in a follow crop is taken for the followed person only when this alike.
 FOLLOW_MIN_IOU = 0.4
 FOLLOW_MAX_GROWTH = 1.25
+# A left-right swapped repeat is a duplicate only in much the same box and when, swapped back,
+# it lies on the kept pose almost exactly.
+MIRROR_SAME_BOX_IOU = 0.6
+MIRROR_MIN_OKS = 0.85
 # Landmarks at least this likely to be in frame (presence) span a person's box.
 BOX_MIN_PRESENCE = 0.5
 
@@ -319,7 +323,14 @@ class MediaPipePoseDetector(DetectorBase):
         if not kept:
             return False
         area = np.array([(k.box[2] - k.box[0]) * (k.box[3] - k.box[1]) for k in kept])
-        similarity = oks(np.stack([k.points for k in kept]), candidate.points[None], area)[:, 0]
+        points = np.stack([k.points for k in kept])
+        similarity = oks(points, candidate.points[None], area)[:, 0]
+        # A later pass over a painted-out person sometimes reports them again with left and right
+        # swapped, in much the same box: the same person, whose plain OKS is low. Two people
+        # crossing overlap less, and one mirrored does not lie on the other point for point.
+        same_box = box_iou(np.array([candidate.box]), np.array([k.box for k in kept]))[0] >= MIRROR_SAME_BOX_IOU
+        mirror = oks(points, mirrored(candidate.points)[None], area)[:, 0]
+        similarity = np.where(same_box & (mirror >= MIRROR_MIN_OKS), np.maximum(similarity, mirror), similarity)
         best = int(np.argmax(similarity))
         if similarity[best] < self.config.duplicate_oks:
             return False

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anonymizer.core.records import NUM_KEYPOINTS
+from anonymizer.core.records import KEYPOINT_NAMES, NUM_KEYPOINTS
 
 # COCO-17 then, in KEYPOINT_NAMES order, COCO-WholeBody's foot sigmas.
 KEYPOINT_SIGMAS = np.array(
@@ -58,3 +58,22 @@ def oks(a: np.ndarray, b: np.ndarray, area: np.ndarray, min_confidence: float = 
     per_point = np.exp(-d2 / (2 * variances * scale))
     count = both.sum(-1)
     return np.where(count > 0, (per_point * both).sum(-1) / np.maximum(count, 1), 0.0)
+
+
+def _mirror_index() -> list[int]:
+    index = {name: i for i, name in enumerate(KEYPOINT_NAMES)}
+    swap = {"left_": "right_", "right_": "left_"}
+    out = []
+    for name in KEYPOINT_NAMES:
+        side = next((s for s in swap if name.startswith(s)), None)
+        out.append(index[swap[side] + name[len(side):]] if side else index[name])
+    return out
+
+
+MIRROR_INDEX: tuple[int, ...] = tuple(_mirror_index())  # keypoint i of a left-right swapped pose
+
+
+def mirrored(points: np.ndarray) -> np.ndarray:
+    """(..., K, C) keypoints with every left point and its right counterpart swapped: the pose a
+    detector reports when it takes a person facing it for one facing away."""
+    return np.asarray(points)[..., list(MIRROR_INDEX), :]

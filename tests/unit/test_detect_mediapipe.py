@@ -125,3 +125,34 @@ def test_finds_every_person_of_a_rendered_group(detector):
     for person in people:
         x0, y0, x1, y1 = person.box
         assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
+
+
+def test_a_left_right_swapped_repeat_of_a_person_is_a_duplicate(detector):
+    """A later pass can report a painted-out person again with left and right swapped."""
+    from anonymizer.core.records import KEYPOINT_NAMES
+    from anonymizer.detect.mediapipe_tasks import _Candidate
+    from anonymizer.detect.similarity import mirrored
+
+    rng = np.random.default_rng(0)
+    xy = np.column_stack([rng.uniform(100, 200, 23), rng.uniform(50, 400, 23)])
+    left = [i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith("left_")]
+    xy[left, 0] += 40  # a person facing the camera: their left side at larger x
+    points = np.column_stack([xy, np.full(23, 0.9)])
+    box = (90.0, 40.0, 250.0, 410.0)
+    kept = [_Candidate(points, box, 0.95, False)]
+    swapped = _Candidate(mirrored(points), box, 0.8, False)
+    assert oks(points[None], swapped.points[None], np.array([160.0 * 370.0]))[0, 0] < 0.5
+    assert detector._duplicate(swapped, kept) and kept[0].score == 0.95
+    elsewhere = _Candidate(points + [300.0, 0.0, 0.0], (390.0, 40.0, 550.0, 410.0), 0.9, False)
+    assert not detector._duplicate(elsewhere, kept)
+
+
+def test_one_person_standing_is_reported_once(detector):
+    """An adult standing alone, followed over frames: one detection a frame, never a mirrored repeat."""
+    from anonymizer.detect.synthetic import SceneSynth, Walker
+
+    with SceneSynth([Walker(age_years=30.0, start=(0.0, 3.5), velocity=(0.0, 0.0), yaw_deg=0, seed=4)], 640, 480) as synth:
+        frames = synth.frames(7)
+        detector.reset()
+        counts = [len(detector.detect(frame.image)) for frame in frames]
+    assert counts == [1] * 7, counts
