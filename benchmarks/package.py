@@ -1,22 +1,25 @@
 """Package benchmark: one synthetic subject of 135,000 frames into every format, and back.
 
 Each format is written (and read back) in a child process of its own, at the full length and
-at a tenth of it, so each child's peak memory belongs to one writer: the growth from the tenth
-to the full length shows whether memory is flat in the number of frames. Frames come from
+at a shorter one (``--small``, a tenth by default), so each child's peak memory belongs to one
+writer: the growth from the short to the full length shows whether memory is flat in the number
+of frames. USD streams through value clips (``--clip-frames`` frames a clip, packaged into one
+``.usdz``; see :mod:`anonymizer.package.usd_shard`). Frames come from
 :mod:`anonymizer.package.synthetic` in batches of 1024, as the package stage feeds them.
 
 The last line printed is one JSON object::
 
     {"frames": .., "write_s": {"mcap": .., "usd": .., "parquet": .., "bvh": .., "gltf": ..},
      "bytes": {...}, "bytes_per_frame": {...}, "load_s": {...}, "peak_rss_mb": ..,
-     "rss_mb": {"<format>": {"<frames/10>": .., "<frames>": ..}}, "setup_rss_mb": {...}}
+     "rss_mb": {"<format>": {"<small>": .., "<frames>": ..}}, "rss_growth_mb": {"<format>": ..},
+     "setup_rss_mb": {...}}
 
 ``rss_mb`` is each child's peak resident memory; ``setup_rss_mb`` its peak before the first
 frame (imports, the body model's rig). ``load_s``: MCAP and Parquet read into arrays (MCAP with
 every CRC checked), USD opened with every animation sample read, BVH parsed, GLB parsed with
 every accessor read.
 
-    .venv/bin/python benchmarks/package.py [--frames 135000]
+    .venv/bin/python benchmarks/package.py [--frames 135000] [--small 20000] [--formats usd,bvh]
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import time
 from pathlib import Path
 
 FORMATS = ("mcap", "usd", "parquet", "bvh", "gltf")
-SUFFIX = {"mcap": ".mcap", "usd": ".usdc", "parquet": ".parquet", "bvh": ".bvh", "gltf": ".glb"}
+SUFFIX = {"mcap": ".mcap", "usd": ".usdz", "parquet": ".parquet", "bvh": ".bvh", "gltf": ".glb"}
 
 
 def _peak_mb() -> float:
@@ -121,6 +124,8 @@ def _synthesis_seconds(frames: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=135_000)
+    parser.add_argument("--small", type=int, default=None, help="the shorter length (default: frames / 10)")
+    parser.add_argument("--formats", default=",".join(FORMATS), help="comma-separated subset of " + ",".join(FORMATS))
     parser.add_argument("--child", nargs=3, metavar=("FORMAT", "FRAMES", "OUT"), help=argparse.SUPPRESS)
     parser.add_argument("--load", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -129,11 +134,15 @@ def main() -> None:
         print(json.dumps(child(fmt, int(frames), Path(out), args.load)))
         return
 
-    sizes = (args.frames // 10, args.frames)
+    sizes = (args.small or args.frames // 10, args.frames)
+    wanted = [f for f in args.formats.split(",") if f]
+    unknown = sorted(set(wanted) - set(FORMATS))
+    if unknown:
+        parser.error(f"unknown formats {unknown}")
     report: dict = {"frames": args.frames, "write_s": {}, "bytes": {}, "bytes_per_frame": {}, "load_s": {},
                     "rss_mb": {}, "setup_rss_mb": {}, "synthesis_s": _synthesis_seconds(args.frames)}
     with tempfile.TemporaryDirectory(prefix="package-bench-") as tmp:
-        for fmt in FORMATS:
+        for fmt in wanted:
             report["rss_mb"][fmt] = {}
             for frames in sizes:
                 command = [sys.executable, __file__, "--child", fmt, str(frames), tmp] + (["--load"] if frames == args.frames else [])
@@ -149,6 +158,7 @@ def main() -> None:
                 print(f"{fmt:8s} {frames:>7d} frames: {json.dumps(result)}", flush=True)
     report["synthesis_s"] = round(report["synthesis_s"], 2)
     report["peak_rss_mb"] = max(v for per in report["rss_mb"].values() for v in per.values())
+    report["rss_growth_mb"] = {f: round(per[str(sizes[1])] - per[str(sizes[0])], 1) for f, per in report["rss_mb"].items()}
     print(json.dumps(report))
 
 

@@ -87,7 +87,13 @@ class Mitigation(str, Enum):
 
 
 class ReidConfig(_Frozen):
-    """Linkage attack across clips, and a shape generalisation that mitigates it."""
+    """The shape generalisation the release applies against re-identification.
+
+    Not only measured: the run computes every track's released shape from it once, after the
+    fit (:mod:`anonymizer.audit.mitigation`), and the mesh video, every shard, the released
+    height and joints, the card and the manifest hold that shape. The audit's linkage attack
+    "after mitigation" runs on those very shapes. ``none`` releases the fitted shapes.
+    """
 
     mitigation: Mitigation = Mitigation.AGE_BAND
     k: int = Field(3, ge=2, description="cluster size of k-anonymous clustering")

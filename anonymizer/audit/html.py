@@ -89,9 +89,9 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 {% if report.privacy.findings %}<ul>{% for f in report.privacy.findings %}<li>{{ f.file }}: {{ f.what }}</li>{% endfor %}</ul>{% endif %}
 <h3>Re-identification (linkage attack across clips)</h3>
 {% if reid %}<table><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
-{% for when, rows in [('none', reid.before), (reid.mitigation, reid.after)] %}{% for r in rows %}<tr><td>{{ r.features }}</td><td>{{ when }}</td><td>{{ r.probes }}</td><td>{{ fmt(r.top1) }}</td><td>{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
+{% for when, rows in [('none (fitted shapes)', reid.before), (reid.mitigation ~ ' (released shapes)', reid.after)] %}{% for r in rows %}<tr><td>{{ r.features }}</td><td>{{ when }}</td><td>{{ r.probes }}</td><td>{{ fmt(r.top1) }}</td><td>{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
 </table>
-<p>Kinematic cost of the mitigation: joints move {{ fmt(reid.kinematic_cost_mpjpe_mm) }} mm on average; PCK@0.1 changes by {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
+<p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: the released joints lie {{ fmt(reid.kinematic_cost_mpjpe_mm) }} mm from the fitted ones on average; PCK@0.1 of their projections changes by {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
 {% else %}<p class="fail">Re-identification was not measured in this report.</p>{% endif %}
 {% for p in plots.reid %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 

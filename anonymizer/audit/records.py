@@ -10,7 +10,10 @@ from enum import Enum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from anonymizer.audit.config import ReidConfig
+
 REPORT_VERSION = "2.0.0"
+RELEASED_SHAPES_VERSION = "1.0.0"
 
 
 class _Frozen(BaseModel):
@@ -127,6 +130,35 @@ class ReidAudit(_Frozen):
     kinematic_cost_mpjpe_mm: float | None = Field(description="mean 3D joint displacement the mitigation causes")
     kinematic_cost_pck_010: float | None = Field(description="PCK@0.1 of mitigated joints' projections minus the unmitigated ones'")
     reidentified_subjects: list[str] = Field(description="subjects linked to their other clip by some feature after mitigation")
+
+
+class ReleasedShape(_Frozen):
+    """The shape one fitted track is released with (see :mod:`anonymizer.audit.mitigation`)."""
+
+    clip_id: str = Field(description="pseudonymous clip id")
+    track_id: int = Field(ge=0)
+    subject_id: str = Field(description="pseudonymous subject id")
+    body_model: str
+    generalised: bool = Field(description="False when the fitted shape is released unchanged (mitigation none)")
+    phenotype: dict[str, float] = Field(description="body-model shape parameters of the release")
+    height_m: float = Field(gt=0, description="rest-pose standing height of the released phenotype, metres")
+    height_sd_m: float | None = Field(
+        description="one-SD uncertainty of the fitted height; None when generalised (it would describe the fitted shape)"
+    )
+    age_years: float | None = Field(description="age the released phenotype's age parameter stands for")
+
+
+class ReleasedShapes(_Frozen):
+    """``shapes.json`` of the run-level ``shapes`` output: every fitted track's released shape."""
+
+    shapes_version: str = RELEASED_SHAPES_VERSION
+    mitigation: ReidConfig = Field(description="the generalisation applied")
+    fit_keys: list[str] = Field(description="keys of the fit outputs the shapes were computed from, sorted")
+    shapes: list[ReleasedShape] = Field(description="sorted by clip id, then track id")
+
+    def for_clip(self, clip_id: str) -> dict[int, ReleasedShape]:
+        """Track id -> released shape, of one clip."""
+        return {s.track_id: s for s in self.shapes if s.clip_id == clip_id}
 
 
 class Gate(_Frozen):

@@ -6,22 +6,28 @@ the nearest track from the *other* clips (Euclidean distance on z-scored feature
 share of such probes whose pick is the same person. Chance is the expected top-1 of a random
 pick: the mean, over probes, of the share of same-person tracks among the candidates.
 
-Mitigation generalises shape before release:
+Mitigation generalises shape, and the generalised shape is what the release holds (see
+:mod:`anonymizer.audit.mitigation`, which applies :func:`generalise_shapes` once per run):
 
 - ``age_band``: every phenotype is snapped to its age band's template (every parameter neutral,
-  age at the band's middle) and height is rounded to ``height_round_cm``;
+  age at the band's middle) and its height parameter solved so that the template stands at the
+  track's height rounded to ``height_round_cm``;
 - ``k_anonymous``: shapes are grouped by MDAV microaggregation into clusters of at least ``k``
-  and each is replaced by its cluster's mean (phenotype and height).
+  and each is replaced by its cluster's mean phenotype.
 
-The attack is run again on the generalised shapes, and the kinematic cost measured: how far the
-joints move when each track is posed with its generalised shape, and what that does to PCK.
+Either way the released height is the standing height the released phenotype measures
+(``height_of``), never a number beside the mesh: a template whose height parameter cannot reach
+the rounded height (it is clamped to [0, 1]) releases the height it does reach.
+
+The attack is run again on the released shapes, and the kinematic cost measured: how far the
+released joints are from the fitted ones, and what that does to PCK.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -32,6 +38,18 @@ logger = logging.getLogger(__name__)
 
 PHENOTYPE_ORDER: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
 _NEUTRAL = 0.5
+# Bisection steps of the height parameter: 2**-24 of its range, far below a millimetre.
+_HEIGHT_STEPS = 24
+
+HeightOf = Callable[[dict[str, float]], float]  # phenotype -> rest-pose standing height, metres
+
+
+class ShapeSource(Protocol):
+    """What generalisation reads of a track (a FitTrack or TrackFeatures)."""
+
+    phenotype: dict[str, float]
+    height_m: float
+    age_years: float | None
 
 
 @dataclass
@@ -147,10 +165,31 @@ def mdav_clusters(x: np.ndarray, k: int) -> list[list[int]]:
     return groups
 
 
+def solve_height_param(phenotype: dict[str, float], target_m: float, height_of: HeightOf) -> dict[str, float]:
+    """``phenotype`` with its ``height`` parameter set (in [0, 1]) so it stands ``target_m`` tall.
+
+    Standing height grows with the parameter, so bisection finds it; a target outside what the
+    other parameters allow ends at the nearer bound.
+    """
+    lo, hi = 0.0, 1.0
+    for _ in range(_HEIGHT_STEPS):
+        mid = (lo + hi) / 2
+        if height_of({**phenotype, "height": mid}) < target_m:
+            lo = mid
+        else:
+            hi = mid
+    return {**phenotype, "height": (lo + hi) / 2}
+
+
 def generalise_shapes(
-    tracks: Sequence[TrackFeatures], config: ReidConfig, years_to_age_param: Callable[[float], float]
+    tracks: Sequence[ShapeSource], config: ReidConfig, years_to_age_param: Callable[[float], float], height_of: HeightOf
 ) -> list[tuple[dict[str, float], float]]:
-    """(phenotype, height_m) to release for each track under ``config.mitigation``."""
+    """(phenotype, height_m) to release for each track under ``config.mitigation``.
+
+    ``none`` returns every fitted shape unchanged. Otherwise each height is ``height_of`` the
+    released phenotype. ``k_anonymous`` clusters every track given, so the result for one track
+    depends on all of them: call it once over every track of the run.
+    """
     step = config.height_round_cm / 100.0
     if config.mitigation is Mitigation.NONE:
         return [(dict(t.phenotype), t.height_m) for t in tracks]
@@ -158,17 +197,26 @@ def generalise_shapes(
         out = []
         for t in tracks:
             age = t.age_years if t.age_years is not None else 0.0
-            out.append((age_band_template(age, config, years_to_age_param), float(np.round(t.height_m / step) * step)))
+            target = float(np.round(t.height_m / step) * step)
+            pheno = solve_height_param(age_band_template(age, config, years_to_age_param), target, height_of)
+            height = float(height_of(pheno))
+            if abs(height - target) > 0.005:
+                logger.warning(
+                    "the age-band template reaches %.3f m, not the rounded %.2f m (its height parameter is "
+                    "at a bound); the release states the %.3f m its mesh stands", height, target, height,
+                )
+            out.append((pheno, height))
         return out
-    x = np.array([t.shape_vector() for t in tracks])
+    x = np.array([[t.phenotype[k] for k in PHENOTYPE_ORDER] + [t.height_m] for t in tracks])
     std = x.std(axis=0)
     z = (x - x.mean(axis=0)) / np.where(std > 1e-12, std, 1.0)
     result: list[tuple[dict[str, float], float] | None] = [None] * len(tracks)
     for group in mdav_clusters(z, config.k):
         mean = x[group].mean(axis=0)
         pheno = {k: float(v) for k, v in zip(PHENOTYPE_ORDER, mean[:-1])}
+        height = float(height_of(pheno))
         for j in group:
-            result[j] = (pheno, float(mean[-1]))
+            result[j] = (pheno, height)
     return [r for r in result if r is not None]
 
 

@@ -10,6 +10,10 @@ Labels are the steward's: a CSV file with a header ``source,action,person`` (opt
 ``track``) naming each source file (relative to the CSV's folder or absolute), the action it
 shows, and who the child is (any code, such as ``P07``: it is the ground truth of the linkage
 attack and never reaches an output). Without ``track``, a clip's longest fitted track is used.
+
+The linkage attack runs on the fitted shapes ("before") and on the shapes the release holds
+("after"): the run's released-shapes output (:mod:`anonymizer.audit.mitigation`), read back, not
+recomputed, so a k-anonymous clustering over every track of the run is measured as released.
 """
 
 from __future__ import annotations
@@ -28,8 +32,9 @@ from anonymizer.audit.adapters.calls import CallPolicy, ReliableDescriber, Relia
 from anonymizer.audit.adapters.registry import load_describer, load_judge
 from anonymizer.audit.html import render_html
 from anonymizer.audit.privacy import scan_bytes, sensitive_tokens
-from anonymizer.audit.records import ReidAudit, RunReport
-from anonymizer.audit.reid import TrackFeatures, generalise_shapes, linkage_attack, reidentified, shape_vectors
+from anonymizer.audit.mitigation import load_released_shapes, released_frames
+from anonymizer.audit.records import ReidAudit, ReleasedShape, RunReport
+from anonymizer.audit.reid import PHENOTYPE_ORDER, TrackFeatures, linkage_attack, reidentified
 from anonymizer.audit.report import build_full_report
 from anonymizer.audit.stage import load_audit, source_frames
 from anonymizer.core.errors import ConfigError, PrivacyError
@@ -96,29 +101,27 @@ def _project(joints: np.ndarray, camera) -> np.ndarray:
     return np.stack([camera.fx * joints[..., 0] / z + camera.cx, camera.fy * joints[..., 1] / z + camera.cy], axis=-1)
 
 
-def kinematic_cost(entries, shapes, body, min_confidence: float) -> tuple[float | None, float | None]:
-    """(mean joint displacement in mm, change of PCK@0.1) when tracks are posed with ``shapes``.
+def kinematic_cost(entries, released: Sequence[ReleasedShape], body, min_confidence: float) -> tuple[float | None, float | None]:
+    """(mean joint displacement in mm, change of PCK@0.1) of the released joints against the fitted ones.
+
+    The released joints are posed exactly as the package stage releases them
+    (:func:`~anonymizer.audit.mitigation.released_frames`: released shape, feet kept in place);
+    the fitted ones are the fit's ``joints3d``. PCK counts the body joints' projections against
+    the original detections.
 
     Args:
         entries: per track (FitTrack, its FitFrame records, {frame: Person2D} of the original, camera).
-        shapes: per track, the (phenotype, height) to release.
+        released: per track, the shape the release holds.
         body: an :class:`~anonymizer.body.anny_model.AnnyBody`.
     """
-    import torch
-
-    from anonymizer.body.anny_model import PHENOTYPE_LABELS
     from anonymizer.metrics.pose import BODY_JOINTS, pck
 
     displacement, pck_before, pck_after = [], [], []
-    for (track, frames, originals, camera), (phenotype, _height) in zip(entries, shapes):
+    for (_track, frames, originals, camera), shape in zip(entries, released):
         if not frames:
             continue
-        orient = torch.tensor([f.global_orient for f in frames], dtype=body.dtype)
-        transl = torch.tensor([f.transl for f in frames], dtype=body.dtype)
-        pose = torch.tensor([f.body_pose for f in frames], dtype=body.dtype).reshape(len(frames), -1, 3)
-        with torch.no_grad():
-            fitted = body(torch.tensor([[track.phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype), orient, transl, pose)["keypoints"].double().numpy()
-            mitigated = body(torch.tensor([[phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype), orient, transl, pose)["keypoints"].double().numpy()
+        fitted = np.array([f.joints3d for f in frames], dtype=np.float64)  # (T, K, 3) metres
+        mitigated = np.array([f.joints3d for f in released_frames(body, shape, frames)], dtype=np.float64)
         idx = list(BODY_JOINTS)
         displacement.append(float(np.linalg.norm(fitted[:, idx] - mitigated[:, idx], axis=-1).mean() * 1000))
         seen = [i for i, f in enumerate(frames) if f.frame in originals]
@@ -137,22 +140,24 @@ def kinematic_cost(entries, shapes, body, min_confidence: float) -> tuple[float 
     return mpjpe, delta
 
 
-def _years_to_age_param(years: float) -> float:
-    import torch
+def measure_reidentification(
+    features: Sequence[TrackFeatures], entries, released: Sequence[ReleasedShape], mitigation: str, body, min_confidence: float
+) -> ReidAudit:
+    """Linkage attack on shape, motion and both, on the fitted shapes and on the released ones,
+    with the kinematic cost of releasing the latter.
 
-    from anonymizer.body.anny_model import years_to_age_param
-
-    return float(years_to_age_param(torch.tensor([years], dtype=torch.float64))[0])
-
-
-def measure_reidentification(features: Sequence[TrackFeatures], entries, reid_config, body, min_confidence: float) -> ReidAudit:
-    """Linkage attack on shape, motion and both, before and after mitigation, with the kinematic cost."""
+    Args:
+        features: per labelled track, what the fit shows of it.
+        entries: per track, as :func:`kinematic_cost` takes them.
+        released: per track, the shape the release holds (the run's released-shapes output).
+        mitigation: the mitigation those shapes underwent.
+        body: the body model for the kinematic cost (None: not measured).
+    """
     persons = [f.person for f in features]
     clips = [f.clip_id for f in features]
     shape_before = [f.shape_vector() for f in features]
     motion = [f.motion_vector() for f in features]
-    shapes = generalise_shapes(features, reid_config, _years_to_age_param)
-    shape_after = shape_vectors(shapes)
+    shape_after = [np.array([s.phenotype[k] for k in PHENOTYPE_ORDER] + [s.height_m]) for s in released]
 
     def attacks(shape_vecs):
         both = [np.concatenate([s, m]) for s, m in zip(shape_vecs, motion)]
@@ -166,9 +171,9 @@ def measure_reidentification(features: Sequence[TrackFeatures], entries, reid_co
     if len(features) >= 2:
         for vecs in (shape_after, motion, [np.concatenate([s, m]) for s, m in zip(shape_after, motion)]):
             linked = [a or b for a, b in zip(linked, reidentified(vecs, persons, clips))]
-    mpjpe, pck_delta = kinematic_cost(entries, shapes, body, min_confidence) if body is not None else (None, None)
+    mpjpe, pck_delta = kinematic_cost(entries, released, body, min_confidence) if body is not None else (None, None)
     return ReidAudit(
-        mitigation=reid_config.mitigation.value,
+        mitigation=mitigation,
         before=attacks(shape_before),
         after=attacks(shape_after),
         kinematic_cost_mpjpe_mm=mpjpe,
@@ -224,7 +229,7 @@ def run_audit(
         describer, judge: adapters to use instead of the configured ones; bare adapters are
             put behind the response cache, retries and limits of the config.
         body: an ``AnnyBody`` for the kinematic cost of mitigation (built from ``config.fit``
-            when None).
+            when None, as the render and package stages build theirs).
         cache_dir: the response cache (default ``<out>/work/audit-cache``).
     """
     from anonymizer.core.artifacts import StageStore, write_json_atomic
@@ -252,6 +257,8 @@ def run_audit(
     action_clips: list[ActionClip] = []
     features: list[TrackFeatures] = []
     entries = []
+    released: list[ReleasedShape] = []
+    release_shapes = load_released_shapes(store.path("shapes", run.shapes_key)) if run.shapes_key else None
     thumbnails: dict[str, list[np.ndarray]] = {}
     labelled: dict[str, tuple[str, str]] = {}
     for n, label in enumerate(labels, start=1):
@@ -305,6 +312,8 @@ def run_audit(
             )
         )
         entries.append((track, records, originals, camera))
+        assert release_shapes is not None  # the clip finished, so the run released its shapes
+        released.append(release_shapes.for_clip(clip_id)[track.track_id])
         wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
         thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
         labelled[track.subject_id] = (clip_id, label.action)
@@ -318,7 +327,10 @@ def run_audit(
             from anonymizer.fit.body import build_body
 
             body = build_body(config.fit)
-        reid = measure_reidentification(features, entries, config.audit.reid, body, config.audit.min_keypoint_confidence)
+        assert release_shapes is not None
+        reid = measure_reidentification(
+            features, entries, released, release_shapes.mitigation.mitigation.value, body, config.audit.min_keypoint_confidence
+        )
         if all(r.probes == 0 for r in reid.before):
             extra_missing.append("re-identification: no child appears in two labelled clips")
 

@@ -72,4 +72,6 @@ def assemble_release(config, store: StageStore, keys: dict[str, dict[str, str]],
             raise ReleaseError(f"package output of clip {clip_id} is missing or incomplete")
         package_keys[clip_id] = clip_keys["package"]
         sessions.extend(packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary))
-    return build_release(config.package, sessions, Path(final), build=release_build_key(config, package_keys))
+    return build_release(
+        config.package, sessions, Path(final), build=release_build_key(config, package_keys), shape_mitigation=config.audit.reid
+    )

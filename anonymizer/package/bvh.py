@@ -10,6 +10,10 @@ Leaves end in an ``End Site`` at their first child bone's head.
 
 A frame line holds 6 + 3 x len(pose_bones) numbers; the file streams, so memory holds one batch.
 Root positions follow the fit's camera frame turned Y up (x right, y up, z toward the camera).
+
+Any rig exports: anny's, or SMPL-A's (:meth:`SkeletonRig.from_smpl`: its 24 joints, offsets from
+the subject's shaped rest joints). BVH carries no mesh, so an SMPL-A BVH holds no licensed
+geometry beyond joint offsets; SMPL's pose correctives are a mesh effect and have no BVH form.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from anonymizer.package.ledger import FileLedger, HashingFile, SealedOutput
-from anonymizer.package.rig import CV_TO_Y_UP, SkeletonRig
+from anonymizer.package.rig import ANNY_TO_Y_UP, CV_TO_Y_UP, SkeletonRig
 from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
 
 logger = logging.getLogger(__name__)
@@ -31,7 +35,7 @@ logger = logging.getLogger(__name__)
 ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
 # anny's body frame (z up, facing -y) -> BVH's (y up, facing +z).
-BODY_TO_BVH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+BODY_TO_BVH = ANNY_TO_Y_UP  # anny's; each rig names its own (SkeletonRig.body_to_y_up)
 _END_SITE_LENGTH = 0.05  # metres, for a leaf bone without a child bone
 
 
@@ -70,16 +74,16 @@ class BvhSkeleton:
         offsets = np.zeros((len(animated), 3))
         for i, j in enumerate(animated):
             if parents_arr[i] >= 0:
-                offsets[i] = BODY_TO_BVH @ (heads[j] - heads[animated[parents_arr[i]]])
+                offsets[i] = rig.body_to_y_up @ (heads[j] - heads[animated[parents_arr[i]]])
         end_sites = {}
         for i, j in enumerate(animated):
             if i in parents_arr:
                 continue
             children = np.flatnonzero(rig.parents == j)
             if len(children):
-                end_sites[i] = BODY_TO_BVH @ (heads[children[0]] - heads[j])
+                end_sites[i] = rig.body_to_y_up @ (heads[children[0]] - heads[j])
             else:
-                end_sites[i] = BODY_TO_BVH @ (reference[j, :3, 1] * _END_SITE_LENGTH)
+                end_sites[i] = rig.body_to_y_up @ (reference[j, :3, 1] * _END_SITE_LENGTH)
         return cls(tuple(rig.joint_names[j] for j in animated), parents_arr, offsets, end_sites)
 
     @property
@@ -103,7 +107,7 @@ def bvh_motion(rig: SkeletonRig, batch: FrameBatch) -> np.ndarray:
     world = rig.world_transforms(local)[:, rig.animated]  # (T, A, 4, 4) camera frame
     reference = _reference_world(rig)[rig.animated]  # (A, 4, 4) body frame
     c = CV_TO_Y_UP[:3, :3]
-    rotation = c @ world[..., :3, :3] @ np.swapaxes(reference[..., :3, :3], -1, -2) @ BODY_TO_BVH.T
+    rotation = c @ world[..., :3, :3] @ np.swapaxes(reference[..., :3, :3], -1, -2) @ rig.body_to_y_up.T
     skeleton = BvhSkeleton.of(rig)
     relative = rotation.copy()
     has_parent = skeleton.parents >= 0

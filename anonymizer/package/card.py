@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from anonymizer.audit.config import Mitigation, ReidConfig
 from anonymizer.core.artifacts import FileEntry
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.errors import ReleaseError
@@ -60,6 +61,33 @@ class ReleaseStats:
     formats: tuple[str, ...]  # of usd, bvh, gltf, video
     waived: dict[str, list[str]]  # subject -> waived gate checks
     override_reason: str | None
+    shape_mitigation: ReidConfig | None = None  # what the released shapes underwent; None: not recorded
+
+
+def shape_text(mitigation: ReidConfig | None) -> str:
+    """The card's sentence on the generalisation the released shapes underwent."""
+    if mitigation is None:
+        return "**The shape generalisation applied to this release was not recorded.**"
+    if mitigation.mitigation is Mitigation.NONE:
+        return (
+            "**Shapes are not generalised** (mitigation `none`): every session holds the body shape fitted "
+            "to its subject, which can link a subject's sessions to one another."
+        )
+    if mitigation.mitigation is Mitigation.AGE_BAND:
+        edges = ", ".join(f"{e:g}" for e in mitigation.age_bands_years)
+        return (
+            "**Shapes are generalised by age band** (mitigation `age_band`): every subject's body is its age "
+            f"band's neutral template (band edges {edges} years; age at the band's middle), stretched to its "
+            f"standing height rounded to {mitigation.height_round_cm:g} cm. The phenotype, height, age, 3D joints, "
+            "skeletons and mesh videos all show that template, not the fitted shape; each frame's translation keeps "
+            "the feet where the fit put them."
+        )
+    return (
+        f"**Shapes are k-anonymous** (mitigation `k_anonymous`, k = {mitigation.k}): subjects were grouped into "
+        f"clusters of at least {mitigation.k} and each holds its cluster's mean phenotype and the height that "
+        "phenotype stands. The phenotype, height, age, 3D joints, skeletons and mesh videos all show that shape, "
+        "not the fitted one; each frame's translation keeps the feet where the fit put them."
+    )
 
 
 def template_files(template_dir: Path = TEMPLATE_DIR) -> list[Path]:
@@ -96,9 +124,9 @@ def _duration(seconds: float) -> str:
 def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> dict[str, str]:
     texts = _texts(config, template_dir)
     optional = {
-        "usd": "subjects/<subject>/<session>.usdc   UsdSkel skeleton, animation and skinned mesh (metres, Y up)",
+        "usd": "subjects/<subject>/<session>.usdz   UsdSkel package: skeleton, animation (value clips) and, for anny or with embed_licensed_mesh, the skinned mesh (metres, Y up)",
         "bvh": "subjects/<subject>/<session>.bvh    skeleton animation (metres, Y up)",
-        "gltf": "subjects/<subject>/<session>.glb    skinned mesh with animation (glTF 2.0 binary)",
+        "gltf": "subjects/<subject>/<session>.glb    animated skeleton and, for anny or with embed_licensed_mesh, the skinned mesh (glTF 2.0 binary)",
         "video": "clips/<session>/mesh.mp4           the mesh-only video (H.264, no audio)",
     }
     if stats.waived:
@@ -136,6 +164,7 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "mesh_note": "" if stats.body_model in FREE_BODY_MODELS else " (this needs the licensed model files)",
         "body_model_licence": licence_text(stats.body_model, template_dir),
         "gate_text": gate,
+        "shape_text": shape_text(stats.shape_mitigation),
         **texts,
     }
 

@@ -45,6 +45,16 @@ class PackageConfig(BaseModel):
     usd: bool = Field(True, description="write a UsdSkel file per subject and session")
     bvh: bool = Field(True, description="write a BVH skeleton animation per subject and session")
     gltf: bool = Field(True, description="write a skinned, animated GLB per subject and session")
+    embed_licensed_mesh: bool = Field(
+        False,
+        description="smpl-a: USD and glTF also carry the shaped SMPL mesh, skin and pose correctives, which SMPL's "
+        "licence may forbid redistributing; off: skeleton and animation only (anny always carries its CC0 mesh)",
+    )
+    pose_corrective_components: int = Field(
+        207, ge=0, le=207,
+        description="smpl-a with embed_licensed_mesh: pose-corrective blend shapes / morph targets; 207 is SMPL-A "
+        "exactly (~17 MB a file), fewer keep the leading principal directions of posedirs, 0 none",
+    )
     parquet_rows_per_shard: int = Field(250_000, gt=0, description="rows per data/<split>-k-of-n.parquet")
     split: str = Field("train", pattern=r"^[a-z][a-z0-9_]*$", description="split name of the Parquet shards")
     gate_overrides: tuple[GateCheck, ...] = Field(

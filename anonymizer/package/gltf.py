@@ -12,6 +12,16 @@ posed bones' rotations. Units are metres.
 The file streams: per-joint animation data goes to temporary files next to the output while
 frames arrive, and the GLB is assembled from them on close, so memory holds one batch. Nothing
 but geometry and animation is written (no names of people, no dates; ``asset.generator`` only).
+The ``Subject`` node's ``extras`` hold ``bodyModel``, ``bodyShape`` (the shape parameters by
+name) and ``meshOmitted``.
+
+**SMPL-A** (:meth:`~anonymizer.package.rig.SkeletonRig.from_smpl`): its pose correctives are
+morph targets of the mesh (glTF applies morph targets before skinning, as SMPL applies its
+correctives), their weights sampled per frame by a ``weights`` channel. All 207 targets are
+exact and cost about 17 MB a file (6,890 vertices); fewer (``pose_corrective_components``) keep
+the leading principal directions of SMPL's ``posedirs``. SMPL's licence forbids redistributing
+the model, so by default (``embed_licensed_mesh`` false) an SMPL-A GLB holds no mesh, skin or
+morph target: the joint hierarchy and its animation only, like the BVH.
 """
 
 from __future__ import annotations
@@ -95,6 +105,8 @@ class SessionGltfWriter(SealedOutput):
             shutil.rmtree(self._parts_dir)
         self._parts_dir.mkdir(parents=True)
         names = ["times", "root_translation"] + [f"rotation_{a}" for a in range(len(self.rig.animated))]
+        if self.rig.n_blend_shapes:
+            names.append("blend_weights")
         self._streams = {name: open(self._parts_dir / name, "wb") for name in names}
 
     def write(self, batch: FrameBatch) -> None:
@@ -105,6 +117,8 @@ class SessionGltfWriter(SealedOutput):
         self._streams["root_translation"].write(local[:, 0, :3, 3].astype(np.float32).tobytes())
         for a in range(quats.shape[1]):
             self._streams[f"rotation_{a}"].write(np.ascontiguousarray(quats[:, a]).tobytes())
+        if self.rig.n_blend_shapes:
+            self._streams["blend_weights"].write(self.rig.blend_weights(batch.body_pose).astype(np.float32).tobytes())
 
     def _close_streams(self) -> None:
         for stream in self._streams.values():
@@ -155,11 +169,93 @@ class SessionGltfWriter(SealedOutput):
             return len(accessors) - 1
 
         # Joints are nodes 0..J-1 (the body model's order); then the mesh node, then Subject.
-        inverse_bind = np.linalg.inv(rig.bind_world)  # (J, 4, 4), column-vector convention
-        ibm = accessor(
-            blob.add(np.ascontiguousarray(np.swapaxes(inverse_bind, -1, -2), np.float32).tobytes()),
-            _FLOAT, "MAT4", n_joints,
-        )
+        primitive: dict[str, Any] | None = None
+        ibm = -1
+        if rig.has_mesh:
+            inverse_bind = np.linalg.inv(rig.bind_world)  # (J, 4, 4), column-vector convention
+            ibm = accessor(
+                blob.add(np.ascontiguousarray(np.swapaxes(inverse_bind, -1, -2), np.float32).tobytes()),
+                _FLOAT, "MAT4", n_joints,
+            )
+            primitive = self._primitive(blob, accessor)
+
+        # Streamed animation data follows the static blob, in this order.
+        stream_views: list[tuple[str, int]] = [("times", 4 * n_frames), ("root_translation", 12 * n_frames)]
+        stream_views += [(f"rotation_{a}", 16 * n_frames) for a in range(len(rig.animated))]
+        if rig.n_blend_shapes:
+            stream_views.append(("blend_weights", 4 * rig.n_blend_shapes * n_frames))
+        offset = blob.size
+        views = list(blob.views)
+        stream_accessors: dict[str, int] = {}
+        first, last = info.first_frame / info.fps, (info.first_frame + n_frames - 1) / info.fps
+        for name, length in stream_views:
+            views.append({"buffer": 0, "byteOffset": offset, "byteLength": length})
+            offset += _pad4(length)
+            if name == "times":
+                stream_accessors[name] = accessor(len(views) - 1, _FLOAT, "SCALAR", n_frames, min=[first], max=[last])
+            elif name == "blend_weights":
+                stream_accessors[name] = accessor(len(views) - 1, _FLOAT, "SCALAR", n_frames * rig.n_blend_shapes)
+            else:
+                stream_accessors[name] = accessor(len(views) - 1, _FLOAT, "VEC3" if name == "root_translation" else "VEC4", n_frames)
+
+        nodes: list[dict[str, Any]] = []
+        for j in range(n_joints):
+            local = rig.reference_local[j]
+            node: dict[str, Any] = {
+                "name": rig.joint_names[j],
+                "translation": local[:3, 3].tolist(),
+                "rotation": matrix_to_quat_xyzw(local[:3, :3]).tolist(),
+            }
+            children = np.flatnonzero(rig.parents == j).tolist()
+            if children:
+                node["children"] = children
+            nodes.append(node)
+        extras = {
+            "bodyModel": rig.body_model,
+            "bodyShape": {k: float(v) for k, v in info.phenotype.items()},
+            "meshOmitted": not rig.has_mesh,
+        }
+        mesh_node = n_joints
+        if primitive is not None:
+            nodes.append({"name": "Body", "mesh": 0, "skin": 0})
+        subject = len(nodes)
+        nodes.append({
+            "name": "Subject", "rotation": _CV_TO_Y_UP_QUAT, "extras": extras,
+            "children": [0, mesh_node] if primitive is not None else [0],
+        })
+
+        samplers = [{"input": stream_accessors["times"], "output": stream_accessors["root_translation"], "interpolation": "LINEAR"}]
+        channels = [{"sampler": 0, "target": {"node": int(rig.animated[0]), "path": "translation"}}]
+        for a, joint in enumerate(rig.animated.tolist()):
+            samplers.append({"input": stream_accessors["times"], "output": stream_accessors[f"rotation_{a}"], "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": joint, "path": "rotation"}})
+        if primitive is not None and rig.n_blend_shapes:
+            samplers.append({"input": stream_accessors["times"], "output": stream_accessors["blend_weights"], "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": mesh_node, "path": "weights"}})
+
+        document: dict[str, Any] = {
+            "asset": {"version": "2.0", "generator": GENERATOR},
+            "scene": 0,
+            "scenes": [{"nodes": [subject]}],
+            "nodes": nodes,
+            "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
+            "accessors": accessors,
+            "bufferViews": views,
+            "buffers": [{"byteLength": offset}],
+        }
+        if primitive is not None:
+            mesh: dict[str, Any] = {"name": "Body", "primitives": [primitive]}
+            if rig.n_blend_shapes:
+                mesh["weights"] = [0.0] * rig.n_blend_shapes
+            document["meshes"] = [mesh]
+            document["skins"] = [{"joints": list(range(n_joints)), "inverseBindMatrices": ibm, "skeleton": 0}]
+        return document, blob, stream_views
+
+    def _primitive(self, blob: _Blob, accessor) -> dict[str, Any]:
+        """The mesh primitive: bind-pose positions, normals, every skin influence, morph targets."""
+        rig = self.rig
+        assert rig.rest_vertices is not None and rig.faces is not None
+        assert rig.skin_weights is not None and rig.skin_joints is not None
         positions = rig.rest_vertices.astype(np.float32)
         attributes = {
             "POSITION": accessor(
@@ -191,58 +287,21 @@ class SessionGltfWriter(SealedOutput):
             )
         index_type = _UNSIGNED_SHORT if len(positions) <= 0xFFFF else _UNSIGNED_INT
         indices = rig.faces.astype(np.uint16 if index_type == _UNSIGNED_SHORT else np.uint32).reshape(-1)
-        index_accessor = accessor(blob.add(indices.tobytes(), _ELEMENT_ARRAY_BUFFER), index_type, "SCALAR", len(indices))
-
-        # Streamed animation data follows the static blob, in this order.
-        stream_views: list[tuple[str, int]] = [("times", 4 * n_frames), ("root_translation", 12 * n_frames)]
-        stream_views += [(f"rotation_{a}", 16 * n_frames) for a in range(len(rig.animated))]
-        offset = blob.size
-        views = list(blob.views)
-        stream_accessors: dict[str, int] = {}
-        first, last = info.first_frame / info.fps, (info.first_frame + n_frames - 1) / info.fps
-        for name, length in stream_views:
-            views.append({"buffer": 0, "byteOffset": offset, "byteLength": length})
-            offset += _pad4(length)
-            if name == "times":
-                stream_accessors[name] = accessor(len(views) - 1, _FLOAT, "SCALAR", n_frames, min=[first], max=[last])
-            else:
-                stream_accessors[name] = accessor(len(views) - 1, _FLOAT, "VEC3" if name == "root_translation" else "VEC4", n_frames)
-
-        nodes: list[dict[str, Any]] = []
-        for j in range(n_joints):
-            local = rig.reference_local[j]
-            node: dict[str, Any] = {
-                "name": rig.joint_names[j],
-                "translation": local[:3, 3].tolist(),
-                "rotation": matrix_to_quat_xyzw(local[:3, :3]).tolist(),
-            }
-            children = np.flatnonzero(rig.parents == j).tolist()
-            if children:
-                node["children"] = children
-            nodes.append(node)
-        mesh_node = n_joints
-        nodes.append({"name": "Body", "mesh": 0, "skin": 0})
-        nodes.append({"name": "Subject", "rotation": _CV_TO_Y_UP_QUAT, "children": [0, mesh_node]})
-
-        samplers = [{"input": stream_accessors["times"], "output": stream_accessors["root_translation"], "interpolation": "LINEAR"}]
-        channels = [{"sampler": 0, "target": {"node": int(rig.animated[0]), "path": "translation"}}]
-        for a, joint in enumerate(rig.animated.tolist()):
-            samplers.append({"input": stream_accessors["times"], "output": stream_accessors[f"rotation_{a}"], "interpolation": "LINEAR"})
-            channels.append({"sampler": len(samplers) - 1, "target": {"node": joint, "path": "rotation"}})
-
-        document = {
-            "asset": {"version": "2.0", "generator": GENERATOR},
-            "scene": 0,
-            "scenes": [{"nodes": [n_joints + 1]}],
-            "nodes": nodes,
-            "meshes": [{"name": "Body", "primitives": [{"attributes": attributes, "indices": index_accessor, "mode": 4}]}],
-            "skins": [{"joints": list(range(n_joints)), "inverseBindMatrices": ibm, "skeleton": 0}],
-            "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
-            "accessors": accessors,
-            "bufferViews": views,
-            "buffers": [{"byteLength": offset}],
+        primitive: dict[str, Any] = {
+            "attributes": attributes,
+            "indices": accessor(blob.add(indices.tobytes(), _ELEMENT_ARRAY_BUFFER), index_type, "SCALAR", len(indices)),
+            "mode": 4,
         }
-        return document, blob, stream_views
+        if rig.n_blend_shapes:
+            assert rig.blend_shapes is not None
+            targets = []
+            for offsets in rig.blend_shapes.astype(np.float32):
+                targets.append({"POSITION": accessor(
+                    blob.add(offsets.tobytes(), _ARRAY_BUFFER), _FLOAT, "VEC3", len(offsets),
+                    min=offsets.min(0).tolist(), max=offsets.max(0).tolist(),
+                )})
+            primitive["targets"] = targets
+        return primitive
 
 
 @dataclass(frozen=True)
@@ -335,19 +394,8 @@ def verify_glb(path: str | Path, expected_frames: int | None = None) -> list[str
                 problems.append(f"{path}: node {i} has a child outside the nodes")
         if problems:
             return problems
-        primitive = doc["meshes"][0]["primitives"][0]
-        n_vertices = doc["accessors"][primitive["attributes"]["POSITION"]]["count"]
-        if int(read_accessor(path, glb, primitive["indices"]).max()) >= n_vertices:
-            problems.append(f"{path}: a triangle index is outside the vertices")
-        for name, index in primitive["attributes"].items():
-            values = read_accessor(path, glb, index)
-            if name.startswith("JOINTS") and int(values.max()) >= len(doc["skins"][0]["joints"]):
-                problems.append(f"{path}: {name} names a joint outside the skin")
-            if values.dtype.kind == "f" and not np.isfinite(values).all():
-                problems.append(f"{path}: non-finite {name}")
-        weight_sum = sum(read_accessor(path, glb, i).sum(1) for n, i in primitive["attributes"].items() if n.startswith("WEIGHTS"))
-        if np.abs(weight_sum - 1).max() > 1e-3:
-            problems.append(f"{path}: skin weights do not sum to 1")
+        if doc.get("meshes"):
+            problems.extend(_mesh_problems(path, glb))
         animation = doc["animations"][0]
         times = read_accessor(path, glb, animation["samplers"][0]["input"])[:, 0]
         if expected_frames is not None and len(times) != expected_frames:
@@ -362,4 +410,30 @@ def verify_glb(path: str | Path, expected_frames: int | None = None) -> list[str
                 problems.append(f"{path}: sampler {s} holds rotations that are not unit quaternions")
     except (KeyError, IndexError, TypeError, GlbError) as exc:
         problems.append(f"{path}: malformed glTF document ({type(exc).__name__}: {exc})")
+    return problems
+
+
+def _mesh_problems(path: Path, glb: Glb) -> list[str]:
+    """Problems with the mesh primitive: indices, skin influences and morph targets."""
+    doc = glb.document
+    problems = []
+    primitive = doc["meshes"][0]["primitives"][0]
+    n_vertices = doc["accessors"][primitive["attributes"]["POSITION"]]["count"]
+    if int(read_accessor(path, glb, primitive["indices"]).max()) >= n_vertices:
+        problems.append(f"{path}: a triangle index is outside the vertices")
+    for name, index in primitive["attributes"].items():
+        values = read_accessor(path, glb, index)
+        if name.startswith("JOINTS") and int(values.max()) >= len(doc["skins"][0]["joints"]):
+            problems.append(f"{path}: {name} names a joint outside the skin")
+        if values.dtype.kind == "f" and not np.isfinite(values).all():
+            problems.append(f"{path}: non-finite {name}")
+    weight_sum = sum(read_accessor(path, glb, i).sum(1) for n, i in primitive["attributes"].items() if n.startswith("WEIGHTS"))
+    if np.abs(weight_sum - 1).max() > 1e-3:
+        problems.append(f"{path}: skin weights do not sum to 1")
+    targets = primitive.get("targets", [])
+    if len(targets) != len(doc["meshes"][0].get("weights", [])):
+        problems.append(f"{path}: {len(targets)} morph targets, {len(doc['meshes'][0].get('weights', []))} default weights")
+    for t, target in enumerate(targets):
+        if doc["accessors"][target["POSITION"]]["count"] != n_vertices:
+            problems.append(f"{path}: morph target {t} does not cover the vertices")
     return problems

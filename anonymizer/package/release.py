@@ -9,7 +9,7 @@ Layout (``<root>/<dataset name>/<version>/``)::
     schemas/                       JSON Schemas of the release's JSON documents
     data/<split>-<k>-of-<n>.parquet   the frame table (see parquet_shard)
     subjects/<subject>/subject.json   SubjectDocument
-    subjects/<subject>/<session>.{mcap,usdc,bvh,glb}
+    subjects/<subject>/<session>.{mcap,usdz,bvh,glb}
     clips/<session>/mesh.mp4       the mesh-only video, when shipped
 
 ``manifest.json`` lists every other file with its size and SHA-256, the version of every schema
@@ -39,6 +39,7 @@ import yaml
 from jsonschema.validators import validator_for
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from anonymizer.audit.config import ReidConfig
 from anonymizer.core.artifacts import MANIFEST_NAME, FileEntry, verify_folder, write_json_atomic
 from anonymizer.core.errors import VerificationError
 from anonymizer.core.hashing import sha256_file
@@ -71,7 +72,7 @@ from anonymizer.package.usd_shard import USD_SUFFIXES, validate_usd
 
 logger = logging.getLogger(__name__)
 
-RELEASE_MANIFEST_VERSION = "2.0.0"
+RELEASE_MANIFEST_VERSION = "2.1.0"  # 2.1.0: shape_mitigation
 RELEASE_MANIFEST_SCHEMA = "anonymizer.ReleaseManifest"
 SHARD_SCHEMA = "anonymizer.shard"
 FRAME_TABLE_SCHEMA = "anonymizer.FrameTable"
@@ -83,7 +84,7 @@ CROISSANT_FILE = "croissant.json"
 SCHEMAS_DIR = "schemas"
 DATA_DIR = "data"
 VIDEO_FILE = "mesh.mp4"
-SESSION_SUFFIXES = {"mcap": ".mcap", "usd": ".usdc", "bvh": ".bvh", "gltf": ".glb"}
+SESSION_SUFFIXES = {"mcap": ".mcap", "usd": ".usdz", "bvh": ".bvh", "gltf": ".glb"}
 
 
 class ReleaseGateRecord(BaseModel):
@@ -114,6 +115,9 @@ class ReleaseManifest(BaseModel):
     sessions: list[str] = Field(description="pseudonymous session (clip) ids, sorted")
     frames: int = Field(ge=0, description="frames of every session, the frame table's rows")
     gate: ReleaseGateRecord
+    shape_mitigation: ReidConfig | None = Field(
+        None, description="the generalisation every released shape underwent ([audit.reid]); None: not recorded (before 2.1.0)"
+    )
     files: list[FileEntry] = Field(description="every file except manifest.json, sorted by path")
 
 
@@ -155,8 +159,18 @@ def release_dir(root: Path, config: PackageConfig) -> Path:
     return Path(root) / config.dataset_name / config.version
 
 
-def build_release(config: PackageConfig, sessions: list[PackagedSession], root: Path, *, build: str) -> Path | None:
+def build_release(
+    config: PackageConfig,
+    sessions: list[PackagedSession],
+    root: Path,
+    *,
+    build: str,
+    shape_mitigation: ReidConfig | None = None,
+) -> Path | None:
     """Build ``<root>/<name>/<version>/`` from packaged sessions; return it (None if no session).
+
+    ``shape_mitigation`` is the generalisation the sessions' shapes underwent; the manifest and
+    the card state it.
 
     With no session (every subject refused by the gate) any release at that path is removed,
     so a withdrawn subject never stays published. Raises :class:`ReleaseError` when sessions
@@ -238,6 +252,7 @@ def build_release(config: PackageConfig, sessions: list[PackagedSession], root: 
         formats=tuple(f for f in ("usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
         waived={k: [c.value for c in v] for k, v in waived.items()},
         override_reason=config.override_reason,
+        shape_mitigation=shape_mitigation,
     )
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
@@ -260,6 +275,7 @@ def build_release(config: PackageConfig, sessions: list[PackagedSession], root: 
             reason=config.override_reason,
             waived=waived,
         ),
+        shape_mitigation=shape_mitigation,
         files=ledger.entries(),
     )
     write_json_atomic(staging / MANIFEST_NAME, manifest)
@@ -405,7 +421,7 @@ def _verify_one(release: Path, schema_dir: Path | None) -> list[str]:
         if file.suffix == ".mcap":
             found = verify_session_mcap(file)
         elif file.suffix in USD_SUFFIXES:
-            found = validate_usd(file)
+            found = validate_usd(file, frames_of.get(rel))
         elif file.suffix == ".parquet":
             found = verify_parquet(file)
             if not found:

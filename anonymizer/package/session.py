@@ -13,6 +13,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from anonymizer.audit.records import ReleasedShape
 from anonymizer.core.errors import StageError
 from anonymizer.core.records import Camera, FitFrame, FitTrack, Person2D
 
@@ -39,22 +40,35 @@ class SessionInfo:
 
     @classmethod
     def from_fit(
-        cls, track: FitTrack, session_id: str, fps: float, camera: Camera, keypoint_names: Iterable[str]
+        cls,
+        track: FitTrack,
+        session_id: str,
+        fps: float,
+        camera: Camera,
+        keypoint_names: Iterable[str],
+        shape: ReleasedShape | None = None,
     ) -> SessionInfo:
+        """The session of a fitted track, with the shape it is released with.
+
+        ``shape`` (the run's :class:`~anonymizer.audit.records.ReleasedShape` of this track)
+        replaces the fitted phenotype, height, its uncertainty and age; None releases the fit's.
+        """
+        if shape is not None and (shape.track_id, shape.subject_id) != (track.track_id, track.subject_id):
+            raise StageError("package", session_id, f"the released shape of track {shape.track_id} was given for track {track.track_id}")
         return cls(
             subject_id=track.subject_id,
             session_id=session_id,
             body_model=track.body_model,
-            phenotype=dict(track.phenotype),
+            phenotype=dict(shape.phenotype if shape is not None else track.phenotype),
             pose_bones=tuple(track.pose_bones),
             keypoint_names=tuple(keypoint_names),
             fps=fps,
             first_frame=track.first_frame,
             n_frames=track.n_frames,
-            height_m=track.height_m,
+            height_m=shape.height_m if shape is not None else track.height_m,
             camera=camera,
-            age_years=track.age_years,
-            height_sd_m=track.height_sd_m,
+            age_years=shape.age_years if shape is not None else track.age_years,
+            height_sd_m=shape.height_sd_m if shape is not None else track.height_sd_m,
         )
 
     @property

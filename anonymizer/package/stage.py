@@ -3,14 +3,17 @@
 Output folder (work area, never published as such)::
 
     gate.json                                 every track's gate decision (steward-only)
-    subjects/<subject>/<clip>.{mcap,usdc,bvh,glb}
+    subjects/<subject>/<clip>.{mcap,usdz,bvh,glb}
     parts/<subject>/<clip>.parquet            the session's rows of the frame table
     sessions/<subject>/<clip>.json            SessionDocument
     clips/<clip>/mesh.mp4                     when include_mesh_video
 
 The stage reads ``roles.json`` from the fit output and the audit from the audit output (see
-:mod:`anonymizer.package.gate`). Each session is read once, in batches, and fanned out to
-every writer, so memory stays flat in the session's length.
+:mod:`anonymizer.package.gate`). Shape, height, age and ``joints3d`` are the released ones of the
+run's ``shapes`` input (:mod:`anonymizer.audit.mitigation`), never the fitted ones when a
+mitigation generalised them; skeleton formats are rigged from the released phenotype too. Each
+session is read once, in batches, and fanned out to every writer, so memory stays flat in the
+session's length.
 """
 
 from __future__ import annotations
@@ -23,10 +26,11 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Iterable
 
+from anonymizer.audit.mitigation import clip_released_shapes, released_frames, released_track
 from anonymizer.audit.records import ClipAudit
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
-from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, TrackedFrame, read_jsonl
+from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack, TrackedFrame, read_jsonl
 from anonymizer.package.bvh import SessionBvhWriter
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.gate import GateDecision, decide, load_roles
@@ -41,7 +45,7 @@ from anonymizer.package.usd_shard import SessionUsdWriter
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "2"
+CODE_VERSION = "3"
 GATE_FILE = "gate.json"
 SUBJECTS_DIR = "subjects"
 PARTS_DIR = "parts"
@@ -103,6 +107,43 @@ def write_session(
     return document
 
 
+def session_rig(track: FitTrack, config: PackageConfig, spec, bodies: dict[str, object]) -> SkeletonRig:
+    """The rig the skeleton formats of ``track`` are written with (``bodies`` caches the models).
+
+    anny's rig is exact and embeds anny's mesh (CC0 assets). SMPL-A's is built from the user's
+    SMPL files named by ``[fit] model_path`` / ``kid_template_path``; its mesh, skin and pose
+    correctives are derived from the SMPL model, whose licence forbids redistributing it, so
+    they are dropped unless ``embed_licensed_mesh`` (the exports then hold skeleton and
+    animation only, and meshes are regenerated from the parameters with the user's own files).
+    """
+    import torch
+
+    if track.body_model == "anny":
+        if "anny" not in bodies:
+            from anonymizer.body.anny_model import AnnyBody
+
+            bodies["anny"] = AnnyBody(device="cpu", dtype=torch.float64)  # the rig is built once, exactly
+        return SkeletonRig.from_anny(bodies["anny"], track.phenotype, track.pose_bones)
+    if track.body_model == "smpl-a":
+        if "smpl-a" not in bodies:
+            from anonymizer.body.interface import load_body_model
+
+            fit = spec.pipeline.fit
+            paths = {name: getattr(fit, name, None) for name in ("model_path", "kid_template_path")}
+            missing = [name for name, value in paths.items() if value is None]
+            if missing:
+                raise StageError(
+                    "package", track.subject_id, f"USD, BVH and glTF of an smpl-a fit need [fit] {' and '.join(missing)} "
+                    "(the user's SMPL files), or set usd, bvh and gltf to false under [package]",
+                )
+            bodies["smpl-a"] = load_body_model("smpl-a", **paths, dtype=torch.float64)
+        rig = SkeletonRig.from_smpl(
+            bodies["smpl-a"], track.phenotype, track.pose_bones, config.pose_corrective_components
+        )
+        return rig if config.embed_licensed_mesh else rig.without_mesh()
+    raise StageError("package", track.subject_id, f"no skeleton rig for body model {track.body_model!r}")
+
+
 def _load_audit(folder: Path) -> ClipAudit | None:
     from anonymizer.audit.stage import load_audit
 
@@ -135,29 +176,25 @@ def run(spec, folder: Path, progress) -> dict:
             logger.warning("release gate: subject %s released with %s waived", d.subject_id, ", ".join(c.value for c in d.waived))
     released = {d.track_id for d in decisions if d.released}
 
-    body = None
+    shapes = clip_released_shapes(spec, "package", tracks)
+    rig_bodies: dict[str, object] = {}  # body model name -> the model rigs are built from
+    pose_body = None
     sessions = []
-    for track in tracks:
-        if track.track_id not in released:
+    for fitted in tracks:
+        if fitted.track_id not in released:
             progress(1)
             continue
-        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES)
-        rig = None
-        if len(formats(config)) > 1:
-            if track.body_model != "anny":
-                # SMPL-A's pose blend shapes have no exact skeleton-format equivalent.
-                raise StageError(
-                    "package", clip.clip_id, f"USD, BVH and glTF need an anny fit, not {track.body_model!r}: "
-                    "set usd, bvh and gltf to false under [package]",
-                )
-            if body is None:
-                import torch
-
-                from anonymizer.body.anny_model import AnnyBody
-
-                body = AnnyBody(device="cpu", dtype=torch.float64)  # the rig is built once, exactly
-            rig = SkeletonRig.from_anny(body, track.phenotype, track.pose_bones)
+        shape = shapes[fitted.track_id]
+        track = released_track(fitted, shape)  # what every writer, the rig included, reads
+        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES, shape)
+        rig = session_rig(track, config, spec, rig_bodies) if len(formats(config)) > 1 else None
         frames = (r for r in read_jsonl(fit_dir / FRAMES_FILE, FitFrame) if r.track_id == track.track_id)
+        if shape.generalised:
+            if pose_body is None:
+                from anonymizer.fit.body import build_body
+
+                pose_body = build_body(spec.pipeline.fit)  # the very body the render poses the shape with
+            frames = released_frames(pose_body, shape, frames)
         keypoints = (
             (f.frame, p.person)
             for f in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)

@@ -5,6 +5,12 @@ stage N-1 (the clip's pseudonym for ingest). A unit whose key already has a comp
 skipped, so a rerun does no work, a changed config reruns that stage and the ones after it, and a
 killed run resumes where it stopped. A failing input is reported and skipped by later stages;
 the other inputs still finish.
+
+Between the fit and the render, one run-level step fixes the shape every track is released with
+(:mod:`anonymizer.audit.mitigation`): ``work/shapes/<key>/`` hashes ``[audit.reid]`` and every
+fit key. The render and package units read it (``inputs["shapes"]``), and their keys also hash
+a digest of their clip's released shapes, so a changed mitigation re-renders and re-packages
+while the fit is reused.
 """
 
 from __future__ import annotations
@@ -18,10 +24,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from anonymizer import __version__
+from anonymizer.audit import mitigation
+from anonymizer.audit.config import Mitigation
 from anonymizer.audit.privacy import SensitiveToken, scan_outputs, sensitive_tokens
-from anonymizer.audit.records import RunReport
+from anonymizer.audit.records import ReleasedShapes, RunReport
 from anonymizer.core.artifacts import StageStore, write_json_atomic
-from anonymizer.core.errors import AnonymizerError, InputError
+from anonymizer.core.errors import AnonymizerError, InputError, StageError
 from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file, stage_key
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
@@ -43,6 +51,8 @@ REPORT_FILE = "audit.json"
 _READS_SOURCE = {StageName.INGEST, StageName.KEYPOINTS, StageName.AUDIT}
 # Stages whose progress counts frames; the others count units.
 _FRAME_STAGES = {StageName.KEYPOINTS, StageName.TRACK, StageName.RENDER, StageName.AUDIT}
+# Stages that pose the released shapes (anonymizer.audit.mitigation) rather than the fitted ones.
+_RELEASES_SHAPES = {StageName.RENDER, StageName.PACKAGE}
 
 
 class ProgressSink(Protocol):
@@ -84,6 +94,7 @@ class RunResult:
     clips: dict[str, str] = field(default_factory=dict)  # clip id -> source (memory only)
     stages: dict[str, StageStats] = field(default_factory=dict)
     keys: dict[str, dict[str, str]] = field(default_factory=dict)  # clip -> stage -> key
+    shapes_key: str | None = None  # the run-level released-shapes output (work/shapes/<key>)
     failures: list[Failure] = field(default_factory=list)
     report: RunReport | None = None
 
@@ -160,7 +171,10 @@ def run_pipeline(
     live = list(sources)
     previous: dict[str, str] = {c: c for c in live}
 
+    shapes: ReleasedShapes | None = None
     for stage in STAGE_ORDER:
+        if stage == StageName.RENDER:
+            shapes, live = _release_shapes(config, store, result, live, sources)
         module = stage_module(stage.value)
         stage_config = config.stage_config(stage)
         stats = StageStats()
@@ -170,6 +184,10 @@ def run_pipeline(
             inputs_for = {s.value: result.keys[clip_id][s.value] for s in STAGE_ORDER[: STAGE_ORDER.index(stage)]} if stage != StageName.INGEST else {}
             upstream = [previous[clip_id]]
             extras = {}
+            if stage in _RELEASES_SHAPES:
+                assert shapes is not None and result.shapes_key is not None
+                inputs_for[mitigation.STAGE] = result.shapes_key
+                upstream.append("shapes:" + mitigation.clip_shapes_digest(shapes, clip_id))
             if stage == StageName.FIT:
                 cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
                 if cues is not None:
@@ -227,6 +245,46 @@ def run_pipeline(
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result
+
+
+def _release_shapes(
+    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path]
+) -> tuple[ReleasedShapes, list[str]]:
+    """Compute (or reuse) the released shape of every fitted track of the live clips.
+
+    A clip whose tracks have no generalisation under the mitigation fails here, as a unit
+    would; the others go on. Returns the shapes and the clips still live.
+    """
+    from anonymizer.fit.stage import load_fit
+
+    reid = config.audit.reid
+    tracks_of = {}
+    for clip_id in live:
+        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
+        try:
+            mitigation.check_generalisable(clip_id, tracks, reid)
+        except StageError as exc:
+            result.failures.append(Failure(str(sources[clip_id]), mitigation.STAGE, exc.problem))
+            continue
+        tracks_of[clip_id] = sorted(tracks, key=lambda t: t.track_id)
+    ok = [c for c in live if c in tracks_of]
+    fit_keys = sorted(result.keys[c]["fit"] for c in ok)
+    key = mitigation.shapes_key(reid, fit_keys)
+    result.shapes_key = key
+    if store.load(mitigation.STAGE, key) is None:
+        # Sorted by clip id: k-anonymous clusters do not depend on the order inputs were given in.
+        pairs = [(c, t) for c in sorted(ok) for t in tracks_of[c]]
+        body = None
+        if reid.mitigation is not Mitigation.NONE and pairs:
+            import torch
+
+            from anonymizer.body.anny_model import AnnyBody
+
+            body = AnnyBody(device="cpu", dtype=torch.float64)  # heights solved once, exactly
+        released = ReleasedShapes(mitigation=reid, fit_keys=fit_keys, shapes=mitigation.compute_released_shapes(pairs, reid, body))
+        mitigation.write_released_shapes(store, key, released)
+        logger.info("released shapes (%s): %d tracks", reid.mitigation.value, len(released.shapes))
+    return mitigation.load_released_shapes(store.path(mitigation.STAGE, key)), ok
 
 
 def _update_private_map(private_dir: Path, store: StageStore, result: RunResult, live: list[str], fit_cues) -> None:

@@ -16,7 +16,7 @@ SCHEMA_BASE = "https://anonymizer.invalid/schemas"
 
 def registry() -> dict[str, tuple[str, type[BaseModel]]]:
     """Schema name -> (version, model)."""
-    from anonymizer.audit.records import REPORT_VERSION, ClipAudit, RunReport
+    from anonymizer.audit.records import RELEASED_SHAPES_VERSION, REPORT_VERSION, ClipAudit, ReleasedShapes, RunReport
     from anonymizer.core.artifacts import STAGE_MANIFEST_VERSION, StageManifest
     from anonymizer.core import records
     from anonymizer.package import messages
@@ -34,6 +34,7 @@ def registry() -> dict[str, tuple[str, type[BaseModel]]]:
         "release-manifest": (RELEASE_MANIFEST_VERSION, ReleaseManifest),
         "clip-audit": (REPORT_VERSION, ClipAudit),
         "audit-report": (REPORT_VERSION, RunReport),
+        "released-shapes": (RELEASED_SHAPES_VERSION, ReleasedShapes),
         "pipeline-config": ("1.0.0", PipelineConfig),
     }
     for model in messages.MESSAGE_MODELS:

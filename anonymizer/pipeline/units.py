@@ -40,7 +40,7 @@ class UnitSpec:
     config: BaseModel
     pipeline: BaseModel
     store_root: Path
-    inputs: dict[str, str]
+    inputs: dict[str, str]  # stage -> key of the outputs read, e.g. "fit"; "shapes" for render and package
     source: Path | None = field(default=None, repr=False)
     secret: bytes | None = field(default=None, repr=False)
     extras: dict[str, Any] = field(default_factory=dict, repr=False)  # in-memory inputs, e.g. scale cues

@@ -1,7 +1,9 @@
-"""Render stage unit: the fitted meshes of one clip as a mesh-only H.264 video.
+"""Render stage unit: the released meshes of one clip as a mesh-only H.264 video.
 
-Frames are drawn from the fitted parameters alone, at the source's size, frame rate and camera;
-no source pixel is ever read here.
+Frames are drawn from the fitted pose and the *released* shape alone (the run's ``shapes``
+input, see :mod:`anonymizer.audit.mitigation`: the fitted shape under mitigation ``none``, the
+generalised one otherwise, with the translation the package stage releases), at the source's
+size, frame rate and camera; no source pixel is ever read here.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from anonymizer.audit.mitigation import clip_released_shapes, released_frames
 from anonymizer.body.anny_model import AnnyBody
 from anonymizer.fit.body import build_body
 from anonymizer.fit.stage import load_fit
@@ -19,7 +22,7 @@ from anonymizer.ingest.stage import load_clip
 from anonymizer.render.offscreen import MeshRenderer
 from anonymizer.render.video import H264Writer
 
-CODE_VERSION = "2"
+CODE_VERSION = "3"
 VIDEO_FILE = "mesh.mp4"
 
 
@@ -63,8 +66,18 @@ def run(spec, folder: Path, progress) -> dict:
     palette = spec.config.palette
     regions = body.vertex_regions()
     colour = {t.track_id: region_colours(palette[i % len(palette)], regions, spec.config.region_tints) for i, t in enumerate(tracks)}
-    phenotype = {t.track_id: t.phenotype for t in tracks}
-    by_frame = {f: list(group) for f, group in groupby(frames, key=lambda r: r.frame)}
+    shapes = clip_released_shapes(spec, "render", tracks)
+    phenotype = {t.track_id: shapes[t.track_id].phenotype for t in tracks}
+    # Pose each track's records with its released shape (the fit's own records when not
+    # generalised), then render frame by frame.
+    per_track: dict[int, list] = {}
+    for record in frames:
+        per_track.setdefault(record.track_id, []).append(record)
+    posed = sorted(
+        (r for track_id, records in per_track.items() for r in released_frames(body, shapes[track_id], records)),
+        key=lambda r: (r.frame, r.track_id),
+    )
+    by_frame = {f: list(group) for f, group in groupby(posed, key=lambda r: r.frame)}
     with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps, crf=spec.config.crf, preset=spec.config.preset) as writer:
         for index in range(clip.n_frames):
             records = by_frame.get(index, [])

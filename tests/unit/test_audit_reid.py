@@ -13,11 +13,17 @@ from anonymizer.audit.reid import (
     linkage_attack,
     mdav_clusters,
     shape_vectors,
+    solve_height_param,
 )
 
 
 def _years_to_param(years):
     return years / 100.0
+
+
+def _height_of(phenotype):
+    """A fake body: standing height grows with the height and age parameters, metres."""
+    return 0.8 + 0.8 * phenotype["height"] + phenotype["age"]
 
 
 def _tracks(n_people=4, clips_each=2, seed=0):
@@ -55,9 +61,10 @@ def test_no_probe_without_a_second_clip_of_someone():
 def test_age_band_snapping_removes_the_shape_signal():
     tracks = _tracks()
     config = ReidConfig(mitigation=Mitigation.AGE_BAND, height_round_cm=50.0)
-    shapes = generalise_shapes(tracks, config, _years_to_param)
+    shapes = generalise_shapes(tracks, config, _years_to_param, _height_of)
     assert all(p["gender"] == 0.5 and p["age"] == pytest.approx(0.08) for p, _ in shapes)  # all in the 6-10 band
-    assert {h for _, h in shapes} <= {1.0, 1.5}
+    assert {round(h, 6) for _, h in shapes} <= {1.0, 1.5}
+    assert all(h == _height_of(p) for p, h in shapes)  # the released height is what the shape stands
     result = linkage_attack(shape_vectors(shapes), [t.person for t in tracks], [t.clip_id for t in tracks], "shape")
     assert result.top1 < 0.5
 
@@ -84,8 +91,16 @@ def test_mdav_groups_hold_at_least_k(n, k):
 
 def test_k_anonymous_shapes_are_shared_by_k_subjects():
     tracks = _tracks(n_people=6)
-    shapes = generalise_shapes(tracks, ReidConfig(mitigation=Mitigation.K_ANONYMOUS, k=4), _years_to_param)
+    shapes = generalise_shapes(tracks, ReidConfig(mitigation=Mitigation.K_ANONYMOUS, k=4), _years_to_param, _height_of)
     vectors = [tuple(v) for v in shape_vectors(shapes)]
     assert min(vectors.count(v) for v in vectors) >= 4
-    none = generalise_shapes(tracks, ReidConfig(mitigation=Mitigation.NONE), _years_to_param)
-    assert none[0][0] == tracks[0].phenotype
+    assert all(h == _height_of(p) for p, h in shapes)
+    none = generalise_shapes(tracks, ReidConfig(mitigation=Mitigation.NONE), _years_to_param, _height_of)
+    assert [p for p, _ in none] == [t.phenotype for t in tracks] and [h for _, h in none] == [t.height_m for t in tracks]
+
+
+def test_height_parameter_is_solved_to_the_target_or_clamped():
+    base = {"gender": 0.5, "age": 0.08, "muscle": 0.5, "weight": 0.5, "height": 0.5, "proportions": 0.5}
+    assert _height_of(solve_height_param(base, 1.25, _height_of)) == pytest.approx(1.25, abs=1e-6)
+    assert solve_height_param(base, 5.0, _height_of)["height"] == pytest.approx(1.0, abs=1e-6)
+    assert solve_height_param(base, 0.1, _height_of)["height"] == pytest.approx(0.0, abs=1e-6)

@@ -59,8 +59,8 @@ def _anny(body, info, frames, index: int) -> dict[str, np.ndarray]:
     return {"vertices": verts, "poses": poses[0].numpy()}
 
 
-def _write(writer_type, path, info, batches, *args):
-    with writer_type(path, info, *args) as writer:
+def _write(writer_type, path, info, batches, *args, **kwargs):
+    with writer_type(path, info, *args, **kwargs) as writer:
         for batch in batches:
             writer.write(batch)
     return writer
@@ -86,7 +86,7 @@ def test_rig_refuses_bones_the_body_model_lacks(body, info):
 
 
 def test_usdskel_shard_skins_to_the_body_model(tmp_path, body, info, rig, frames):
-    path = tmp_path / "session.usdc"
+    path = tmp_path / "session.usdz"
     writer = _write(SessionUsdWriter, path, info, synthetic_batches(info, batch_size=16), rig)
     assert writer.entry.size == path.stat().st_size
     assert validate_usd(path) == []
@@ -97,6 +97,7 @@ def test_usdskel_shard_skins_to_the_body_model(tmp_path, body, info, rig, frames
     animation = UsdSkel.Animation(stage.GetPrimAtPath("/Subject/Motion"))
     assert len(animation.GetJointsAttr().Get()) == len(info.pose_bones) + 1
     assert animation.GetRotationsAttr().GetNumTimeSamples() == N_FRAMES
+    assert stage.GetPrimAtPath("/Subject").GetCustomDataByKey("meshOmitted") is False
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Subject/Body"))
     assert mesh.GetPointsAttr().GetNumTimeSamples() == 0  # the mesh is stored once
     for index in (0, 17, N_FRAMES - 1):
@@ -108,11 +109,41 @@ def test_usdskel_costs_well_under_a_kilobyte_per_frame(tmp_path, info, rig):
     short, long = with_ids(synthetic_session(50), "s1", "c1"), with_ids(synthetic_session(550), "s1", "c2")
     sizes = []
     for session in (short, long):
-        path = tmp_path / f"{session.session_id}.usdc"
+        path = tmp_path / f"{session.session_id}.usdz"
         _write(SessionUsdWriter, path, session, synthetic_batches(session), rig)
         sizes.append(path.stat().st_size)
     per_frame = (sizes[1] - sizes[0]) / 500
     assert 100 < per_frame < 1000, per_frame
+
+
+def test_usd_package_splits_the_animation_into_value_clips(tmp_path, body, info, rig, frames):
+    import zipfile
+
+    from pxr import Sdf
+
+    path = tmp_path / "session.usdz"
+    _write(SessionUsdWriter, path, info, synthetic_batches(info, batch_size=16), rig, clip_frames=12)
+    names = zipfile.ZipFile(path).namelist()
+    assert names == ["session.usdc", "motion/manifest.usda"] + [f"motion/{k:05d}.usdc" for k in range(4)]
+    assert not list(tmp_path.glob("*.parts")) and not list(tmp_path.glob("*.incomplete*"))
+    assert validate_usd(path, N_FRAMES) == []
+    assert "the session has 41" in " ".join(validate_usd(path, N_FRAMES + 1))
+    stage = Usd.Stage.Open(str(path))
+    rotations = UsdSkel.Animation(stage.GetPrimAtPath("/Subject/Motion")).GetRotationsAttr()
+    assert rotations.GetTimeSamples() == [float(2 + i) for i in range(N_FRAMES)]
+    for index in (11, 12, 35):  # either side of a clip boundary
+        expected = _anny(body, info, frames, index)["vertices"] @ CV_TO_Y_UP[:3, :3].T
+        np.testing.assert_allclose(skinned_points(path, 2 + index), expected, atol=2e-5)
+    # A package that lost a clip: the stage still opens, the check names the missing part.
+    parts = tmp_path / "parts"
+    zipfile.ZipFile(path).extractall(parts)
+    broken = tmp_path / "broken.usdz"
+    writer = Sdf.ZipFileWriter.CreateNew(str(broken))
+    for name in names:
+        if name != "motion/00002.usdc":
+            writer.AddFile(str(parts / name), name)
+    writer.Save()
+    assert any("motion/00002.usdc" in p and "does not resolve" in p for p in validate_usd(broken))
 
 
 def test_validate_usd_reports_problems(tmp_path):

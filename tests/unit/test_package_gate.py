@@ -25,6 +25,7 @@ from anonymizer.core.records import (
     TrackRole,
     write_jsonl,
 )
+from anonymizer.audit.config import AuditConfig
 from anonymizer.package import stage as package_stage
 from anonymizer.package.assemble import assemble_release
 from anonymizer.package.config import GateCheck, PackageConfig
@@ -178,6 +179,16 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
     if roles is not None:
         (folders["fit"] / ROLES_FILE).write_text(json.dumps({"roles": [r.model_dump(mode="json") for r in roles]}))
     assert len(KEYPOINT_NAMES) == info.n_keypoints
+    # The run's released shapes (anonymizer.audit.mitigation): the fitted ones, mitigation none.
+    from anonymizer.audit.config import Mitigation, ReidConfig
+    from anonymizer.audit.mitigation import SHAPES_FILE, compute_released_shapes
+    from anonymizer.audit.records import ReleasedShapes
+
+    none = ReidConfig(mitigation=Mitigation.NONE)
+    keys["shapes"] = "shapes-key"
+    (root / "shapes" / "shapes-key").mkdir(parents=True)
+    shapes = compute_released_shapes([(clip.clip_id, t) for t in tracks], none, None)
+    write_json_atomic(root / "shapes" / "shapes-key" / SHAPES_FILE, ReleasedShapes(mitigation=none, fit_keys=[keys["fit"]], shapes=shapes))
     return keys
 
 
@@ -200,7 +211,7 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     decisions = json.loads((folder / "gate.json").read_text())["decisions"]
     assert [(d["subject_id"], d["released"]) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
     formats = sorted(p.suffix for p in (folder / "subjects" / child.subject_id).iterdir())
-    assert formats == [".bvh", ".glb", ".mcap", ".usdc"]
+    assert formats == [".bvh", ".glb", ".mcap", ".usdz"]
 
     release = assemble_release(_PipelineStub(PackageConfig(include_mesh_video=False)), StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "release")
     manifest = json.loads((release / "manifest.json").read_text())
@@ -238,3 +249,4 @@ class _PipelineStub:
     """The part of the pipeline config assemble_release reads."""
 
     package: PackageConfig
+    audit: AuditConfig = AuditConfig()

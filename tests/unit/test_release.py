@@ -76,14 +76,14 @@ def test_layout_and_manifest(built):
     assert {"README.md", "LICENSE.md", "croissant.json"} <= files
     assert {f"data/train-0000{k}-of-00002.parquet" for k in range(2)} <= files
     for subject, session, _ in SESSIONS:
-        for suffix in (".mcap", ".usdc", ".bvh", ".glb"):
+        for suffix in (".mcap", ".usdz", ".bvh", ".glb"):
             assert f"subjects/{subject}/{session}{suffix}" in files
         assert f"subjects/{subject}/subject.json" in files
     assert manifest["subjects"] == sorted({s for s, _, _ in SESSIONS})
     assert manifest["frames"] == sum(n for _, _, n in SESSIONS)
     assert manifest["body_model"] == "anny" and manifest["license"] == "other"
     assert validate_record("release-manifest", manifest, REPO / "schemas") == []
-    assert not any(re.search(r"20\d\d-\d\d-\d\d", (built / f).read_text(errors="ignore")) for f in files if not f.endswith((".parquet", ".mcap", ".usdc", ".glb")))
+    assert not any(re.search(r"20\d\d-\d\d-\d\d", (built / f).read_text(errors="ignore")) for f in files if not f.endswith((".parquet", ".mcap", ".usdz", ".glb")))
 
 
 def test_release_verifies(built):
@@ -139,7 +139,7 @@ def test_datasets_loads_the_release(built, tmp_path):
 
 # --- verification -----------------------------------------------------------------------------
 
-KINDS = (".mcap", ".usdc", ".bvh", ".glb", ".parquet", "subject.json", "croissant.json", "README.md", "LICENSE.md", ".schema.json")
+KINDS = (".mcap", ".usdz", ".bvh", ".glb", ".parquet", "subject.json", "croissant.json", "README.md", "LICENSE.md", ".schema.json")
 
 
 @pytest.mark.parametrize("kind", KINDS)

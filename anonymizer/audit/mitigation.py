@@ -1,0 +1,226 @@
+"""The shape the release holds: the re-identification mitigation, applied once per run.
+
+``[audit.reid]`` (:class:`~anonymizer.audit.config.ReidConfig`) names a generalisation of shape
+(:func:`~anonymizer.audit.reid.generalise_shapes`). It is applied here, not only measured:
+
+1. After every clip's fit, the runner computes every fitted track's :class:`ReleasedShape` in
+   one call (``k_anonymous`` clusters across all tracks of the run, so one clip's released shape
+   depends on every clip's fit). They are sealed as the run-level ``shapes`` output
+   (``work/shapes/<key>/shapes.json``, a :class:`ReleasedShapes`), whose key hashes the
+   mitigation config and the keys of every fit it was computed from.
+2. The render and package units of a clip read that output (``spec.inputs["shapes"]``); their
+   keys hash a digest of the clip's own released shapes (:func:`clip_shapes_digest`), so a
+   changed mitigation re-renders and re-packages, and a run whose clip's shapes did not change
+   reuses both.
+3. Both pose the released phenotype with the fitted pose (:func:`released_frames`): the mesh
+   video, every shard format, the released height and the released ``joints3d`` all show the
+   same, generalised body. The audit's linkage attack "after mitigation" reads the same output.
+
+Where the body stands: a taller or shorter template posed at the fitted root would float above
+or sink into the floor. Each frame's translation is shifted so that the centroid of the eight
+foot keypoints (ankles, big and small toes, heels) stays where the fit put it; the rest of the
+body moves with the changed proportions. Ground contact is what a viewer (and a motion model
+trained on the release) reads most readily; the audit's kinematic cost measures what the shift
+costs in 2D.
+
+``none`` releases every fitted value unchanged: the records the render and package units use are
+the fit's own, so the mesh videos and shards are bit-identical to those made before this module
+existed; only the manifest (``shape_mitigation``) and the card add a statement of the mitigation.
+
+A generalisation is defined for anny's phenotype only; a track of another body model under a
+mitigation other than ``none`` fails its clip with a :class:`StageError` rather than releasing
+its fitted shape.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from anonymizer import __version__
+from anonymizer.audit.config import Mitigation, ReidConfig
+from anonymizer.audit.records import ReleasedShape, ReleasedShapes
+from anonymizer.audit.reid import generalise_shapes
+from anonymizer.core.artifacts import StageStore, write_json_atomic
+from anonymizer.core.errors import StageError
+from anonymizer.core.hashing import canonical_json, sha256_bytes, stage_key
+from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack
+
+if TYPE_CHECKING:
+    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.body.interface import BodyModel
+
+STAGE = "shapes"
+CODE_VERSION = "1"
+SHAPES_FILE = "shapes.json"
+GENERALISABLE_BODY_MODELS = frozenset({"anny"})
+FOOT_KEYPOINTS: tuple[int, ...] = tuple(
+    KEYPOINT_NAMES.index(f"{side}_{part}") for side in ("left", "right") for part in ("ankle", "big_toe", "small_toe", "heel")
+)
+_CHUNK = 256  # frames posed at once by released_frames
+
+
+def shapes_code_version() -> str:
+    return f"{__version__}/{CODE_VERSION}"
+
+
+def shapes_key(config: ReidConfig, fit_keys: Iterable[str]) -> str:
+    """Key of the run's ``shapes`` output: the mitigation config and every fit key, sorted."""
+    return stage_key(STAGE, shapes_code_version(), config, sorted(fit_keys))
+
+
+def check_generalisable(clip_id: str, tracks: Sequence[FitTrack], config: ReidConfig) -> None:
+    """Raise :class:`StageError` when a track's body model has no generalisation under ``config``."""
+    if config.mitigation is Mitigation.NONE:
+        return
+    for track in tracks:
+        if track.body_model not in GENERALISABLE_BODY_MODELS:
+            raise StageError(
+                STAGE, clip_id, f"track {track.track_id} is a {track.body_model!r} fit: the {config.mitigation.value!r} "
+                "shape mitigation is defined for anny phenotypes only; fit with anny or set "
+                "mitigation = \"none\" under [audit.reid] (the fitted shape is then released)",
+            )
+
+
+def height_function(body: "AnnyBody"):
+    """phenotype dict -> rest-pose standing height (metres) of ``body``."""
+    import torch
+
+    from anonymizer.body.anny_model import PHENOTYPE_LABELS
+
+    def height_of(phenotype: dict[str, float]) -> float:
+        with torch.no_grad():
+            pheno = torch.tensor([[phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype, device=body.device)
+            return float(body.height(pheno)[0])
+
+    return height_of
+
+
+def _years_of(age_param: float) -> float:
+    import torch
+
+    from anonymizer.body.anny_model import age_param_to_years
+
+    return float(age_param_to_years(torch.tensor([age_param], dtype=torch.float64))[0])
+
+
+def _age_param_of(years: float) -> float:
+    import torch
+
+    from anonymizer.body.anny_model import years_to_age_param
+
+    return float(years_to_age_param(torch.tensor([years], dtype=torch.float64))[0])
+
+
+def compute_released_shapes(
+    tracks: Sequence[tuple[str, FitTrack]], config: ReidConfig, body: "AnnyBody | None"
+) -> list[ReleasedShape]:
+    """The released shape of every (clip id, fitted track) of a run, in the order given.
+
+    ``body`` (anny, for standing heights) may be None only under ``none``.
+    """
+    if config.mitigation is Mitigation.NONE:
+        return [
+            ReleasedShape(
+                clip_id=clip_id, track_id=t.track_id, subject_id=t.subject_id, body_model=t.body_model, generalised=False,
+                phenotype=dict(t.phenotype), height_m=t.height_m, height_sd_m=t.height_sd_m, age_years=t.age_years,
+            )
+            for clip_id, t in tracks
+        ]
+    if body is None:
+        raise ValueError("a shape mitigation needs the body model for standing heights")
+    for clip_id, t in tracks:
+        check_generalisable(clip_id, [t], config)
+    shapes = generalise_shapes([t for _, t in tracks], config, _age_param_of, height_function(body)) if tracks else []
+    return [
+        ReleasedShape(
+            clip_id=clip_id, track_id=t.track_id, subject_id=t.subject_id, body_model=t.body_model, generalised=True,
+            phenotype=phenotype, height_m=height, height_sd_m=None, age_years=_years_of(phenotype["age"]),
+        )
+        for (clip_id, t), (phenotype, height) in zip(tracks, shapes)
+    ]
+
+
+def write_released_shapes(store: StageStore, key: str, shapes: ReleasedShapes) -> None:
+    """Seal ``shapes`` as the ``shapes`` output of ``key`` (written whole or not at all)."""
+    with store.writing(
+        STAGE, key, code_version=shapes_code_version(), unit="run", inputs=list(shapes.fit_keys),
+        config=shapes.mitigation.model_dump(mode="json"),
+    ) as writer:
+        write_json_atomic(writer.folder / SHAPES_FILE, shapes)
+        writer.summary = {"tracks": len(shapes.shapes), "generalised": sum(s.generalised for s in shapes.shapes)}
+
+
+def load_released_shapes(folder: Path) -> ReleasedShapes:
+    return ReleasedShapes.model_validate_json((Path(folder) / SHAPES_FILE).read_text(encoding="utf-8"))
+
+
+def clip_shapes_digest(shapes: ReleasedShapes, clip_id: str) -> str:
+    """Digest of what one clip's release depends on: the mitigation and its tracks' shapes."""
+    mine = sorted(shapes.for_clip(clip_id).values(), key=lambda s: s.track_id)
+    return sha256_bytes(canonical_json({"mitigation": shapes.mitigation, "shapes": mine}))
+
+
+def clip_released_shapes(spec, stage: str, tracks: Sequence[FitTrack]) -> dict[int, ReleasedShape]:
+    """Track id -> released shape of a unit's clip, from its ``shapes`` input; every track must have one."""
+    if "shapes" not in spec.inputs:
+        raise StageError(stage, spec.clip_id, "no released-shapes input: the runner computes it after the fit")
+    shapes = load_released_shapes(spec.input_dir("shapes")).for_clip(spec.clip_id)
+    for track in tracks:
+        shape = shapes.get(track.track_id)
+        if shape is None or shape.subject_id != track.subject_id:
+            raise StageError(stage, spec.clip_id, f"track {track.track_id} has no released shape from this fit")
+    return shapes
+
+
+def released_track(track: FitTrack, shape: ReleasedShape) -> FitTrack:
+    """``track`` as released: the fitted track itself when not generalised."""
+    if not shape.generalised:
+        return track
+    return track.model_copy(update={
+        "phenotype": dict(shape.phenotype), "height_m": shape.height_m, "age_years": shape.age_years,
+    })
+
+
+def released_frames(body: "BodyModel", shape: ReleasedShape, records: Iterable[FitFrame]) -> Iterator[FitFrame]:
+    """A track's fit records posed with its released shape (the records themselves when not generalised).
+
+    Pose and orientation are the fit's; each frame's ``transl`` is shifted so the centroid of
+    the foot keypoints stays where the fitted ``joints3d`` had it, and ``joints3d`` is the
+    forward pass of the released phenotype at that translation. Streams ``_CHUNK`` frames at a
+    time.
+    """
+    if not shape.generalised:
+        yield from records
+        return
+    chunk: list[FitFrame] = []
+    for record in records:
+        chunk.append(record)
+        if len(chunk) == _CHUNK:
+            yield from _pose_chunk(body, shape, chunk)
+            chunk = []
+    if chunk:
+        yield from _pose_chunk(body, shape, chunk)
+
+
+def _pose_chunk(body: "BodyModel", shape: ReleasedShape, records: list[FitFrame]) -> list[FitFrame]:
+    import torch
+
+    n = len(records)
+    pheno = torch.tensor([[shape.phenotype[k] for k in body.shape_labels]], dtype=body.dtype, device=body.device)
+    orient = torch.tensor([r.global_orient for r in records], dtype=body.dtype, device=body.device)
+    pose = torch.tensor([r.body_pose for r in records], dtype=body.dtype, device=body.device).reshape(n, -1, 3)
+    transl = np.array([r.transl for r in records], dtype=np.float64)  # (n, 3) metres
+    fitted = np.array([r.joints3d for r in records], dtype=np.float64)  # (n, K, 3) metres
+    with torch.no_grad():
+        at_fit = body(pheno, orient, torch.as_tensor(transl, dtype=body.dtype, device=body.device), pose)["keypoints"]
+        feet = at_fit.double().cpu().numpy()[:, FOOT_KEYPOINTS].mean(axis=1)  # (n, 3)
+        moved = transl + fitted[:, FOOT_KEYPOINTS].mean(axis=1) - feet  # (n, 3)
+        joints = body(pheno, orient, torch.as_tensor(moved, dtype=body.dtype, device=body.device), pose)["keypoints"]
+    joints_np = joints.double().cpu().numpy()  # (n, K, 3) metres
+    return [
+        r.model_copy(update={"transl": tuple(float(v) for v in moved[i]), "joints3d": [tuple(float(v) for v in p) for p in joints_np[i]]})
+        for i, r in enumerate(records)
+    ]
