@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import logging
+import pickle
+import sys
+import types
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +104,106 @@ def test_lightning_and_plain_files_load_the_same_encoder(checkpoints):
     assert torch.allclose(decoded.transpose(-1, -2) @ decoded, eye, atol=1e-5)  # rotations
 
 
+# A stand-in for omegaconf and for a checkpoint crafted to run code: it exists in sys.modules only
+# while a test saves with it, so a loader that resolved its names would have to import it.
+FAKE_LIBRARY = '''
+from pathlib import Path
+
+
+class DictConfig(dict):
+    """Like omegaconf's: a dict subclass with state of its own, pickled by class."""
+
+    def __init__(self, content, flags=None):
+        super().__init__(content)
+        self._flags = flags or {}
+
+
+def leave_marker(path):
+    Path(path).write_text("ran")
+
+
+class Trap:
+    """Unpickling it calls a function of this module that has a side effect, then hands the
+    result state, list items and dict items (every use the unpickler makes of an object)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (leave_marker, (self.marker,), {"armed": True}, iter([1, 2]), iter([("key", "value")]))
+
+
+class Exploit:
+    """Unpickling it calls a builtin that is always importable: exec."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (exec, (f"open({str(self.marker)!r}, 'w').write('ran')",))
+'''
+
+
+@contextlib.contextmanager
+def fake_library():
+    library = types.ModuleType("fake_omegaconf")
+    exec(compile(FAKE_LIBRARY, "fake_omegaconf.py", "exec"), library.__dict__)
+    sys.modules["fake_omegaconf"] = library
+    try:
+        yield library
+    finally:
+        del sys.modules["fake_omegaconf"]
+
+
+def lightning_checkpoint(state, library, folder: Path) -> dict:
+    """What PyTorch Lightning writes, with pickled objects wherever it may hold them."""
+    return {
+        "epoch": 8,
+        "global_step": 1234,
+        "pytorch-lightning_version": "1.2.10",
+        "state_dict": OrderedDict((f"vp_model.{k}", v) for k, v in state.items()),
+        "hparams_name": "kwargs",
+        "hyper_parameters": library.DictConfig({"model_params": {"latentD": 32, "num_neurons": 512}}, {"readonly": True}),
+        "hparams": argparse.Namespace(lr=1e-3, work_dir=str(folder)),
+        "callbacks": {
+            "ModelCheckpoint{'monitor': 'val_loss'}": {"best_model_score": torch.tensor(0.03), "dirpath": str(folder)},
+            "trap": library.Trap(folder / "trap_ran"),
+        },
+        "optimizer_states": [{"state": {0: {"step": 3, "exp_avg": torch.zeros(4)}}, "param_groups": [{"lr": 1e-3, "params": [0]}]}],
+        "lr_schedulers": [{"step_size": 10, "gamma": 0.5, "_last_lr": [1e-3]}],
+        "exploit": library.Exploit(folder / "exploit_ran"),
+    }
+
+
+@pytest.mark.parametrize("zip_format", [True, False], ids=["zip", "legacy"])
+def test_official_checkpoint_loads_without_running_its_pickles(tmp_path, zip_format, caplog):
+    state = random_state_dict(seed=1)
+    ckpt = tmp_path / "V02_05_epoch=08_val_loss=0.03.ckpt"
+    with fake_library() as library:
+        torch.save(lightning_checkpoint(state, library, tmp_path), ckpt, _use_new_zipfile_serialization=zip_format)
+    assert "fake_omegaconf" not in sys.modules
+    with pytest.raises(pickle.UnpicklingError):  # torch's own safe mode refuses it
+        torch.load(ckpt, weights_only=True)
+    with caplog.at_level(logging.DEBUG, logger="anonymizer.fit.vposer"):
+        vposer = read_vposer(ckpt)
+    for stand_in in ("fake_omegaconf.DictConfig", "fake_omegaconf.leave_marker", "builtins.exec", "argparse.Namespace"):
+        assert stand_in in caplog.text
+    pose = 0.3 * torch.randn(4, 21, 3)
+    assert torch.allclose(vposer.latent_mean(pose), reference_latent_mean(state, pose), atol=1e-5)
+    assert not (tmp_path / "trap_ran").exists()
+    assert not (tmp_path / "exploit_ran").exists()
+    assert "fake_omegaconf" not in sys.modules  # never imported, nor made up
+
+
+def test_the_exploit_is_live_under_a_plain_unpickler(tmp_path):
+    """The control for the test above: a loader that trusted the file would run the payload."""
+    with fake_library() as library:
+        evil = tmp_path / "evil.ckpt"
+        torch.save({"exploit": library.Exploit(tmp_path / "exploit_ran")}, evil)
+    torch.load(evil, weights_only=False)
+    assert (tmp_path / "exploit_ran").read_text() == "ran"
+
+
 def test_vposer_prior_is_differentiable(checkpoints):
     _, _, plain = checkpoints
     vposer = read_vposer(plain).double()
@@ -123,10 +230,15 @@ def test_malformed_files_name_the_file_and_the_problem(checkpoints, tmp_path):
     garbage.write_bytes(b"not a torch file")
     with pytest.raises(ModelFileError, match="garbage.ckpt"):
         read_vposer(garbage)
-    pickled = tmp_path / "code.ckpt"
-    torch.save({"state_dict": state, "config": Path("x")}, pickled)  # a non-tensor object
-    with pytest.raises(ModelFileError, match="code.ckpt"):
+    with fake_library() as library:
+        pickled = tmp_path / "object_weight.ckpt"
+        torch.save({"state_dict": {**state, "encoder_net.2.weight": library.DictConfig({"a": 1})}}, pickled)
+    with pytest.raises(ModelFileError, match=r"object_weight\.ckpt.*encoder_net\.2\.weight is a fake_omegaconf\.DictConfig \(a pickled object, not loaded\)"):
         read_vposer(pickled)
+    script = tmp_path / "script.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), script)
+    with pytest.raises(ModelFileError, match=r"script\.pt: is a TorchScript archive"):
+        read_vposer(script)
     with pytest.raises(ModelFileError, match="absent.ckpt"):
         read_vposer(tmp_path / "absent.ckpt")
 
