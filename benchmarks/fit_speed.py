@@ -62,7 +62,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from anonymizer.body.anny_model import AnnyBody
     from anonymizer.fit.aionhmr import default_camera, fit_sequence
-    from anonymizer.pipeline.config import PipelineConfig, load_pipeline
+    from anonymizer.pipeline.config import load_pipeline
 
     default = load_pipeline(REPO / "pipelines" / "default.toml").fit.model_copy(update={"device": args.device})
     paper = load_pipeline(REPO / "pipelines" / "aionhmr-a.toml").fit.model_copy(update={"device": args.device})

@@ -14,7 +14,7 @@ from anonymizer.audit.action import (
     sample_indices,
     scenario_pairs,
 )
-from anonymizer.audit.adapters import AdapterError, CallPolicy, FunctionDescriber, FunctionJudge, Judgement, ReliableDescriber, ReliableJudge
+from anonymizer.audit.adapters import AdapterError, CallPolicy, FunctionDescriber, FunctionJudge, ReliableDescriber, ReliableJudge
 from anonymizer.audit.adapters.fake import OverlapJudge
 from anonymizer.audit.config import ActionConfig
 from anonymizer.audit.records import Scenario

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anonymizer.audit.config import AuditConfig
 from anonymizer.audit.fidelity import angle_correlation, group_hits, limb_angles
 from anonymizer.audit.html import render_html
 from anonymizer.audit.records import (

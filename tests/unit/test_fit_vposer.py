@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from anonymizer.body.smpl import SMPLABody
 from anonymizer.body.synthetic import write_synthetic_smpl

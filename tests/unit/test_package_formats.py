@@ -13,7 +13,6 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from pxr import Usd, UsdGeom, UsdSkel
-from scipy.spatial.transform import Rotation
 
 from anonymizer.body.anny_model import PHENOTYPE_LABELS, AnnyBody
 from anonymizer.core.errors import StageError
@@ -24,6 +23,8 @@ from anonymizer.package.rig import CV_TO_Y_UP, SkeletonRig
 from anonymizer.package.session import FrameBatch
 from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
 from anonymizer.package.usd_shard import SessionUsdWriter, skinned_points, validate_usd
+
+from format_reference import bvh_joint_positions, gltf_accessor, gltf_skinned_points
 
 N_FRAMES = 40
 FPS = 25.0
@@ -158,29 +159,6 @@ def test_validate_usd_reports_problems(tmp_path):
     assert any("no default prim" in p for p in problems) and any("SkelRoot" in p for p in problems)
 
 
-def _bvh_forward_kinematics(data, row: np.ndarray) -> np.ndarray:
-    """Joint positions of one BVH frame, by the BVH rules alone."""
-    positions = np.zeros((len(data.names), 3))
-    rotations = [np.eye(3)] * len(data.names)
-    column = 0
-    for j, channels in enumerate(data.channels):
-        values = row[column:column + len(channels)]
-        column += len(channels)
-        rotation, offset = np.eye(3), data.offsets[j].copy()
-        for name, value in zip(channels, values):
-            if name.endswith("position"):
-                offset["XYZ".index(name[0])] = value
-            else:
-                rotation = rotation @ Rotation.from_euler(name[0].lower(), value, degrees=True).as_matrix()
-        parent = data.parents[j]
-        if parent < 0:
-            rotations[j], positions[j] = rotation, offset
-        else:
-            rotations[j] = rotations[parent] @ rotation
-            positions[j] = positions[parent] + rotations[parent] @ data.offsets[j]
-    return positions
-
-
 def test_bvh_replays_the_body_models_joints(tmp_path, body, info, rig, frames):
     path = tmp_path / "session.bvh"
     _write(SessionBvhWriter, path, info, synthetic_batches(info, batch_size=16), rig)
@@ -192,7 +170,7 @@ def test_bvh_replays_the_body_models_joints(tmp_path, body, info, rig, frames):
     for index in (0, 23):
         poses = _anny(body, info, frames, index)["poses"]
         expected = np.array([poses[index_of[n], :3, 3] for n in data.names]) @ CV_TO_Y_UP[:3, :3].T
-        np.testing.assert_allclose(_bvh_forward_kinematics(data, data.motion[index]), expected, atol=5e-6)
+        np.testing.assert_allclose(bvh_joint_positions(data, data.motion[index]), expected, atol=5e-6)
     assert verify_bvh(path, N_FRAMES) == []
     assert "frames" in verify_bvh(path, N_FRAMES + 1)[0]
     text = path.read_text()
@@ -208,43 +186,10 @@ def test_gltf_skins_to_the_body_model(tmp_path, body, info, rig, frames):
     assert verify_glb(path, N_FRAMES) == []
     assert not list(tmp_path.glob("*.parts"))
     gltf = pygltflib.GLTF2().load(str(path))
-    blob = gltf.binary_blob()
-
-    def accessor(index):
-        acc = gltf.accessors[index]
-        view = gltf.bufferViews[acc.bufferView]
-        dtype = {5126: np.float32, 5123: np.uint16, 5125: np.uint32}[acc.componentType]
-        width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
-        return np.frombuffer(blob, dtype, acc.count * width, (view.byteOffset or 0) + (acc.byteOffset or 0)).reshape(acc.count, width)
-
     index = 31
-    trs = {i: [np.array(n.translation or [0.0] * 3), np.array(n.rotation or [0.0, 0.0, 0.0, 1.0])] for i, n in enumerate(gltf.nodes)}
-    animation = gltf.animations[0]
-    times = accessor(animation.samplers[0].input)[:, 0]
+    times = gltf_accessor(gltf, gltf.animations[0].samplers[0].input)[:, 0]
     assert times[index] == pytest.approx((2 + index) / FPS)
-    for channel in animation.channels:
-        value = accessor(animation.samplers[channel.sampler].output)[index]
-        trs[channel.target.node][0 if channel.target.path == "translation" else 1] = value
-    parents = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
-
-    def world(i):
-        local = np.eye(4)
-        local[:3, :3] = Rotation.from_quat(trs[i][1]).as_matrix()
-        local[:3, 3] = trs[i][0]
-        return local if i not in parents else world(parents[i]) @ local
-
-    skin = gltf.skins[0]
-    inverse_bind = accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
-    joints = np.array([world(j) @ inverse_bind[k] for k, j in enumerate(skin.joints)])
-    attributes = gltf.meshes[0].primitives[0].attributes
-    rest = accessor(attributes.POSITION).astype(np.float64)
-    skinned = np.zeros_like(rest)
-    for s in range(3):
-        ids = accessor(getattr(attributes, f"JOINTS_{s}")).astype(int)
-        weights = accessor(getattr(attributes, f"WEIGHTS_{s}")).astype(np.float64)
-        for c in range(4):
-            m = joints[ids[:, c]]
-            skinned += weights[:, c:c + 1] * (np.einsum("vij,vj->vi", m[:, :3, :3], rest) + m[:, :3, 3])
+    skinned = gltf_skinned_points(path, index)
     expected = _anny(body, info, frames, index)["vertices"] @ CV_TO_Y_UP[:3, :3].T
     np.testing.assert_allclose(skinned, expected, atol=2e-5)
 
