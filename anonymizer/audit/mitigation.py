@@ -27,9 +27,13 @@ costs in 2D.
 the fit's own, so the mesh videos and shards are bit-identical to those made before this module
 existed; only the manifest (``shape_mitigation``) and the card add a statement of the mitigation.
 
-A generalisation is defined for anny's phenotype only; a track of another body model under a
-mitigation other than ``none`` fails its clip with a :class:`StageError` rather than releasing
-its fitted shape.
+A generalisation is defined for both body models (:data:`GENERALISABLE_BODY_MODELS`). anny's
+``age_band`` is its age band's neutral template; SMPL-A has no age parameter, so its ``age_band``
+generalises by height alone: SMPL's mean shape (betas 0) with alpha solved to the rounded height,
+and no age released. ``k_anonymous`` averages anny phenotypes or SMPL-A betas and alpha. Heights
+are measured on the run's own body model (:func:`height_body`), so the tracks of a run must all be
+fits of that model; a track of a body model without a generalisation fails its clip with a
+:class:`StageError` rather than releasing its fitted shape.
 """
 
 from __future__ import annotations
@@ -49,13 +53,13 @@ from anonymizer.core.hashing import canonical_json, sha256_bytes, stage_key
 from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack
 
 if TYPE_CHECKING:
-    from anonymizer.body.anny_model import AnnyBody
     from anonymizer.body.interface import BodyModel
+    from anonymizer.fit.config import FitConfig
 
 STAGE = "shapes"
 CODE_VERSION = "1"
 SHAPES_FILE = "shapes.json"
-GENERALISABLE_BODY_MODELS = frozenset({"anny"})
+GENERALISABLE_BODY_MODELS = frozenset({"anny", "smpl-a"})
 FOOT_KEYPOINTS: tuple[int, ...] = tuple(
     KEYPOINT_NAMES.index(f"{side}_{part}") for side in ("left", "right") for part in ("ankle", "big_toe", "small_toe", "heel")
 )
@@ -79,20 +83,31 @@ def check_generalisable(clip_id: str, tracks: Sequence[FitTrack], config: ReidCo
         if track.body_model not in GENERALISABLE_BODY_MODELS:
             raise StageError(
                 STAGE, clip_id, f"track {track.track_id} is a {track.body_model!r} fit: the {config.mitigation.value!r} "
-                "shape mitigation is defined for anny phenotypes only; fit with anny or set "
-                "mitigation = \"none\" under [audit.reid] (the fitted shape is then released)",
+                f"shape mitigation is defined for {' and '.join(sorted(GENERALISABLE_BODY_MODELS))} shapes only; "
+                "fit with one of them or set mitigation = \"none\" under [audit.reid] (the fitted shape is then released)",
             )
 
 
-def height_function(body: "AnnyBody"):
-    """phenotype dict -> rest-pose standing height (metres) of ``body``."""
+def height_body(config: "FitConfig") -> "BodyModel":
+    """The body model of a run's fit, on the CPU in float64, for solving released heights exactly."""
     import torch
 
-    from anonymizer.body.anny_model import PHENOTYPE_LABELS
+    if config.body_model == "anny":
+        from anonymizer.body.anny_model import AnnyBody
+
+        return AnnyBody(device="cpu", dtype=torch.float64)
+    from anonymizer.fit.body import build_body
+
+    return build_body(config.model_copy(update={"device": "cpu"}), dtype=torch.float64)
+
+
+def height_function(body: "BodyModel"):
+    """shape-parameter dict (``body.shape_labels``) -> rest-pose standing height (metres) of ``body``."""
+    import torch
 
     def height_of(phenotype: dict[str, float]) -> float:
         with torch.no_grad():
-            pheno = torch.tensor([[phenotype[k] for k in PHENOTYPE_LABELS]], dtype=body.dtype, device=body.device)
+            pheno = torch.tensor([[phenotype[k] for k in body.shape_labels]], dtype=body.dtype, device=body.device)
             return float(body.height(pheno)[0])
 
     return height_of
@@ -115,11 +130,13 @@ def _age_param_of(years: float) -> float:
 
 
 def compute_released_shapes(
-    tracks: Sequence[tuple[str, FitTrack]], config: ReidConfig, body: "AnnyBody | None"
+    tracks: Sequence[tuple[str, FitTrack]], config: ReidConfig, body: "BodyModel | None"
 ) -> list[ReleasedShape]:
     """The released shape of every (clip id, fitted track) of a run, in the order given.
 
-    ``body`` (anny, for standing heights) may be None only under ``none``.
+    ``body`` (the run's body model, :func:`height_body`, for standing heights) may be None only
+    under ``none``; every track must be a fit of that model (StageError names the first that
+    is not).
     """
     if config.mitigation is Mitigation.NONE:
         return [
@@ -133,11 +150,17 @@ def compute_released_shapes(
         raise ValueError("a shape mitigation needs the body model for standing heights")
     for clip_id, t in tracks:
         check_generalisable(clip_id, [t], config)
+        if t.body_model != body.name:
+            raise StageError(
+                STAGE, clip_id, f"track {t.track_id} is a {t.body_model!r} fit, but the run's shapes are generalised "
+                f"with the {body.name!r} body model: one run releases fits of one body model",
+            )
     shapes = generalise_shapes([t for _, t in tracks], config, _age_param_of, height_function(body)) if tracks else []
     return [
         ReleasedShape(
             clip_id=clip_id, track_id=t.track_id, subject_id=t.subject_id, body_model=t.body_model, generalised=True,
-            phenotype=phenotype, height_m=height, height_sd_m=None, age_years=_years_of(phenotype["age"]),
+            phenotype=phenotype, height_m=height, height_sd_m=None,
+            age_years=_years_of(phenotype["age"]) if t.body_model == "anny" else None,  # SMPL-A has no age
         )
         for (clip_id, t), (phenotype, height) in zip(tracks, shapes)
     ]

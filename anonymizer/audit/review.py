@@ -34,7 +34,7 @@ from anonymizer.audit.html import render_html
 from anonymizer.audit.privacy import scan_bytes, sensitive_tokens
 from anonymizer.audit.mitigation import load_released_shapes, released_frames
 from anonymizer.audit.records import ReidAudit, ReleasedShape, RunReport
-from anonymizer.audit.reid import PHENOTYPE_ORDER, TrackFeatures, linkage_attack, reidentified
+from anonymizer.audit.reid import TrackFeatures, linkage_attack, reidentified, shape_vector, single_body_model
 from anonymizer.audit.report import build_full_report
 from anonymizer.audit.stage import load_audit, source_frames
 from anonymizer.core.errors import ConfigError, PrivacyError
@@ -112,7 +112,7 @@ def kinematic_cost(entries, released: Sequence[ReleasedShape], body, min_confide
     Args:
         entries: per track (FitTrack, its FitFrame records, {frame: Person2D} of the original, camera).
         released: per track, the shape the release holds.
-        body: an :class:`~anonymizer.body.anny_model.AnnyBody`.
+        body: the run's body model (:func:`~anonymizer.fit.body.build_body` of its fit config).
     """
     from anonymizer.metrics.pose import BODY_JOINTS, pck
 
@@ -153,11 +153,13 @@ def measure_reidentification(
         mitigation: the mitigation those shapes underwent.
         body: the body model for the kinematic cost (None: not measured).
     """
+    # Shape vectors are in the body model's own parameters; a mix of models would not compare.
+    single_body_model([f.body_model for f in features] + [s.body_model for s in released])
     persons = [f.person for f in features]
     clips = [f.clip_id for f in features]
     shape_before = [f.shape_vector() for f in features]
     motion = [f.motion_vector() for f in features]
-    shape_after = [np.array([s.phenotype[k] for k in PHENOTYPE_ORDER] + [s.height_m]) for s in released]
+    shape_after = [shape_vector(s.phenotype, s.height_m, s.body_model) for s in released]
 
     def attacks(shape_vecs):
         both = [np.concatenate([s, m]) for s, m in zip(shape_vecs, motion)]
@@ -228,8 +230,8 @@ def run_audit(
         labels: the steward's labels (see the module docstring).
         describer, judge: adapters to use instead of the configured ones; bare adapters are
             put behind the response cache, retries and limits of the config.
-        body: an ``AnnyBody`` for the kinematic cost of mitigation (built from ``config.fit``
-            when None, as the render and package stages build theirs).
+        body: the body model for the kinematic cost of mitigation (built from ``config.fit``
+            when None, as the render and package stages build theirs: anny or SMPL-A).
         cache_dir: the response cache (default ``<out>/work/audit-cache``).
     """
     from anonymizer.core.artifacts import StageStore, write_json_atomic
@@ -309,6 +311,7 @@ def run_audit(
                 height_m=track.height_m,
                 age_years=track.age_years,
                 body_pose=np.array([r.body_pose for r in records]),
+                body_model=track.body_model,
             )
         )
         entries.append((track, records, originals, camera))

@@ -64,8 +64,12 @@ class ReleaseStats:
     shape_mitigation: ReidConfig | None = None  # what the released shapes underwent; None: not recorded
 
 
-def shape_text(mitigation: ReidConfig | None) -> str:
-    """The card's sentence on the generalisation the released shapes underwent."""
+def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
+    """The card's sentence on the generalisation the released shapes underwent.
+
+    An ``smpl-a`` body has no age parameter: its "age band" is the height step alone (SMPL's mean
+    shape, ``alpha`` set for the rounded height), and no age is stated.
+    """
     if mitigation is None:
         return "**The shape generalisation applied to this release was not recorded.**"
     if mitigation.mitigation is Mitigation.NONE:
@@ -73,20 +77,29 @@ def shape_text(mitigation: ReidConfig | None) -> str:
             "**Shapes are not generalised** (mitigation `none`): every session holds the body shape fitted "
             "to its subject, which can link a subject's sessions to one another."
         )
+    kept = "each frame's translation keeps the feet where the fit put them."
+    if mitigation.mitigation is Mitigation.AGE_BAND and body_model == "smpl-a":
+        return (
+            "**Shapes are generalised by height** (mitigation `age_band`; an `smpl-a` body has no age parameter, "
+            "so its band is the height step alone): every subject's body is SMPL's mean shape (all betas 0) with "
+            f"the kid-direction weight `alpha` set so that it stands at its height rounded to {mitigation.height_round_cm:g} cm; "
+            "no age is stated. The shape parameters, height, 3D joints, skeletons and mesh videos all show that "
+            f"shape, not the fitted one; {kept}"
+        )
     if mitigation.mitigation is Mitigation.AGE_BAND:
         edges = ", ".join(f"{e:g}" for e in mitigation.age_bands_years)
         return (
             "**Shapes are generalised by age band** (mitigation `age_band`): every subject's body is its age "
             f"band's neutral template (band edges {edges} years; age at the band's middle), stretched to its "
             f"standing height rounded to {mitigation.height_round_cm:g} cm. The phenotype, height, age, 3D joints, "
-            "skeletons and mesh videos all show that template, not the fitted shape; each frame's translation keeps "
-            "the feet where the fit put them."
+            f"skeletons and mesh videos all show that template, not the fitted shape; {kept}"
         )
+    parameters = "betas and `alpha`" if body_model == "smpl-a" else "phenotype"
     return (
         f"**Shapes are k-anonymous** (mitigation `k_anonymous`, k = {mitigation.k}): subjects were grouped into "
-        f"clusters of at least {mitigation.k} and each holds its cluster's mean phenotype and the height that "
-        "phenotype stands. The phenotype, height, age, 3D joints, skeletons and mesh videos all show that shape, "
-        "not the fitted one; each frame's translation keeps the feet where the fit put them."
+        f"clusters of at least {mitigation.k} and each holds its cluster's mean {parameters} and the height that "
+        f"shape stands. The shape parameters, height, 3D joints, skeletons and mesh videos all show that shape, "
+        f"not the fitted one; {kept}"
     )
 
 
@@ -164,7 +177,7 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "mesh_note": "" if stats.body_model in FREE_BODY_MODELS else " (this needs the licensed model files)",
         "body_model_licence": licence_text(stats.body_model, template_dir),
         "gate_text": gate,
-        "shape_text": shape_text(stats.shape_mitigation),
+        "shape_text": shape_text(stats.shape_mitigation, stats.body_model),
         **texts,
     }
 

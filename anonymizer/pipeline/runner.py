@@ -16,8 +16,6 @@ while the fit is reused.
 from __future__ import annotations
 
 import logging
-import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -276,11 +274,7 @@ def _release_shapes(
         pairs = [(c, t) for c in sorted(ok) for t in tracks_of[c]]
         body = None
         if reid.mitigation is not Mitigation.NONE and pairs:
-            import torch
-
-            from anonymizer.body.anny_model import AnnyBody
-
-            body = AnnyBody(device="cpu", dtype=torch.float64)  # heights solved once, exactly
+            body = mitigation.height_body(config.fit)  # the fit's body model: heights solved once, exactly
         released = ReleasedShapes(mitigation=reid, fit_keys=fit_keys, shapes=mitigation.compute_released_shapes(pairs, reid, body))
         mitigation.write_released_shapes(store, key, released)
         logger.info("released shapes (%s): %d tracks", reid.mitigation.value, len(released.shapes))

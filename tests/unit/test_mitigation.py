@@ -1,5 +1,6 @@
-"""The released shape: generalised with the real anny body, posed into the released joints,
-and the fitted values left untouched under mitigation none."""
+"""The released shape: generalised with the real anny body and with SMPL-A (on the synthetic
+SMPL-format model), posed into the released joints, and the fitted values left untouched under
+mitigation none."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from anonymizer.audit.mitigation import (
     check_generalisable,
     clip_shapes_digest,
     compute_released_shapes,
+    height_body,
     height_function,
     released_frames,
     released_track,
@@ -138,14 +140,129 @@ def test_a_changed_mitigation_changes_the_clip_digest():
 
 
 def test_a_body_model_without_a_generalisation_is_refused_unless_mitigation_is_none(body):
-    smpl = _track(body, 4, 6.0, 1.1, body_model="smpl-a")
-    with pytest.raises(StageError, match="anny phenotypes only"):
-        check_generalisable("clip", [smpl], AGE_BAND)
-    with pytest.raises(StageError, match="anny phenotypes only"):
-        compute_released_shapes([("clip", smpl)], ReidConfig(mitigation=Mitigation.K_ANONYMOUS), body)
-    check_generalisable("clip", [smpl], ReidConfig(mitigation=Mitigation.NONE))
-    (shape,) = compute_released_shapes([("clip", smpl)], ReidConfig(mitigation=Mitigation.NONE), None)
-    assert shape.phenotype == smpl.phenotype
+    other = _track(body, 4, 6.0, 1.1, body_model="other")
+    with pytest.raises(StageError, match="anny and smpl-a shapes only"):
+        check_generalisable("clip", [other], AGE_BAND)
+    with pytest.raises(StageError, match="anny and smpl-a shapes only"):
+        compute_released_shapes([("clip", other)], ReidConfig(mitigation=Mitigation.K_ANONYMOUS), body)
+    check_generalisable("clip", [other], ReidConfig(mitigation=Mitigation.NONE))
+    (shape,) = compute_released_shapes([("clip", other)], ReidConfig(mitigation=Mitigation.NONE), None)
+    assert shape.phenotype == other.phenotype
+
+
+# --- SMPL-A (the synthetic SMPL-format model) ------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def smpla_files(tmp_path_factory):
+    from anonymizer.body.synthetic import write_synthetic_smpl
+
+    return write_synthetic_smpl(tmp_path_factory.mktemp("smpl"))
+
+
+@pytest.fixture(scope="module")
+def smpla(smpla_files):
+    """The body the runner solves released heights with, for an SMPL-A fit config."""
+    from anonymizer.fit.config import FitConfig
+
+    config = FitConfig(body_model="smpl-a", model_path=smpla_files.model_path, kid_template_path=smpla_files.kid_template_path)
+    return height_body(config)
+
+
+def _smpla_track(body, track_id, betas, height_m):
+    """A fitted-looking SMPL-A track: the given betas, alpha solved so it stands ``height_m`` tall."""
+    from anonymizer.audit.reid import solve_alpha
+
+    shape = solve_alpha({f"beta{i}": float(b) for i, b in enumerate(betas)}, height_m, height_function(body))
+    return FitTrack(
+        track_id=track_id, subject_id=f"s{track_id:015d}", body_model="smpl-a", pose_bones=list(body.pose_bones), phenotype=shape,
+        age_years=None, height_m=height_function(body)(shape), height_sd_m=0.02, scale_cues=["measured_height"],
+        first_frame=0, last_frame=3, n_frames=4, mean_reprojection_error_px=1.5,
+    )
+
+
+def _smpla_frames(body, track, n=4, seed=0):
+    rng = np.random.default_rng(seed)
+    orient = body.camera_facing_orient(n)
+    transl = torch.tensor([[0.1 * i, 0.2, 3.0] for i in range(n)], dtype=torch.float64)
+    pose = torch.tensor(rng.normal(0, 0.2, (n, len(body.pose_bones), 3)), dtype=torch.float64)
+    shape = torch.tensor([[track.phenotype[k] for k in body.shape_labels]], dtype=torch.float64)
+    with torch.no_grad():
+        joints = body(shape, orient, transl, pose)["keypoints"].numpy()
+    return [
+        FitFrame(
+            track_id=track.track_id, frame=i, global_orient=tuple(orient[i].tolist()), transl=tuple(transl[i].tolist()),
+            body_pose=pose[i].reshape(-1).tolist(), joints3d=[tuple(p) for p in joints[i]], reprojection_error_px=1.0, observed=True,
+        )
+        for i in range(n)
+    ]
+
+
+def test_the_shape_orders_are_the_body_models_own_labels(smpla):
+    from anonymizer.audit.reid import SHAPE_ORDERS
+
+    assert smpla.name == "smpl-a" and smpla.dtype == torch.float64 and smpla.device.type == "cpu"
+    assert SHAPE_ORDERS == {"anny": PHENOTYPE_LABELS, "smpl-a": smpla.shape_labels}
+
+
+def test_smpla_age_band_releases_the_mean_shape_at_the_rounded_height(smpla):
+    # Two children of different build whose heights both round to 1.15 m: SMPL-A has no age,
+    # so the band is the height step alone.
+    ada = _smpla_track(smpla, 1, [0.8, -0.5, 0.3, 0, 0, 0.2, 0, 0, 0, 0], 1.131)
+    ben = _smpla_track(smpla, 2, [-0.6, 0.4, -0.2, 0.1, 0, 0, 0, 0, 0.3, 0], 1.168)
+    assert ada.phenotype != ben.phenotype
+    a, b = compute_released_shapes([("clipA", ada), ("clipB", ben)], AGE_BAND, smpla)
+    assert a.generalised and b.generalised and a.body_model == b.body_model == "smpl-a"
+    assert a.phenotype == b.phenotype and a.height_m == b.height_m
+    assert set(a.phenotype) == set(smpla.shape_labels)
+    assert all(a.phenotype[f"beta{i}"] == 0.0 for i in range(10))  # SMPL's mean shape
+    assert a.phenotype["alpha"] != ada.phenotype["alpha"]
+    assert a.height_m == pytest.approx(1.15, abs=1e-4)  # rounded to 5 cm
+    assert a.height_m == height_function(smpla)(a.phenotype)  # and it is what the released mesh stands
+    assert a.age_years is None and a.height_sd_m is None
+    assert released_track(ada, a).phenotype == a.phenotype and released_track(ada, a).age_years is None
+
+
+def test_smpla_k_anonymous_releases_cluster_means_of_betas_and_alpha(smpla):
+    rng = np.random.default_rng(5)
+    tracks = [_smpla_track(smpla, i, rng.normal(0, 0.5, 10), 1.0 + 0.06 * i) for i in range(5)]
+    shapes = compute_released_shapes([(f"clip{i}", t) for i, t in enumerate(tracks)], ReidConfig(mitigation=Mitigation.K_ANONYMOUS, k=2), smpla)
+    for s in shapes:
+        members = [t for t, o in zip(tracks, shapes) if o.phenotype == s.phenotype]
+        assert len(members) >= 2
+        for label in smpla.shape_labels:
+            assert s.phenotype[label] == pytest.approx(np.mean([t.phenotype[label] for t in members]), abs=1e-12)
+        assert s.height_m == pytest.approx(height_function(smpla)(s.phenotype)) and s.age_years is None
+    assert len({tuple(s.phenotype.values()) for s in shapes}) == 2  # five tracks, k = 2: two clusters
+
+
+def test_smpla_released_joints_are_the_released_shape_posed_with_the_feet_kept(smpla):
+    track = _smpla_track(smpla, 1, [1.0, -0.8, 0.5, 0, 0, 0, 0, 0, 0, 0], 1.27)
+    records = _smpla_frames(smpla, track)
+    (shape,) = compute_released_shapes([("clip", track)], AGE_BAND, smpla)
+    released = list(released_frames(smpla, shape, records))
+    orient = torch.tensor([r.global_orient for r in released], dtype=torch.float64)
+    transl = torch.tensor([r.transl for r in released], dtype=torch.float64)
+    pose = torch.tensor([r.body_pose for r in released], dtype=torch.float64).reshape(len(released), -1, 3)
+    params = torch.tensor([[shape.phenotype[k] for k in smpla.shape_labels]], dtype=torch.float64)
+    with torch.no_grad():
+        expected = smpla(params, orient, transl, pose)["keypoints"].numpy()
+    joints = np.array([r.joints3d for r in released])
+    fitted = np.array([r.joints3d for r in records])
+    np.testing.assert_allclose(joints, expected, atol=1e-9)
+    assert np.abs(joints - fitted).max() > 0.01  # the shape did change the joints
+    np.testing.assert_allclose(joints[:, FOOT_KEYPOINTS].mean(1), fitted[:, FOOT_KEYPOINTS].mean(1), atol=1e-9)
+    for r, f in zip(released, records):
+        assert (r.global_orient, r.body_pose, r.frame) == (f.global_orient, f.body_pose, f.frame)
+
+
+def test_a_run_generalises_the_fits_of_its_own_body_model_only(body, smpla):
+    anny_track = _track(body, 1, 6.0, 1.1)
+    smpla_track = _smpla_track(smpla, 2, [0.0] * 10, 1.1)
+    with pytest.raises(StageError, match="one body model"):
+        compute_released_shapes([("clipA", anny_track), ("clipB", smpla_track)], AGE_BAND, smpla)
+    with pytest.raises(StageError, match="one body model"):
+        compute_released_shapes([("clipB", smpla_track)], ReidConfig(mitigation=Mitigation.K_ANONYMOUS), body)
 
 
 def test_the_card_states_the_mitigation_applied():
@@ -155,3 +272,6 @@ def test_the_card_states_the_mitigation_applied():
     assert "age band" in shape_text(AGE_BAND) and "5 cm" in shape_text(AGE_BAND)
     assert "k = 4" in shape_text(ReidConfig(mitigation=Mitigation.K_ANONYMOUS, k=4))
     assert "not recorded" in shape_text(None)
+    smpla = shape_text(AGE_BAND, "smpl-a")
+    assert "mean shape (all betas 0)" in smpla and "no age is stated" in smpla and "band edges" not in smpla
+    assert "betas and `alpha`" in shape_text(ReidConfig(mitigation=Mitigation.K_ANONYMOUS), "smpl-a")
