@@ -1,8 +1,11 @@
 """AionHMR-a on one track: two-stage L-BFGS of a body model to 2D keypoints, with scale cues.
 
 Stage 1 optimises each frame's global orientation and translation from the torso, head and
-ankles; stage 2 adds the per-bone rotations, one shape shared by every frame of the track
-and, optionally, a camera scale. The shape starts at a child: SMPL-A's alpha at 1, as the paper
+ankles, starting upright at the yaw the torso's 2D width implies (or face down where the torso
+lies horizontal) in a relaxed neutral pose; frames that pose explains badly restart from seated,
+all-fours and arms-raised poses and keep the best (:func:`_try_start_poses`). Stage 2 adds the
+per-bone rotations, one shape shared by every frame of the track and, optionally, a camera
+scale. The shape starts at a child: SMPL-A's alpha at 1, as the paper
 initialises it, or anny at ``init_age_years``. Keypoints alone leave size and distance traded
 off against each other; the scale cues of :mod:`anonymizer.fit.cues` fix that.
 
@@ -31,7 +34,7 @@ from anonymizer.fit.body import build_pose_prior
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import ScaleCue, SubjectPrior, combine_sd
 from anonymizer.fit.losses import bisquare, geman_mcclure, project, smoothness, weighted_error_px
-from anonymizer.fit.priors import PosePrior
+from anonymizer.fit.priors import PosePrior, neutral_pose, start_pose
 from anonymizer.fit.shape import ShapeSpace, height_target, initial_phenotype, shape_space
 
 logger = logging.getLogger(__name__)
@@ -66,6 +69,15 @@ class TrackFitResult:
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # (T,) indices into the input
 
 
+def _smooth_term(joints: torch.Tensor, config: FitConfig) -> torch.Tensor:
+    if config.smooth_term == "acceleration":
+        return smoothness(joints, 2)
+    if config.smooth_term == "relative_velocity":
+        # The body may translate freely (a walker covers ground); turning and bending still cost.
+        return smoothness(joints - joints.mean(1, keepdim=True), 1)
+    return smoothness(joints, 1)
+
+
 def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
     if config.robust_loss == "bisquare":
         return bisquare(residual_sq, config.robust_sigma_px, config.bisquare_c)
@@ -75,17 +87,22 @@ def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
 __all__ = ["TrackFitResult", "default_camera", "fit_sequence", "fit_track", "floor_point", "initial_phenotype"]
 
 
-def _facing_orientation(body: BodyModel, space: ShapeSpace, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
+def _facing_orientation(body: BodyModel, space: ShapeSpace, pheno: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
     """(T, 3) start orientations from the 2D layout of each frame.
 
-    Upright facing the camera, or turned away where the person's left shoulder and hip appear
-    left of their right ones; lying face down (crawling) where the torso is horizontal in the
-    image, the head towards the side the shoulders are on.
+    Upright, turned about the vertical by the yaw the torso's 2D width implies: its shoulders
+    and hips appear narrower, relative to the torso's length, the more the person is turned
+    (by the arccos of the ratio to the rest body's); the nose tells which way, and the left
+    shoulder and hip appearing left of the right ones tell a person turned away. A side-on
+    person started facing the camera ends in a wrong yaw that the limbs then bend to explain.
+    Lying face down (crawling) where the torso is horizontal in the image, the head towards the
+    side the shoulders are on.
     """
     facing = rotvec_to_rotmat(body.camera_facing_orient(1).to(body.dtype))[0]
-    turn = rotvec_to_rotmat(torch.tensor([0.0, math.pi, 0.0], dtype=body.dtype))
-    away = turn @ facing
     prone_right, prone_left = space.prone_rotations(body.dtype)
+    rest = _rest_points(body, pheno, body.camera_facing_orient(1).to(body.dtype))[0]  # (23, 3)
+    rest_width = float((rest[_L_SHOULDER] - rest[_R_SHOULDER])[0] + (rest[_L_HIP] - rest[_R_HIP])[0])
+    rest_length = float(((rest[_L_SHOULDER] + rest[_R_SHOULDER]) / 2 - (rest[_L_HIP] + rest[_R_HIP]) / 2).norm())
     out = []
     for i in range(kp.shape[0]):
         c = conf[i]
@@ -95,12 +112,23 @@ def _facing_orientation(body: BodyModel, space: ShapeSpace, kp: torch.Tensor, co
                 lr += float(kp[i, left, 0] - kp[i, right, 0])
         sh = [k for k in (_L_SHOULDER, _R_SHOULDER) if c[k] > 0]
         hp = [k for k in (_L_HIP, _R_HIP) if c[k] > 0]
+        yaw = 0.0 if lr >= 0 else math.pi
         if sh and hp:
             torso = kp[i, sh].mean(0) - kp[i, hp].mean(0)
             if abs(float(torso[0])) > 1.5 * abs(float(torso[1])):
                 out.append(prone_right if float(torso[0]) > 0 else prone_left)
                 continue
-        out.append(away if lr < 0 else facing)
+            if len(sh) == 2 and len(hp) == 2 and c[0] > 0:
+                # Pixels per metre along the torso, assuming it is upright (foreshortening of
+                # the length by the camera's tilt is small next to that of the width by a turn).
+                scale = float(torso.norm()) / rest_length
+                turn = math.acos(min(1.0, abs(lr) / max(scale * rest_width, 1e-6)))
+                towards_right = float(kp[i, 0, 0]) > float(kp[i, sh].mean(0)[0])
+                # Rotating by -yaw about the camera's y turns the face towards image +x.
+                yaw = turn if lr >= 0 else math.pi - turn
+                yaw = -yaw if towards_right else yaw
+        rot = torch.tensor([[math.cos(yaw), 0.0, math.sin(yaw)], [0.0, 1.0, 0.0], [-math.sin(yaw), 0.0, math.cos(yaw)]], dtype=body.dtype)
+        out.append(rot @ facing)
     return rotmat_to_rotvec(torch.stack(out))
 
 
@@ -154,6 +182,61 @@ def _initial_translation(
     return out
 
 
+def _misfit(uv: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
+    """(T,) confidence-weighted mean pixel error as a fraction of the person's 2D extent (the
+    larger side of the box around the usable keypoints)."""
+    error = weighted_error_px(uv, kp, conf)
+    big = kp.abs().max() * 4 + 1.0
+    lo = torch.where(conf[..., None] > 0, kp, big).min(1).values
+    hi = torch.where(conf[..., None] > 0, kp, -big).max(1).values
+    extent = (hi - lo).max(-1).values.clamp(min=1.0)
+    return error / extent
+
+
+def _try_start_poses(
+    body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor, transl: torch.Tensor, pose: torch.Tensor,
+    orient0: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, stage1_conf: torch.Tensor, camera: Camera, config: FitConfig,
+) -> None:
+    """Restart stage 1 from the other start poses on the frames the neutral pose explains badly;
+    keep, per frame, whichever start fits all keypoints best (``orient``, ``transl`` and ``pose``
+    are updated in place).
+
+    From the neutral pose, L-BFGS meets a seated or crawling child's legs by tilting the whole
+    body, a local minimum that stage 2 does not leave. Only frames whose misfit is above
+    ``start_pose_misfit`` pay for the extra restarts, so standing and walking fits cost what
+    they did; a warm-started frame (a window after the first) restarts only when its warm start
+    fits badly, say where the child sat down, and keeps the warm start unless a restart fits better.
+    """
+    with torch.no_grad():
+        joints = body(pheno, orient, transl, pose)["keypoints"]
+        best = _misfit(project(joints, camera.fx, camera.fy, camera.cx, camera.cy), kp, conf)
+    rows = torch.nonzero(best > config.start_pose_misfit).flatten()
+    if len(rows) == 0:
+        return
+    for name in config.start_poses:
+        template = start_pose(body.pose_bones, name, body.dtype, body.device)
+        trial_pose = template.expand(len(rows), -1, -1).clone()
+        trial_orient = orient0[rows].clone().requires_grad_(True)
+        trial_transl = transl.detach()[rows].clone().requires_grad_(True)
+
+        def closure():
+            uv = project(body(pheno, trial_orient, trial_transl, trial_pose)["keypoints"], camera.fx, camera.fy, camera.cx, camera.cy)
+            residual_sq = ((uv - kp[rows]) ** 2).sum(-1)
+            return config.weight_data * (stage1_conf[rows] * _robust(residual_sq, config)).sum() / len(rows)
+
+        _lbfgs([trial_orient, trial_transl], closure, config.stage1_iterations, config)
+        with torch.no_grad():
+            uv = project(body(pheno, trial_orient, trial_transl, trial_pose)["keypoints"], camera.fx, camera.fy, camera.cx, camera.cy)
+            misfit = _misfit(uv, kp[rows], conf[rows])
+            better = misfit < best[rows]
+            logger.debug("start pose %s: misfit %s -> %s", name, best[rows].tolist(), misfit.tolist())
+            take = rows[better]
+            orient[take] = trial_orient.detach()[better]
+            transl[take] = trial_transl.detach()[better]
+            pose[take] = trial_pose[better]
+            best[take] = misfit[better]
+
+
 def _lbfgs(params: list[torch.Tensor], closure, steps: int, config: FitConfig) -> None:
     """``steps`` L-BFGS optimiser steps of ``lbfgs_inner_iterations`` iterations each."""
     if steps <= 0:
@@ -182,8 +265,14 @@ def _lbfgs(params: list[torch.Tensor], closure, steps: int, config: FitConfig) -
         optimizer.step(step)
 
 
-def _soft_min(values: torch.Tensor, temperature: float) -> torch.Tensor:
-    return -temperature * torch.logsumexp(-values / temperature, dim=-1)
+def _sole_offsets(body: BodyModel, shape: torch.Tensor) -> torch.Tensor:
+    """(6,) how far each sole keypoint (toes, heels) sits above the mesh's lowest point when the
+    body of (1, K) ``shape`` stands in the rest pose, metres."""
+    with torch.no_grad():
+        n_bones = len(body.pose_bones)
+        rest = body(shape, body.camera_facing_orient(1).to(body.dtype), torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, n_bones, 3, dtype=body.dtype), vertices=True)
+        lowest = rest["vertices"][0, :, 1].max()  # y points down in the camera frame
+        return (lowest - rest["keypoints"][0, list(_SOLE_POINTS), 1]).clamp(min=0.0).detach()
 
 
 def floor_point(pixel: np.ndarray, camera: Camera, floor) -> np.ndarray | None:
@@ -248,7 +337,6 @@ def fit_track(
     kp = kp_all[..., :2]
     conf = kp_all[..., 2] * (kp_all[..., 2] >= config.min_keypoint_confidence)
     batch = kp.shape[0]
-    n_bones = len(body.pose_bones)
     fit_shape = phenotype is None
     space = shape_space(body)
     pose_prior = pose_prior if pose_prior is not None else build_pose_prior(config, body)
@@ -258,9 +346,9 @@ def fit_track(
     pheno_logit = space.to_free(start_pheno).clone().requires_grad_(fit_shape)
     start_logit = pheno_logit.detach().clone()
 
-    orient0 = _facing_orientation(body, space, kp, conf)
+    orient0 = _facing_orientation(body, space, start_pheno, kp, conf)
     transl0 = _initial_translation(body, start_pheno, orient0, kp, conf, camera, floor)
-    pose0 = torch.zeros(batch, n_bones, 3, dtype=dtype)
+    pose0 = neutral_pose(body.pose_bones, dtype, body.device).expand(batch, -1, -1).clone()
     if init is not None:
         mask = torch.as_tensor(init["mask"], dtype=torch.bool)
         orient0[mask] = torch.as_tensor(init["global_orient"], dtype=dtype)[mask]
@@ -281,11 +369,7 @@ def fit_track(
         cues.append(ScaleCue.CAMERA_FLOOR)
         floor_n = torch.as_tensor(floor[0], dtype=dtype)
         floor_d = float(floor[1])
-        with torch.no_grad():
-            # How far the sole keypoints sit above the mesh's lowest point, standing.
-            rest = body(start_pheno, body.camera_facing_orient(1).to(dtype), torch.zeros(1, 3, dtype=dtype), torch.zeros(1, n_bones, 3, dtype=dtype), vertices=True)
-            lowest = float(rest["vertices"][0, :, 1].max())  # y points down in the camera frame
-            sole_offset = max(0.0, lowest - float(rest["keypoints"][0, list(_SOLE_POINTS), 1].max()))
+        sole_offsets = _sole_offsets(body, start_pheno)
 
     def loss_fn(weights: torch.Tensor, stage2: bool, with_floor: bool) -> torch.Tensor:
         pheno = space.to_shape(pheno_logit)
@@ -294,12 +378,16 @@ def fit_track(
         uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
         residual_sq = ((uv - kp) ** 2).sum(-1)
         w_smooth = config.weight_smooth_stage2 if (stage2 and config.weight_smooth_stage2 is not None) else config.weight_smooth
-        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * smoothness(joints)
+        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * _smooth_term(joints, config)
         if with_floor:
             heights = joints @ floor_n + floor_d  # (T, 23) metres above the floor
-            lowest_sole = _soft_min(heights[:, list(_SOLE_POINTS)], 0.01)
-            contact = geman_mcclure(((lowest_sole - sole_offset) / config.floor_contact_scale_m) ** 2, 1.0)
-            below = torch.relu(sole_offset * 0.5 - heights) / 0.01
+            # Each sole point's height above where it would touch the floor; the lowest of them,
+            # softly, is on it. A softmin-weighted mean rather than a soft minimum, which lies
+            # below every value (by 0.01 ln 6 m with both feet flat) and so lifts the feet.
+            clearance = heights[:, list(_SOLE_POINTS)] - sole_offsets
+            lowest_sole = (torch.softmax(-clearance / 0.01, dim=-1) * clearance).sum(-1)
+            contact = geman_mcclure((lowest_sole / config.floor_contact_scale_m) ** 2, 1.0)
+            below = torch.relu(float(sole_offsets.min()) * 0.5 - heights) / 0.01
             total = total + config.weight_floor_contact * contact.sum() + config.weight_floor_penetration * (below ** 2).sum()
         if stage2:
             for term in pose_prior.terms(pose):
@@ -315,6 +403,8 @@ def fit_track(
         return total / batch
 
     _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, False), config.stage1_iterations, config)
+    if config.start_poses:
+        _try_start_poses(body, space.to_shape(pheno_logit.detach()), orient, transl, pose, orient0, kp, conf, stage1_conf, camera, config)
     if floor is not None:
         if fit_shape and (prior is None or (prior.age_months is None and prior.height_m is None)):
             # No roster: the floor says how far the feet are, hence how much larger or smaller
@@ -328,6 +418,7 @@ def fit_track(
                     pheno_logit.copy_(space.to_free(space.resized(body, space.to_shape(pheno_logit), factor)))
                     start_logit.copy_(pheno_logit)
                     transl.mul_(factor)
+                sole_offsets = _sole_offsets(body, space.to_shape(pheno_logit.detach()))
         # The floor enters once the 2D layout has set the orientation: pulling the feet down
         # onto it from a wrong start orientation would lock that orientation in.
         _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, True), max(1, config.stage1_iterations // 2), config)

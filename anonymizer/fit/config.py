@@ -58,11 +58,22 @@ class FitConfig(BaseModel):
     )
     weight_joint_limits: float = Field(1.0, ge=0, description="penalty past anatomical joint ranges")
     weight_shape: float = Field(0.05, ge=0, description="L2 prior of the shape parameters towards their start")
-    weight_smooth: float = Field(5.0, ge=0, description="joint smoothness over consecutive frames, per m^2")
+    weight_smooth: float = Field(1.0, ge=0, description="joint smoothness over consecutive frames, per m^2")
+    smooth_term: Literal["velocity", "relative_velocity", "acceleration"] = Field(
+        "relative_velocity",
+        description="smoothness penalises joint displacement between frames (velocity, the paper's), the same about "
+        "the joints' centroid so the body may travel (relative_velocity), or the change of displacement (acceleration)",
+    )
     weight_smooth_stage2: float | None = Field(None, ge=0, description="stage 2's smoothness weight when it differs")
     optimise_camera_scale: bool = Field(False, description="stage 2 also scales the focal length (the paper's camera scale)")
     init_age_years: float = Field(6.0, ge=0, le=90, description="anny: age the phenotype starts from without a roster (a child)")
     init_alpha: float = Field(1.0, description="smpl-a: kid-direction weight the shape starts from without a height cue (paper: 1)")
+    start_poses: tuple[Literal["seated", "all_fours", "arms_raised"], ...] = Field(
+        ("seated", "all_fours", "arms_raised"), description="start poses stage 1 also tries on frames the neutral pose fits badly"
+    )
+    start_pose_misfit: float = Field(
+        0.05, ge=0, description="mean keypoint error after stage 1, as a fraction of the person's 2D size, above which a frame tries them"
+    )
     min_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below count as missing")
     min_visible_keypoints: int = Field(6, ge=1, description="frames with fewer usable keypoints are interpolated")
     # Scale cues (used only when the run provides them).

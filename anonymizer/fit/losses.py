@@ -33,11 +33,15 @@ def reprojection_loss(
     return (confidence * geman_mcclure(residual_sq, sigma)).sum(-1)
 
 
-def smoothness(joints: torch.Tensor) -> torch.Tensor:
-    """Sum of squared joint displacement between consecutive frames, (B, K, 3) -> scalar m^2."""
-    if joints.shape[0] < 2:
+def smoothness(joints: torch.Tensor, order: int = 1) -> torch.Tensor:
+    """Sum of squared ``order``-th differences of joints over consecutive frames, (B, K, 3) ->
+    scalar m^2: displacement (1) or change of displacement, acceleration (2)."""
+    if joints.shape[0] <= order:
         return joints.new_zeros(())
-    return ((joints[1:] - joints[:-1]) ** 2).sum()
+    diff = joints
+    for _ in range(order):
+        diff = diff[1:] - diff[:-1]
+    return (diff ** 2).sum()
 
 
 def weighted_error_px(projected: torch.Tensor, observed: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,5 @@
-"""Pose priors, pluggable (:class:`PosePrior`): the free default is an L2 term plus anatomical
-joint limits (:class:`L2LimitsPrior`); :class:`VPoserPrior` replaces the L2 by VPoser's latent
+"""Pose priors, pluggable (:class:`PosePrior`): the free default is an L2 term towards a relaxed
+neutral pose plus anatomical joint limits (:class:`L2LimitsPrior`); :class:`VPoserPrior` replaces the L2 by VPoser's latent
 mean, from a checkpoint the user supplies (:mod:`anonymizer.fit.vposer`).
 
 anny's angles are its "local-ref" rotations: axes aligned with the body's rest frame (x to the
@@ -45,6 +45,53 @@ JOINT_RANGES: dict[str, tuple[tuple[float, float], ...]] = {
 }
 
 
+# The pose the L2 prior pulls towards and the fit starts from: anny's rest pose is an A-pose
+# (arms 41 degrees out, elbows bent 48 degrees), which people seldom hold; a relaxed stance has
+# the arms down at the sides. Seen side-on, how far the arms stand out is depth the keypoints
+# do not show, and the prior's centre decides it. SMPL's zero pose is left as it is.
+NEUTRAL_POSE: dict[str, tuple[float, float, float]] = {
+    "upperarm01.L": (0.0, 0.5, 0.0), "upperarm01.R": (0.0, -0.5, 0.0),
+    "lowerarm01.L": (0.3, 0.0, 0.0), "lowerarm01.R": (0.3, 0.0, 0.0),
+}
+
+
+def neutral_pose(bones: Sequence[str], dtype=torch.float32, device=None) -> torch.Tensor:
+    """(NB, 3) axis-angle of :data:`NEUTRAL_POSE` for ``bones`` (zero for bones it does not name)."""
+    return torch.tensor([NEUTRAL_POSE.get(b, (0.0, 0.0, 0.0)) for b in bones], dtype=dtype, device=device)
+
+
+# Start poses a fit tries besides the neutral pose, for frames the neutral pose explains badly
+# (a child sitting on the floor or on all fours is far from any standing pose, and L-BFGS from
+# it tilts the whole body instead of bending the hips; arms raised overhead are reached by
+# twisting the clavicles and spine instead). Rough canonical postures, keyed by bone name like
+# the ranges above; bones not named are as in the neutral pose. SMPL's arms rest sideways
+# (T-pose), so only its legs are posed.
+START_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
+    "seated": {
+        "upperleg01.L": (-1.4, 0.0, 0.0), "upperleg01.R": (-1.4, 0.0, 0.0),
+        "lowerleg01.L": (0.3, 0.0, 0.0), "lowerleg01.R": (0.3, 0.0, 0.0),
+        "left_hip": (-1.4, 0.0, 0.0), "right_hip": (-1.4, 0.0, 0.0),
+        "left_knee": (0.3, 0.0, 0.0), "right_knee": (0.3, 0.0, 0.0),
+    },
+    "arms_raised": {
+        "upperarm01.L": (0.0, -2.0, 0.0), "upperarm01.R": (0.0, 2.0, 0.0),
+    },
+    "all_fours": {
+        "upperleg01.L": (-1.4, 0.0, 0.0), "upperleg01.R": (-1.4, 0.0, 0.0),
+        "lowerleg01.L": (1.4, 0.0, 0.0), "lowerleg01.R": (1.4, 0.0, 0.0),
+        "upperarm01.L": (-1.4, 0.0, 0.0), "upperarm01.R": (-1.4, 0.0, 0.0),
+        "left_hip": (-1.4, 0.0, 0.0), "right_hip": (-1.4, 0.0, 0.0),
+        "left_knee": (1.4, 0.0, 0.0), "right_knee": (1.4, 0.0, 0.0),
+    },
+}
+
+
+def start_pose(bones: Sequence[str], name: str, dtype=torch.float32, device=None) -> torch.Tensor:
+    """(NB, 3) axis-angle of the start pose ``name`` (a key of :data:`START_POSES`) for ``bones``."""
+    table = START_POSES[name]
+    return torch.tensor([table.get(b, NEUTRAL_POSE.get(b, (0.0, 0.0, 0.0))) for b in bones], dtype=dtype, device=device)
+
+
 def limits_tensor(bones: Sequence[str], dtype=torch.float32, device=None) -> torch.Tensor:
     """(NB, 3, 2) lower and upper bounds for ``bones``."""
     return torch.tensor([JOINT_RANGES.get(b, _WIDE) for b in bones], dtype=dtype, device=device)
@@ -71,17 +118,19 @@ class PosePrior(Protocol):
 
 
 class L2LimitsPrior:
-    """The free default: ``weight_pose`` |rotations|^2 plus ``weight_limits`` times the squared
-    excess past :data:`JOINT_RANGES`."""
+    """The free default: ``weight_pose`` |rotations - neutral pose|^2 plus ``weight_limits`` times
+    the squared excess past :data:`JOINT_RANGES`."""
 
     def __init__(self, bones: Sequence[str], weight_pose: float, weight_limits: float):
         self.bones = tuple(bones)
         self.weight_pose = weight_pose
         self.weight_limits = weight_limits
+        self.mean = neutral_pose(self.bones, torch.float64)  # (NB, 3)
 
     def terms(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        mean = self.mean.to(body_pose.dtype).to(body_pose.device)
         return (
-            self.weight_pose * (body_pose ** 2).sum(),
+            self.weight_pose * ((body_pose - mean) ** 2).sum(),
             self.weight_limits * joint_limit_penalty(body_pose, self.bones).sum(),
         )
 
