@@ -225,12 +225,19 @@ class MediaPipePoseDetector(DetectorBase):
                 self._landmarker = vision.PoseLandmarker.create_from_options(options)
         except (RuntimeError, ValueError, OSError) as exc:
             raise ModelFileError(self.bundle_path, f"MediaPipe cannot load the PoseLandmarker bundle ({exc})") from exc
+        self._graph_started = False
         self.reset()
         logger.debug("PoseLandmarker ready from %s", self.bundle_path)
 
     def _poses(self, image: np.ndarray) -> list[np.ndarray]:
         """Each pose found: (33, 4) landmarks (x, y normalised to ``image``, visibility, presence)."""
-        result = self._landmarker.detect(self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image)))
+        frame = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image))
+        if self._graph_started:
+            result = self._landmarker.detect(frame)
+        else:  # the graph's calculators start, and log natively, on the first image
+            with native_stderr_to_log(logger):
+                result = self._landmarker.detect(frame)
+            self._graph_started = True
         return [np.array([(lm.x, lm.y, lm.visibility or 0.0, lm.presence or 0.0) for lm in pose]) for pose in result.pose_landmarks]
 
     def reset(self) -> None:
