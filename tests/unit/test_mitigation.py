@@ -53,14 +53,14 @@ def _track(body, track_id, age_years, height_m, body_model="anny", **fixed):
 
 
 def _frames(body, track, n=4, seed=0):
-    """FitFrame records posed with the track's fitted phenotype, as the fit writes them."""
+    """FitFrame records posed with the track's fitted shape, as the fit writes them (any body model)."""
     rng = np.random.default_rng(seed)
     orient = body.camera_facing_orient(n).to(torch.float64)
     transl = torch.tensor([[0.1 * i, 0.2, 3.0] for i in range(n)], dtype=torch.float64)
-    pose = torch.tensor(rng.normal(0, 0.2, (n, len(POSE_BONES), 3)), dtype=torch.float64)
-    pheno = torch.tensor([[track.phenotype[k] for k in PHENOTYPE_LABELS]], dtype=torch.float64)
+    pose = torch.tensor(rng.normal(0, 0.2, (n, len(body.pose_bones), 3)), dtype=torch.float64)
+    shape = torch.tensor([[track.phenotype[k] for k in body.shape_labels]], dtype=torch.float64)
     with torch.no_grad():
-        joints = body(pheno, orient, transl, pose)["keypoints"].numpy()
+        joints = body(shape, orient, transl, pose)["keypoints"].numpy()
     return [
         FitFrame(
             track_id=track.track_id, frame=i, global_orient=tuple(orient[i].tolist()), transl=tuple(transl[i].tolist()),
@@ -181,23 +181,6 @@ def _smpla_track(body, track_id, betas, height_m):
     )
 
 
-def _smpla_frames(body, track, n=4, seed=0):
-    rng = np.random.default_rng(seed)
-    orient = body.camera_facing_orient(n)
-    transl = torch.tensor([[0.1 * i, 0.2, 3.0] for i in range(n)], dtype=torch.float64)
-    pose = torch.tensor(rng.normal(0, 0.2, (n, len(body.pose_bones), 3)), dtype=torch.float64)
-    shape = torch.tensor([[track.phenotype[k] for k in body.shape_labels]], dtype=torch.float64)
-    with torch.no_grad():
-        joints = body(shape, orient, transl, pose)["keypoints"].numpy()
-    return [
-        FitFrame(
-            track_id=track.track_id, frame=i, global_orient=tuple(orient[i].tolist()), transl=tuple(transl[i].tolist()),
-            body_pose=pose[i].reshape(-1).tolist(), joints3d=[tuple(p) for p in joints[i]], reprojection_error_px=1.0, observed=True,
-        )
-        for i in range(n)
-    ]
-
-
 def test_the_shape_orders_are_the_body_models_own_labels(smpla):
     from anonymizer.audit.reid import SHAPE_ORDERS
 
@@ -238,7 +221,7 @@ def test_smpla_k_anonymous_releases_cluster_means_of_betas_and_alpha(smpla):
 
 def test_smpla_released_joints_are_the_released_shape_posed_with_the_feet_kept(smpla):
     track = _smpla_track(smpla, 1, [1.0, -0.8, 0.5, 0, 0, 0, 0, 0, 0, 0], 1.27)
-    records = _smpla_frames(smpla, track)
+    records = _frames(smpla, track)
     (shape,) = compute_released_shapes([("clip", track)], AGE_BAND, smpla)
     released = list(released_frames(smpla, shape, records))
     orient = torch.tensor([r.global_orient for r in released], dtype=torch.float64)
