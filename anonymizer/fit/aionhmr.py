@@ -292,17 +292,30 @@ def _floor_scale(body: BodyModel, orient, transl, pose, shape, kp, conf, camera:
     depth of that point). None when no frame shows a sole point over the floor."""
     with torch.no_grad():
         joints = body(shape, orient, transl, pose)["keypoints"].double().cpu().numpy()
-    ratios = []
-    for i in range(kp.shape[0]):
+
+    def lowest_foot_point(i: int) -> list[int]:
         visible = [k for k in _SOLE_POINTS + (15, 16) if conf[i, k] > 0]
-        if not visible:
-            continue
-        lowest = max(visible, key=lambda k: float(kp[i, k, 1]))  # lowest in the image
-        on_floor = floor_point(kp[i, lowest].double().cpu().numpy(), camera, floor)
-        if on_floor is None or joints[i, lowest, 2] <= 0:
-            continue
-        ratios.append(float(on_floor[2]) / float(joints[i, lowest, 2]))
+        return [max(visible, key=lambda k: float(kp[i, k, 1]))] if visible else []  # lowest in the image
+
+    ratios = _floor_depth_ratios(joints, kp, camera, floor, lowest_foot_point)
     return float(np.median(ratios)) if ratios else None
+
+
+def _floor_depth_ratios(joints: np.ndarray, kp: torch.Tensor, camera: Camera, floor, points_of_frame) -> list[float]:
+    """Per frame, (depth where the ray through the mean pixel of ``points_of_frame(i)`` meets the
+    floor) / (fitted depth of those points' mean); frames with no points, or whose ray misses
+    the floor, are left out. ``joints``: (T, 23, 3) fitted keypoints, metres."""
+    ratios = []
+    for i in range(joints.shape[0]):
+        points = points_of_frame(i)
+        if not points:
+            continue
+        on_floor = floor_point(kp[i, points].double().cpu().numpy().mean(0), camera, floor)
+        fitted = joints[i, points].mean(0)
+        if on_floor is None or fitted[2] <= 0:
+            continue
+        ratios.append(float(on_floor[2]) / float(fitted[2]))
+    return ratios
 
 
 def fit_track(
@@ -462,16 +475,9 @@ def fit_track(
 def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor, height: float) -> float:
     """Height SD from the floor cue: the spread over frames of the scale that would put each
     frame's observed sole exactly on the floor, plus the calibration's own error."""
-    ratios = []
-    for i in range(joints.shape[0]):
-        visible = [k for k in _SOLE_POINTS if conf[i, k] > 0]
-        if not visible:
-            continue
-        on_floor = floor_point(kp[i, visible].double().cpu().numpy().mean(0), camera, floor)
-        fitted = joints[i, visible].double().cpu().numpy().mean(0)
-        if on_floor is None or fitted[2] <= 0:
-            continue
-        ratios.append(on_floor[2] / fitted[2])
+    ratios = _floor_depth_ratios(
+        joints.double().cpu().numpy(), kp, camera, floor, lambda i: [k for k in _SOLE_POINTS if conf[i, k] > 0]
+    )
     if len(ratios) < 2:
         return 0.05 * height
     spread = float(np.std(ratios)) / math.sqrt(len(ratios))

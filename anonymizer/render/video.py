@@ -173,16 +173,26 @@ class H264Writer:
         self.close()
 
 
-def read_video_frames(path: str | Path) -> Iterator[np.ndarray]:
-    """Decode a video's first video stream frame by frame: (H, W, 3) uint8 RGB each."""
+def _open_for_reading(path: str | Path):
+    """(container, its first video stream); the caller closes the container.
+
+    Raises:
+        VideoError: the file cannot be opened, or holds no video stream.
+    """
     try:
         container = av.open(str(path))
     except (av.FFmpegError, OSError) as exc:
         raise VideoError(path, f"cannot open for reading ({exc})") from exc
+    if not container.streams.video:
+        container.close()
+        raise VideoError(path, "no video stream")
+    return container, container.streams.video[0]
+
+
+def read_video_frames(path: str | Path) -> Iterator[np.ndarray]:
+    """Decode a video's first video stream frame by frame: (H, W, 3) uint8 RGB each."""
+    container, stream = _open_for_reading(path)
     with container:
-        if not container.streams.video:
-            raise VideoError(path, "no video stream")
-        stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         for frame in container.decode(stream):
             yield frame.to_ndarray(format="rgb24")
@@ -208,14 +218,8 @@ class VideoInfo(BaseModel):
 
 def probe_video(path: str | Path) -> VideoInfo:
     """Decode the whole file once and describe it."""
-    try:
-        container = av.open(str(path))
-    except (av.FFmpegError, OSError) as exc:
-        raise VideoError(path, f"cannot open for reading ({exc})") from exc
+    container, stream = _open_for_reading(path)
     with container:
-        if not container.streams.video:
-            raise VideoError(path, "no video stream")
-        stream = container.streams.video[0]
         n_frames = sum(1 for _ in container.decode(stream))
         return VideoInfo(
             format_name=container.format.name,
