@@ -36,5 +36,5 @@ def build_pose_prior(config: FitConfig, body: BodyModel) -> PosePrior:
 
         assert config.vposer_path is not None  # FitConfig's validator requires it
         vposer = load_vposer(config.vposer_path, device=str(body.device), dtype=body.dtype)
-        return VPoserPrior(vposer, body.pose_bones, config.weight_pose, config.weight_joint_limits)
-    return L2LimitsPrior(body.pose_bones, config.weight_pose, config.weight_joint_limits)
+        return VPoserPrior(vposer, body.pose_bones, config.pose_weight, config.weight_joint_limits)
+    return L2LimitsPrior(body.pose_bones, config.pose_weight, config.weight_joint_limits, config.pose_prior_modes)

@@ -53,8 +53,16 @@ class FitConfig(BaseModel):
     robust_sigma_px: float = Field(100.0, gt=0, description="robust-loss scale in pixels")
     bisquare_c: float = Field(4.6851, gt=0, description="Tukey bisquare tuning constant, in units of the scale")
     weight_data: float = Field(0.001, ge=0)
-    weight_pose: float = Field(
-        0.04, ge=0, description="pose prior: L2 on per-bone rotations (l2_limits) or squared VPoser latent mean (vposer)"
+    weight_pose: float | None = Field(
+        None,
+        ge=0,
+        description="pose prior: L2 on per-bone rotations towards the nearest centre (l2_limits) or squared VPoser latent "
+        "mean (vposer); default 0.5 for l2_limits, the paper's 0.04 for vposer (see pose_weight)",
+    )
+    pose_prior_modes: tuple[Literal["seated", "all_fours", "arms_raised"], ...] = Field(
+        ("seated", "all_fours", "arms_raised"),
+        description="l2_limits: postures besides the neutral pose that each body part's L2 may centre on instead "
+        "(the nearest wins); () for one centre, the neutral pose",
     )
     weight_joint_limits: float = Field(1.0, ge=0, description="penalty past anatomical joint ranges")
     weight_shape: float = Field(0.05, ge=0, description="L2 prior of the shape parameters towards their start")
@@ -116,6 +124,16 @@ class FitConfig(BaseModel):
             if path is not None and not Path(path).is_file():
                 raise ModelFileError(path, f"({name}) does not exist" if not Path(path).exists() else f"({name}) is not a file")
         return self
+
+    @property
+    def pose_weight(self) -> float:
+        """``weight_pose``, or its default for the prior: 0.04 is the paper's weight on VPoser's
+        latent; the L2 prior on rotations needs a stronger one (0.5) to settle what 2D keypoints
+        leave open in depth, which its nearest-centre mixture makes safe for seated, crawling and
+        arms-raised poses (benchmarks/fit_accuracy.py)."""
+        if self.weight_pose is not None:
+            return self.weight_pose
+        return 0.04 if self.pose_prior == "vposer" else 0.5
 
     @computed_field(description="SHA-256 of each user-supplied model file, by field name (what stage keys see of them)")
     @property

@@ -1,6 +1,7 @@
-"""Pose priors, pluggable (:class:`PosePrior`): the free default is an L2 term towards a relaxed
-neutral pose plus anatomical joint limits (:class:`L2LimitsPrior`); :class:`VPoserPrior` replaces the L2 by VPoser's latent
-mean, from a checkpoint the user supplies (:mod:`anonymizer.fit.vposer`).
+"""Pose priors, pluggable (:class:`PosePrior`): the free default is a part-wise max-mixture of L2
+terms (each limb and the trunk towards the nearest of a relaxed neutral pose and a few canonical
+postures) plus anatomical joint limits (:class:`L2LimitsPrior`); :class:`VPoserPrior` replaces the
+L2 by VPoser's latent mean, from a checkpoint the user supplies (:mod:`anonymizer.fit.vposer`).
 
 anny's angles are its "local-ref" rotations: axes aligned with the body's rest frame (x to the
 body's left, y backwards, z up). A knee bends by a positive rotation about x; the other bones
@@ -86,6 +87,25 @@ START_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
 }
 
 
+# Body parts the mixture prior centres independently: a child may sit with an arm raised, so
+# each limb picks its own nearest posture. anny's bones, then SMPL's; a bone in no part (SMPL's
+# pelvis-less chain joints are all named here) forms a part of its own.
+BODY_PARTS: dict[str, tuple[str, ...]] = {
+    "leg.L": ("upperleg01.L", "lowerleg01.L", "foot.L", "left_hip", "left_knee", "left_ankle", "left_foot"),
+    "leg.R": ("upperleg01.R", "lowerleg01.R", "foot.R", "right_hip", "right_knee", "right_ankle", "right_foot"),
+    "arm.L": ("clavicle.L", "upperarm01.L", "lowerarm01.L", "left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_hand"),
+    "arm.R": ("clavicle.R", "upperarm01.R", "lowerarm01.R", "right_collar", "right_shoulder", "right_elbow", "right_wrist", "right_hand"),
+    "trunk": ("spine04", "spine02", "neck01", "head", "spine1", "spine2", "spine3", "neck"),
+}
+
+
+def body_parts(bones: Sequence[str]) -> list[list[int]]:
+    """Indices into ``bones`` per body part of :data:`BODY_PARTS`; each bone no part names is a part alone."""
+    parts = [[i for i, b in enumerate(bones) if b in members] for members in BODY_PARTS.values()]
+    named = {i for part in parts for i in part}
+    return [part for part in parts if part] + [[i] for i in range(len(bones)) if i not in named]
+
+
 def start_pose(bones: Sequence[str], name: str, dtype=torch.float32, device=None) -> torch.Tensor:
     """(NB, 3) axis-angle of the start pose ``name`` (a key of :data:`START_POSES`) for ``bones``."""
     table = START_POSES[name]
@@ -118,21 +138,34 @@ class PosePrior(Protocol):
 
 
 class L2LimitsPrior:
-    """The free default: ``weight_pose`` |rotations - neutral pose|^2 plus ``weight_limits`` times
-    the squared excess past :data:`JOINT_RANGES`."""
+    """The free default: per body part (:data:`BODY_PARTS`), ``weight_pose`` times the squared
+    distance of its rotations to the nearest of the neutral pose and the ``modes`` postures of
+    :data:`START_POSES`, plus ``weight_limits`` times the squared excess past :data:`JOINT_RANGES`.
 
-    def __init__(self, bones: Sequence[str], weight_pose: float, weight_limits: float):
+    The nearest centre is a max-mixture, as SMPLify's GMM pose prior takes the best of its
+    components (Bogo et al. 2016): a single centre strong enough to settle what 2D keypoints
+    leave open (how far a limb stands out in depth, a torso leaning towards the camera) would pull
+    every seated, crawling or arms-raised child back towards standing. Taken per part, a child
+    may sit with an arm raised. With ``modes=()`` it is the plain L2 towards the neutral pose.
+    """
+
+    def __init__(self, bones: Sequence[str], weight_pose: float, weight_limits: float, modes: Sequence[str] = ()):
         self.bones = tuple(bones)
         self.weight_pose = weight_pose
         self.weight_limits = weight_limits
         self.mean = neutral_pose(self.bones, torch.float64)  # (NB, 3)
+        self.centres = torch.stack([self.mean] + [start_pose(self.bones, m, torch.float64) for m in modes])  # (M, NB, 3)
+        self.parts = body_parts(self.bones)
 
     def terms(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        mean = self.mean.to(body_pose.dtype).to(body_pose.device)
-        return (
-            self.weight_pose * ((body_pose - mean) ** 2).sum(),
-            self.weight_limits * joint_limit_penalty(body_pose, self.bones).sum(),
-        )
+        limits = self.weight_limits * joint_limit_penalty(body_pose, self.bones).sum()
+        if len(self.centres) == 1:
+            mean = self.mean.to(body_pose.dtype).to(body_pose.device)
+            return (self.weight_pose * ((body_pose - mean) ** 2).sum(), limits)
+        centres = self.centres.to(body_pose.dtype).to(body_pose.device)
+        distance = ((body_pose[:, None] - centres[None]) ** 2).sum(-1)  # (B, M, NB)
+        nearest = sum(distance[:, :, part].sum(-1).min(1).values.sum() for part in self.parts)
+        return (self.weight_pose * nearest, limits)
 
 
 class VPoserPrior:

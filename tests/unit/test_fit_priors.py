@@ -1,0 +1,121 @@
+"""The default pose prior: per body part, the L2 distance to the nearest of the neutral pose and
+the seated, all-fours and arms-raised postures (a max-mixture), plus joint limits; its weight's
+default per prior; and what it buys a fit: a strong prior that keeps depth plausible without
+pulling a seated or arms-raised child back to standing."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+from anonymizer.body.anny_model import POSE_BONES, AnnyBody, years_to_age_param
+from anonymizer.body.smpl import SMPL_JOINT_NAMES
+from anonymizer.fit.aionhmr import default_camera, fit_track
+from anonymizer.fit.body import build_pose_prior
+from anonymizer.fit.config import FitConfig
+from anonymizer.fit.losses import project
+from anonymizer.fit.priors import BODY_PARTS, START_POSES, L2LimitsPrior, body_parts, neutral_pose, start_pose
+from anonymizer.metrics.pose import pa_mpjpe_mm
+
+MODES = ("seated", "all_fours", "arms_raised")
+
+
+def test_every_bone_of_both_models_is_in_exactly_one_part():
+    for bones in (POSE_BONES, SMPL_JOINT_NAMES[1:]):
+        parts = body_parts(bones)
+        flat = sorted(i for part in parts for i in part)
+        assert flat == list(range(len(bones)))
+        # Every bone of the two models is named by a part: none is left to stand alone.
+        assert len(parts) == len(BODY_PARTS), bones
+    assert body_parts(("upperleg01.L", "some_bone")) == [[0], [1]]
+
+
+@pytest.mark.parametrize("centre", ("neutral",) + MODES)
+def test_each_centre_costs_nothing(centre):
+    prior = L2LimitsPrior(POSE_BONES, weight_pose=1.0, weight_limits=1.0, modes=MODES)
+    pose = neutral_pose(POSE_BONES) if centre == "neutral" else start_pose(POSE_BONES, centre)
+    l2, limits = prior.terms(pose[None].double())
+    assert float(l2) == pytest.approx(0.0, abs=1e-12)
+    assert float(limits) == 0.0
+
+
+def test_parts_choose_their_centres_independently():
+    """Legs seated and arms raised at once: each part is at one of its centres, so no cost."""
+    prior = L2LimitsPrior(POSE_BONES, weight_pose=1.0, weight_limits=1.0, modes=MODES)
+    pose = start_pose(POSE_BONES, "seated").clone()
+    raised = start_pose(POSE_BONES, "arms_raised")
+    for bone in ("clavicle.L", "upperarm01.L", "lowerarm01.L", "clavicle.R", "upperarm01.R", "lowerarm01.R"):
+        pose[POSE_BONES.index(bone)] = raised[POSE_BONES.index(bone)]
+    assert float(prior.terms(pose[None].double())[0]) == pytest.approx(0.0, abs=1e-12)
+    # The single-centre prior charges the same pose for every bent limb.
+    single = L2LimitsPrior(POSE_BONES, weight_pose=1.0, weight_limits=1.0)
+    assert float(single.terms(pose[None].double())[0]) > 5.0
+
+
+def test_the_nearest_centre_is_charged_per_part():
+    """The value against a sum over parts of the minimum over centres, computed here bone by bone."""
+    torch.manual_seed(3)
+    weight = 0.7
+    prior = L2LimitsPrior(POSE_BONES, weight_pose=weight, weight_limits=0.0, modes=MODES)
+    poses = (torch.randn(4, len(POSE_BONES), 3) * 0.8).double()
+    centres = [neutral_pose(POSE_BONES).double()] + [start_pose(POSE_BONES, m).double() for m in MODES]
+    expected = 0.0
+    for pose, members in itertools.product(poses, BODY_PARTS.values()):
+        idx = [POSE_BONES.index(b) for b in members if b in POSE_BONES]
+        expected += min(float(((pose[idx] - c[idx]) ** 2).sum()) for c in centres)
+    assert float(prior.terms(poses)[0]) == pytest.approx(weight * expected, rel=1e-10)
+
+
+def test_the_mixture_is_differentiable_and_pulls_towards_the_nearest_centre():
+    prior = L2LimitsPrior(POSE_BONES, weight_pose=1.0, weight_limits=1.0, modes=MODES)
+    seated = start_pose(POSE_BONES, "seated").double()
+    near = (seated + 0.05).clone().requires_grad_(True)
+    prior.terms(near[None])[0].backward()
+    # The gradient points away from the seated centre (descent goes back to it), not to neutral.
+    assert torch.allclose(near.grad, 2 * (near - seated).detach(), atol=1e-12)
+
+
+def test_pose_weight_defaults_per_prior(tmp_path):
+    assert FitConfig().pose_weight == 0.5
+    assert FitConfig(weight_pose=0.04).pose_weight == 0.04
+    assert FitConfig().pose_prior_modes == MODES
+    assert set(MODES) <= set(START_POSES)
+    body = AnnyBody()
+    prior = build_pose_prior(FitConfig(), body)
+    assert isinstance(prior, L2LimitsPrior) and len(prior.centres) == 1 + len(MODES) and prior.weight_pose == 0.5
+    assert len(build_pose_prior(FitConfig(pose_prior_modes=()), body).centres) == 1
+
+
+def _child_truth(body, pose: torch.Tensor, yaw: float, frames: int = 3):
+    from scipy.spatial.transform import Rotation
+
+    from anonymizer.body.kernels import rotvec_to_rotmat
+
+    facing = rotvec_to_rotmat(body.camera_facing_orient(1))[0].double().numpy()
+    orient = torch.tensor(Rotation.from_matrix(Rotation.from_euler("y", yaw).as_matrix() @ facing).as_rotvec(), dtype=torch.float32)
+    pheno = torch.tensor([[0.5, float(years_to_age_param(torch.tensor(5.0))), 0.5, 0.5, 0.5, 0.5]])
+    transl = torch.tensor([[0.0, 0.2, 3.0]]).repeat(frames, 1)
+    with torch.no_grad():
+        joints = body(pheno, orient.repeat(frames, 1), transl, pose.repeat(frames, 1, 1))["keypoints"]
+    return joints
+
+
+@pytest.mark.parametrize("posture", ["seated", "arms_raised"])
+def test_a_strong_mixture_prior_keeps_bent_postures(posture):
+    """True 2D keypoints of a child seated, or with both arms raised (perturbed away from the
+    template): the default prior fits them about as well as a weak prior does, where a single
+    neutral centre at the same strength pulls the limbs back towards standing."""
+    torch.manual_seed(1)
+    body = AnnyBody()
+    pose = start_pose(POSE_BONES, posture).clone() + 0.1 * torch.randn(len(POSE_BONES), 3).clamp(-1, 1)
+    joints = _child_truth(body, pose, yaw=-0.6)
+    config = FitConfig(stage1_iterations=20, stage2_iterations=40)
+    camera = default_camera(640, 480, config)
+    uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
+    observed = torch.cat([uv, torch.ones(len(uv), 23, 1)], dim=-1).numpy()
+    mixture = pa_mpjpe_mm(fit_track(body, camera, observed, config).joints3d, joints.numpy())
+    single = pa_mpjpe_mm(fit_track(body, camera, observed, config.model_copy(update={"pose_prior_modes": ()})).joints3d, joints.numpy())
+    assert mixture < 25.0
+    assert mixture < single - 5.0
