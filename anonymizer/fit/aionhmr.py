@@ -84,7 +84,7 @@ def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
     return geman_mcclure(residual_sq, config.robust_sigma_px)
 
 
-__all__ = ["TrackFitResult", "default_camera", "fit_sequence", "fit_track", "floor_point", "initial_phenotype"]
+__all__ = ["TrackFitResult", "default_camera", "fit_sequence", "fit_track", "floor_point", "floor_terms", "initial_phenotype"]
 
 
 def _facing_orientation(body: BodyModel, space: ShapeSpace, pheno: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
@@ -318,6 +318,24 @@ def _floor_depth_ratios(joints: np.ndarray, kp: torch.Tensor, camera: Camera, fl
     return ratios
 
 
+def floor_terms(heights: torch.Tensor, sole_offsets: torch.Tensor, config: FitConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The floor's contact and penetration costs (unweighted, summed over frames) of (T, 23)
+    keypoint heights above the floor in metres, given each sole point's height at rest.
+
+    Contact: each sole point's height above where it would touch the floor; the lowest of them,
+    softly, is on it. A softmin-weighted mean rather than a soft minimum, which lies below every
+    value (by 0.01 ln 6 m with both feet flat) and so lifts the feet. Penetration: keypoints lie
+    inside the body, so none may go below the floor, per centimetre squared; a margin above the
+    floor (half a sole point's rest height, once used) also caught a walker's toes rolling off
+    the floor and tilted the legs away from it.
+    """
+    clearance = heights[:, list(_SOLE_POINTS)] - sole_offsets
+    lowest_sole = (torch.softmax(-clearance / 0.01, dim=-1) * clearance).sum(-1)
+    contact = geman_mcclure((lowest_sole / config.floor_contact_scale_m) ** 2, 1.0)
+    below = torch.relu(-heights) / 0.01
+    return contact.sum(), (below ** 2).sum()
+
+
 def fit_track(
     body: BodyModel,
     camera: Camera,
@@ -393,15 +411,8 @@ def fit_track(
         w_smooth = config.weight_smooth_stage2 if (stage2 and config.weight_smooth_stage2 is not None) else config.weight_smooth
         total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * _smooth_term(joints, config)
         if with_floor:
-            heights = joints @ floor_n + floor_d  # (T, 23) metres above the floor
-            # Each sole point's height above where it would touch the floor; the lowest of them,
-            # softly, is on it. A softmin-weighted mean rather than a soft minimum, which lies
-            # below every value (by 0.01 ln 6 m with both feet flat) and so lifts the feet.
-            clearance = heights[:, list(_SOLE_POINTS)] - sole_offsets
-            lowest_sole = (torch.softmax(-clearance / 0.01, dim=-1) * clearance).sum(-1)
-            contact = geman_mcclure((lowest_sole / config.floor_contact_scale_m) ** 2, 1.0)
-            below = torch.relu(float(sole_offsets.min()) * 0.5 - heights) / 0.01
-            total = total + config.weight_floor_contact * contact.sum() + config.weight_floor_penetration * (below ** 2).sum()
+            contact, below = floor_terms(joints @ floor_n + floor_d, sole_offsets, config)
+            total = total + config.weight_floor_contact * contact + config.weight_floor_penetration * below
         if stage2:
             for term in pose_prior.terms(pose):
                 total = total + term

@@ -125,3 +125,29 @@ def test_windows_cover_every_frame_once_without_a_jump(body):
     steps = np.linalg.norm(np.diff(joints, axis=0), axis=-1).max(axis=1)
     assert steps.max() < 0.08  # metres between consecutive frames: no jump at window borders
     assert math.isfinite(pieces[0].height_sd_m)
+
+
+def test_floor_terms_hold_the_lowest_sole_and_forbid_only_real_penetration():
+    from anonymizer.fit.aionhmr import _SOLE_POINTS, floor_terms
+
+    config = FitConfig()
+    offsets = torch.tensor([0.02, 0.02, 0.025, 0.025, 0.03, 0.03])  # toes lower than heels at rest
+    heights = torch.full((1, 23), 0.5)
+    heights[0, list(_SOLE_POINTS)] = offsets
+    contact, below = floor_terms(heights, offsets, config)
+    assert float(contact) == pytest.approx(0.0, abs=1e-9) and float(below) == 0.0
+    # A walker's toe rolling off the floor, 3 mm up (under half its rest height): no penetration
+    # cost, and contact is about where the floor is, whatever the other points do.
+    toe_off = heights.clone()
+    toe_off[0, _SOLE_POINTS[0]] = 0.003
+    toe_off[0, list(_SOLE_POINTS[1:])] += 0.1  # the rest of that foot and the other foot lifted
+    contact, below = floor_terms(toe_off, offsets, config)
+    assert float(below) == 0.0
+    assert 0.1 < float(contact) < 0.5  # 1.7 cm under its rest height: within the robust scale
+    # A point 1 cm below the floor costs one unit per cm^2; the feet lifted 10 cm cost contact.
+    sunk = heights.clone()
+    sunk[0, 0] = -0.01
+    assert float(floor_terms(sunk, offsets, config)[1]) == pytest.approx(1.0, rel=1e-5)
+    lifted = heights.clone()
+    lifted[0, list(_SOLE_POINTS)] = offsets + 0.1
+    assert float(floor_terms(lifted, offsets, config)[0]) > 0.9
