@@ -105,8 +105,9 @@ def _child_truth(body, pose: torch.Tensor, yaw: float, frames: int = 3):
 @pytest.mark.parametrize("posture", ["seated", "arms_raised"])
 def test_a_strong_mixture_prior_keeps_bent_postures(posture):
     """True 2D keypoints of a child seated, or with both arms raised (perturbed away from the
-    template): the default prior fits them about as well as a weak prior does, where a single
-    neutral centre at the same strength pulls the limbs back towards standing."""
+    template): the default prior fits them closely (here 5-8 mm, against 7-18 mm for the weak
+    single-centre prior), where a single neutral centre at its strength pulls the limbs back
+    towards standing (47-55 mm)."""
     torch.manual_seed(1)
     body = AnnyBody()
     pose = start_pose(POSE_BONES, posture).clone() + 0.1 * torch.randn(len(POSE_BONES), 3).clamp(-1, 1)
