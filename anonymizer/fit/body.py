@@ -37,4 +37,6 @@ def build_pose_prior(config: FitConfig, body: BodyModel) -> PosePrior:
         assert config.vposer_path is not None  # FitConfig's validator requires it
         vposer = load_vposer(config.vposer_path, device=str(body.device), dtype=body.dtype)
         return VPoserPrior(vposer, body.pose_bones, config.pose_weight, config.weight_joint_limits)
-    return L2LimitsPrior(body.pose_bones, config.pose_weight, config.weight_joint_limits, config.pose_prior_modes)
+    return L2LimitsPrior(
+        body.pose_bones, config.pose_weight, config.weight_joint_limits, config.pose_prior_modes, config.pose_prior_scale_rad
+    )

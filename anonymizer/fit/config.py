@@ -64,6 +64,12 @@ class FitConfig(BaseModel):
         description="l2_limits: postures besides the neutral pose that each body part's L2 may centre on instead "
         "(the nearest wins); () for one centre, the neutral pose",
     )
+    pose_prior_scale_rad: float = Field(
+        0.5,
+        ge=0,
+        description="l2_limits: each body part's squared distance to its nearest centre enters robustly at this scale "
+        "(Geman-McClure: quadratic near a centre, bounded far from all); 0 for plain squares",
+    )
     weight_joint_limits: float = Field(1.0, ge=0, description="penalty past anatomical joint ranges")
     weight_shape: float = Field(0.05, ge=0, description="L2 prior of the shape parameters towards their start")
     weight_smooth: float = Field(1.0, ge=0, description="joint smoothness over consecutive frames, per m^2")
@@ -130,7 +136,7 @@ class FitConfig(BaseModel):
         """``weight_pose``, or its default for the prior: 0.04 is the paper's weight on VPoser's
         latent; the L2 prior on rotations needs a stronger one (0.5) to settle what 2D keypoints
         leave open in depth, which its nearest-centre mixture makes safe for seated, crawling and
-        arms-raised poses (benchmarks/fit_accuracy.py)."""
+        arms-raised poses, and its robust scale for poses between them (benchmarks/fit_accuracy.py)."""
         if self.weight_pose is not None:
             return self.weight_pose
         return 0.04 if self.pose_prior == "vposer" else 0.5

@@ -146,26 +146,39 @@ class L2LimitsPrior:
     components (Bogo et al. 2016): a single centre strong enough to settle what 2D keypoints
     leave open (how far a limb stands out in depth, a torso leaning towards the camera) would pull
     every seated, crawling or arms-raised child back towards standing. Taken per part, a child
-    may sit with an arm raised. With ``modes=()`` it is the plain L2 towards the neutral pose.
+    may sit with an arm raised. With ``scale_rad`` > 0 each part's squared distance d^2 enters
+    robustly, as s^2 d^2 / (s^2 + d^2) (Geman-McClure): quadratic near a centre, bounded by s^2
+    far from all of them, so a pose between the centres (a wave, an arm reaching forward) is left
+    to the keypoints instead of being pulled to the nearest posture. With ``modes=()`` and
+    ``scale_rad=0`` it is the plain L2 towards the neutral pose.
     """
 
-    def __init__(self, bones: Sequence[str], weight_pose: float, weight_limits: float, modes: Sequence[str] = ()):
+    def __init__(
+        self, bones: Sequence[str], weight_pose: float, weight_limits: float, modes: Sequence[str] = (), scale_rad: float = 0.0
+    ):
         self.bones = tuple(bones)
         self.weight_pose = weight_pose
         self.weight_limits = weight_limits
+        self.scale_rad = scale_rad
         self.mean = neutral_pose(self.bones, torch.float64)  # (NB, 3)
         self.centres = torch.stack([self.mean] + [start_pose(self.bones, m, torch.float64) for m in modes])  # (M, NB, 3)
         self.parts = body_parts(self.bones)
 
     def terms(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
         limits = self.weight_limits * joint_limit_penalty(body_pose, self.bones).sum()
-        if len(self.centres) == 1:
+        if len(self.centres) == 1 and self.scale_rad == 0:
             mean = self.mean.to(body_pose.dtype).to(body_pose.device)
             return (self.weight_pose * ((body_pose - mean) ** 2).sum(), limits)
         centres = self.centres.to(body_pose.dtype).to(body_pose.device)
         distance = ((body_pose[:, None] - centres[None]) ** 2).sum(-1)  # (B, M, NB)
-        nearest = sum(distance[:, :, part].sum(-1).min(1).values.sum() for part in self.parts)
-        return (self.weight_pose * nearest, limits)
+        cost = 0.0
+        for part in self.parts:
+            nearest = distance[:, :, part].sum(-1).min(1).values  # (B,) rad^2
+            if self.scale_rad > 0:
+                s2 = self.scale_rad ** 2
+                nearest = s2 * nearest / (s2 + nearest)
+            cost = cost + nearest.sum()
+        return (self.weight_pose * cost, limits)
 
 
 class VPoserPrior:
