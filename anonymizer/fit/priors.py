@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING, Protocol, Sequence
 
 import torch
 
+from anonymizer.fit.losses import geman_mcclure
+
 if TYPE_CHECKING:
     from anonymizer.fit.vposer import VPoser
 
@@ -88,8 +90,8 @@ START_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
 
 
 # Body parts the mixture prior centres independently: a child may sit with an arm raised, so
-# each limb picks its own nearest posture. anny's bones, then SMPL's; a bone in no part (SMPL's
-# pelvis-less chain joints are all named here) forms a part of its own.
+# each limb picks its own nearest posture. anny's bones, then SMPL's (every posed bone of either
+# model is named); a bone no part names forms a part of its own.
 BODY_PARTS: dict[str, tuple[str, ...]] = {
     "leg.L": ("upperleg01.L", "lowerleg01.L", "foot.L", "left_hip", "left_knee", "left_ankle", "left_foot"),
     "leg.R": ("upperleg01.R", "lowerleg01.R", "foot.R", "right_hip", "right_knee", "right_ankle", "right_foot"),
@@ -160,23 +162,22 @@ class L2LimitsPrior:
         self.weight_pose = weight_pose
         self.weight_limits = weight_limits
         self.scale_rad = scale_rad
-        self.mean = neutral_pose(self.bones, torch.float64)  # (NB, 3)
-        self.centres = torch.stack([self.mean] + [start_pose(self.bones, m, torch.float64) for m in modes])  # (M, NB, 3)
+        # (M, NB, 3): the neutral pose first, then the postures.
+        self.centres = torch.stack([neutral_pose(self.bones, torch.float64)] + [start_pose(self.bones, m, torch.float64) for m in modes])
         self.parts = body_parts(self.bones)
 
     def terms(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
         limits = self.weight_limits * joint_limit_penalty(body_pose, self.bones).sum()
-        if len(self.centres) == 1 and self.scale_rad == 0:
-            mean = self.mean.to(body_pose.dtype).to(body_pose.device)
-            return (self.weight_pose * ((body_pose - mean) ** 2).sum(), limits)
         centres = self.centres.to(body_pose.dtype).to(body_pose.device)
+        if len(centres) == 1 and self.scale_rad == 0:
+            # The plain L2 (the paper's configuration), summed as it always was.
+            return (self.weight_pose * ((body_pose - centres[0]) ** 2).sum(), limits)
         distance = ((body_pose[:, None] - centres[None]) ** 2).sum(-1)  # (B, M, NB)
         cost = 0.0
         for part in self.parts:
             nearest = distance[:, :, part].sum(-1).min(1).values  # (B,) rad^2
             if self.scale_rad > 0:
-                s2 = self.scale_rad ** 2
-                nearest = s2 * nearest / (s2 + nearest)
+                nearest = geman_mcclure(nearest, self.scale_rad)
             cost = cost + nearest.sum()
         return (self.weight_pose * cost, limits)
 

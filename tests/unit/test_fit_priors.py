@@ -19,6 +19,7 @@ from anonymizer.fit.config import FitConfig
 from anonymizer.fit.losses import project
 from anonymizer.fit.priors import BODY_PARTS, START_POSES, L2LimitsPrior, body_parts, neutral_pose, start_pose
 from anonymizer.metrics.pose import pa_mpjpe_mm
+from fit_scenes import turned
 
 MODES = ("seated", "all_fours", "arms_raised")
 
@@ -110,16 +111,10 @@ def test_pose_weight_defaults_per_prior(tmp_path):
 
 
 def _child_truth(body, pose: torch.Tensor, yaw: float, frames: int = 3):
-    from scipy.spatial.transform import Rotation
-
-    from anonymizer.body.kernels import rotvec_to_rotmat
-
-    facing = rotvec_to_rotmat(body.camera_facing_orient(1))[0].double().numpy()
-    orient = torch.tensor(Rotation.from_matrix(Rotation.from_euler("y", yaw).as_matrix() @ facing).as_rotvec(), dtype=torch.float32)
     pheno = torch.tensor([[0.5, float(years_to_age_param(torch.tensor(5.0))), 0.5, 0.5, 0.5, 0.5]])
     transl = torch.tensor([[0.0, 0.2, 3.0]]).repeat(frames, 1)
     with torch.no_grad():
-        joints = body(pheno, orient.repeat(frames, 1), transl, pose.repeat(frames, 1, 1))["keypoints"]
+        joints = body(pheno, turned(body, yaw, frames), transl, pose.repeat(frames, 1, 1))["keypoints"]
     return joints
 
 

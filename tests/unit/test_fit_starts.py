@@ -8,7 +8,6 @@ import math
 
 import pytest
 import torch
-from scipy.spatial.transform import Rotation
 
 from anonymizer.body.anny_model import POSE_BONES, AnnyBody, years_to_age_param
 from anonymizer.body.kernels import rotvec_to_rotmat
@@ -18,18 +17,12 @@ from anonymizer.fit.losses import project, smoothness
 from anonymizer.fit.priors import L2LimitsPrior, neutral_pose, start_pose
 from anonymizer.fit.shape import shape_space
 from anonymizer.metrics.pose import pa_mpjpe_mm
+from fit_scenes import turned
 
 
 @pytest.fixture(scope="module")
 def body():
     return AnnyBody()
-
-
-def _turned(body, yaw: float, frames: int) -> torch.Tensor:
-    """(T, 3) upright orientations turned by ``yaw`` radians about the camera's vertical."""
-    facing = rotvec_to_rotmat(body.camera_facing_orient(1))[0].double().numpy()
-    turned = Rotation.from_euler("y", yaw).as_matrix() @ facing
-    return torch.tensor(Rotation.from_matrix(turned).as_rotvec(), dtype=torch.float32).repeat(frames, 1)
 
 
 def _observe(body, camera, pheno, orient, transl, pose, noise_px: float = 0.5):
@@ -51,7 +44,7 @@ def test_start_yaw_follows_the_torsos_2d_width(body, yaw_deg):
     config = FitConfig()
     camera = default_camera(640, 480, config)
     pheno = shape_space(body).start(body, None, config)
-    orient = _turned(body, math.radians(yaw_deg), 1)
+    orient = turned(body, math.radians(yaw_deg), 1)
     pose = neutral_pose(POSE_BONES)[None]
     observed, _ = _observe(body, camera, pheno, orient, torch.tensor([[0.0, 0.2, 3.0]]), pose, noise_px=0.0)
     start = _facing_orientation(body, shape_space(body), pheno, observed[..., :2], observed[..., 2])
@@ -67,7 +60,7 @@ def test_seated_child_is_fitted_from_a_seated_start(body):
     camera = default_camera(640, 480, config)
     frames = 3
     pheno = torch.tensor([[0.5, float(years_to_age_param(torch.tensor(1.5))), 0.5, 0.5, 0.5, 0.5]])
-    orient = _turned(body, -0.6, frames)
+    orient = turned(body, -0.6, frames)
     transl = torch.tensor([[0.0, 0.4, 2.2]]).repeat(frames, 1)
     pose = neutral_pose(POSE_BONES).repeat(frames, 1, 1)
     for side in ("L", "R"):
