@@ -4,16 +4,37 @@ A unit is a top-level function and one picklable argument, so it can run in the 
 (:class:`InlineExecutor`), in a local process pool (:class:`ProcessExecutor`) or, later, on a
 cluster. Units report progress through a callable they receive; in a process pool that callable
 puts counts on a managed queue that the driver drains.
+
+Every process a :class:`ProcessExecutor` starts (the pool's workers and the queue's manager) dies
+with the driver, even when the driver is killed with SIGKILL and cannot shut its pool down: an
+orphaned worker would go on sealing outputs, racing a rerun for the same keys and holding its
+memory. On Linux the kernel kills it (``PR_SET_PDEATHSIG``); everywhere a watchdog thread ends it
+once its parent is gone.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as futures
 from concurrent.futures.process import BrokenProcessPool
+import ctypes
+import ctypes.util
+import logging
 import multiprocessing
+from multiprocessing.managers import SyncManager
+import os
 import queue
+import signal
+import sys
 import threading
+import time
 from typing import Any, Callable, Iterator, Protocol, Sequence
+
+logger = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_WATCHDOG_PERIOD_S = 0.5
+# Exit status of a worker whose driver died: 128 + SIGKILL, as if the kernel had killed it.
+_ORPHAN_EXIT = 128 + signal.SIGKILL
 
 Progress = Callable[[int], None]
 UnitFn = Callable[[Any, Progress], Any]
@@ -53,6 +74,50 @@ class _QueueProgress:
         self.channel.put((self.index, n))
 
 
+def _set_parent_death_signal() -> bool:
+    """Ask Linux to SIGKILL this process when its parent dies; False where that is not available."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            logger.debug("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
+            return False
+    except (OSError, AttributeError) as exc:
+        logger.debug("prctl is not available (%s)", exc)
+        return False
+    return True
+
+
+def _watch_driver(driver_pid: int) -> None:
+    """End this process, from a daemon thread, once its parent is no longer ``driver_pid``.
+
+    A process whose parent dies is handed to another (PID 1 or a subreaper), so a changed
+    ``getppid()`` means the driver is gone. ``os._exit`` skips cleanup on purpose: the unit's
+    half-written ``.incomplete`` folder is cleared by the next attempt, and nothing is sealed.
+    """
+    def watch() -> None:
+        while os.getppid() == driver_pid:
+            time.sleep(_WATCHDOG_PERIOD_S)
+        os._exit(_ORPHAN_EXIT)
+
+    threading.Thread(target=watch, name="driver-watchdog", daemon=True).start()
+
+
+def _die_with_driver(driver_pid: int) -> None:
+    """Initializer of every process the executor starts: tie its life to the driver's.
+
+    The parent-death signal is set first and the parent checked after it, so a driver that died
+    while this process was starting is not missed. Linux sends the signal when the *thread* that
+    started the process ends, so :meth:`ProcessExecutor.run` must be consumed by one thread that
+    outlives its pools (it does: the pools are closed before ``run`` returns).
+    """
+    _set_parent_death_signal()
+    if os.getppid() != driver_pid:
+        os._exit(_ORPHAN_EXIT)
+    _watch_driver(driver_pid)
+
+
 def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int) -> Any:
     import torch
 
@@ -71,8 +136,13 @@ class ProcessExecutor:
         self.workers = workers
         self.threads_per_worker = threads_per_worker
 
+    def _pool(self, context, workers: int) -> futures.ProcessPoolExecutor:
+        return futures.ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=_die_with_driver, initargs=(os.getpid(),)
+        )
+
     def _isolated(self, context, channel, fn: UnitFn, unit: Any, index: int) -> tuple[int, Any, BaseException | None]:
-        with futures.ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        with self._pool(context, 1) as pool:
             future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.threads_per_worker)
             try:
                 return index, future.result(), None
@@ -83,7 +153,9 @@ class ProcessExecutor:
 
     def run(self, fn: UnitFn, units: Sequence[Any], on_progress: Callable[[int, int], None]):
         context = multiprocessing.get_context("spawn")
-        with context.Manager() as manager:
+        manager = SyncManager(ctx=context)
+        manager.start(_die_with_driver, (os.getpid(),))
+        with manager:
             channel = manager.Queue()
             stop = threading.Event()
 
@@ -99,7 +171,7 @@ class ProcessExecutor:
             drainer.start()
             try:
                 remaining = list(range(len(units)))
-                with futures.ProcessPoolExecutor(max_workers=self.workers, mp_context=context) as pool:
+                with self._pool(context, self.workers) as pool:
                     pending = {
                         pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.threads_per_worker): i
                         for i in remaining
