@@ -43,11 +43,11 @@ from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from anonymizer import __version__
 from anonymizer.audit.config import Mitigation, ReidConfig
 from anonymizer.audit.records import ReleasedShape, ReleasedShapes
 from anonymizer.audit.reid import generalise_shapes
 from anonymizer.core.artifacts import StageStore, write_json_atomic
+from anonymizer.core.codeversion import code_version
 from anonymizer.core.errors import StageError
 from anonymizer.core.hashing import canonical_json, sha256_bytes, stage_key
 from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack
@@ -57,7 +57,6 @@ if TYPE_CHECKING:
     from anonymizer.fit.config import FitConfig
 
 STAGE = "shapes"
-CODE_VERSION = "1"
 SHAPES_FILE = "shapes.json"
 GENERALISABLE_BODY_MODELS = frozenset({"anny", "smpl-a"})
 FOOT_KEYPOINTS: tuple[int, ...] = tuple(
@@ -67,7 +66,7 @@ _CHUNK = 256  # frames posed at once by released_frames
 
 
 def shapes_code_version() -> str:
-    return f"{__version__}/{CODE_VERSION}"
+    return code_version(__name__)
 
 
 def shapes_key(config: ReidConfig, fit_keys: Iterable[str]) -> str:

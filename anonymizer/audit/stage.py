@@ -42,7 +42,6 @@ from anonymizer.track.stage import TRACKS_FILE
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "3"
 AUDIT_FILE = "audit.json"
 _THRESHOLDS = (0.05, 0.1)
 

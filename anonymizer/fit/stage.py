@@ -31,7 +31,6 @@ from anonymizer.track.stage import TRACKS_FILE
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "3"
 TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"

@@ -8,7 +8,6 @@ from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.records import ClipInfo
 from anonymizer.ingest.source import probe_source
 
-CODE_VERSION = "1"
 CLIP_FILE = "clip.json"
 
 

@@ -18,7 +18,6 @@ from anonymizer.detect.registry import create_detector
 from anonymizer.ingest.source import iter_frames, probe_source
 from anonymizer.ingest.stage import load_clip
 
-CODE_VERSION = "2"
 DETECTIONS_FILE = "detections.jsonl"
 
 

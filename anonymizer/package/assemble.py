@@ -6,13 +6,14 @@ import json
 from pathlib import Path
 
 from anonymizer.core.artifacts import StageStore
+from anonymizer.core.codeversion import code_version
 from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file
 from anonymizer.package.card import TEMPLATE_DIR, template_files
 from anonymizer.package.config import GateCheck
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.messages import SessionDocument, parse_document
 from anonymizer.package.release import PackagedSession, build_release
-from anonymizer.package.stage import CLIPS_DIR, CODE_VERSION, PARTS_DIR, SESSIONS_DIR, SUBJECTS_DIR
+from anonymizer.package.stage import CLIPS_DIR, PARTS_DIR, SESSIONS_DIR, SUBJECTS_DIR
 from anonymizer.render.stage import VIDEO_FILE
 
 
@@ -50,7 +51,7 @@ def release_build_key(config, package_keys: dict[str, str]) -> str:
     """Hash of what a release is made of: code, package config, package outputs, templates."""
     templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
     return sha256_bytes(canonical_json({
-        "code_version": CODE_VERSION,
+        "code_version": code_version(__name__),  # this module and the package stage it reads
         "config": config.package,
         "packages": sorted(package_keys.items()),
         "templates": templates,

@@ -45,7 +45,6 @@ from anonymizer.package.usd_shard import SessionUsdWriter
 
 logger = logging.getLogger(__name__)
 
-CODE_VERSION = "3"
 GATE_FILE = "gate.json"
 SUBJECTS_DIR = "subjects"
 PARTS_DIR = "parts"

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
-from anonymizer import __version__
 from anonymizer.audit import mitigation
 from anonymizer.audit.config import Mitigation
 from anonymizer.audit.privacy import SensitiveToken, scan_outputs, sensitive_tokens
@@ -33,7 +32,7 @@ from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
 from anonymizer.package.assemble import assemble_release
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
-from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_module
+from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_code_version
 
 if TYPE_CHECKING:
     from anonymizer.fit.stage import FitCues
@@ -173,7 +172,7 @@ def run_pipeline(
     for stage in STAGE_ORDER:
         if stage == StageName.RENDER:
             shapes, live = _release_shapes(config, store, result, live, sources)
-        module = stage_module(stage.value)
+        code_version = stage_code_version(stage.value)
         stage_config = config.stage_config(stage)
         stats = StageStats()
         specs: list[UnitSpec] = []
@@ -191,7 +190,7 @@ def run_pipeline(
                 if cues is not None:
                     extras["fit_cues"] = cues
                     upstream.append("cues:" + sha256_bytes(canonical_json(cues)))
-            key = stage_key(stage.value, f"{__version__}/{module.CODE_VERSION}", stage_config, upstream)
+            key = stage_key(stage.value, code_version, stage_config, upstream)
             result.keys.setdefault(clip_id, {})[stage.value] = key
             if store.load(stage.value, key) is not None:
                 stats.cached += 1
@@ -200,7 +199,7 @@ def run_pipeline(
                 stage=stage.value,
                 key=key,
                 clip_id=clip_id,
-                code_version=f"{__version__}/{module.CODE_VERSION}",
+                code_version=code_version,
                 config=stage_config,
                 pipeline=config,
                 store_root=store.root,

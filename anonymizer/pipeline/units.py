@@ -10,9 +10,11 @@ from typing import Any
 from pydantic import BaseModel
 
 from anonymizer.core.artifacts import StageStore
+from anonymizer.core.codeversion import code_version
 from anonymizer.core.errors import AnonymizerError, StageError
 
-# Stage name -> module with CODE_VERSION and run(spec, folder, progress) -> summary dict.
+# Stage name -> module with run(spec, folder, progress) -> summary dict. The module is also where
+# the walk that derives the stage's code version starts (anonymizer.core.codeversion).
 STAGE_MODULES = {
     "ingest": "anonymizer.ingest.stage",
     "keypoints": "anonymizer.keypoints.stage",
@@ -26,6 +28,12 @@ STAGE_MODULES = {
 
 def stage_module(stage: str):
     return importlib.import_module(STAGE_MODULES[stage])
+
+
+def stage_code_version(stage: str) -> str:
+    """``<package version>/<digest>`` of the code a stage's results come from: its module, the
+    ``anonymizer`` modules it imports and the versions of the distributions they import."""
+    return code_version(STAGE_MODULES[stage])
 
 
 @dataclass(frozen=True)

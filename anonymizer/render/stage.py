@@ -22,7 +22,6 @@ from anonymizer.ingest.stage import load_clip
 from anonymizer.render.offscreen import MeshRenderer
 from anonymizer.render.video import H264Writer
 
-CODE_VERSION = "3"
 VIDEO_FILE = "mesh.mp4"
 
 

@@ -15,7 +15,6 @@ from anonymizer.core.records import FrameDetections, read_jsonl, write_jsonl
 from anonymizer.keypoints.stage import DETECTIONS_FILE
 from anonymizer.track.clip import TrackingSummary, track_clip, tracked_frames
 
-CODE_VERSION = "2"
 TRACKS_FILE = "tracks.jsonl"
 SUMMARY_FILE = "track_summary.json"
 
