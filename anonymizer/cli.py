@@ -228,11 +228,14 @@ def evaluate(
     print(json.dumps(metrics))
 
 
-def _verify(release: Path) -> None:
+_PUBLIC_KEY_HELP = "pin the steward's key: its raw Ed25519 key (hex) or SHA256: fingerprint, published apart from the release"
+
+
+def _verify(release: Path, public_key: Optional[str] = None) -> None:
     from anonymizer.release import verify as verify_release
 
     try:
-        problems = verify_release(release)
+        problems = verify_release(release, public_key=public_key)
     except AnonymizerError as exc:
         _fail(exc)
     if problems:
@@ -244,9 +247,12 @@ def _verify(release: Path) -> None:
 
 
 @app.command()
-def verify(release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)")) -> None:
-    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
-    _verify(release)
+def verify(
+    release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)"),
+    public_key: Optional[str] = typer.Option(None, "--public-key", help=_PUBLIC_KEY_HELP),
+) -> None:
+    """Recheck the steward's signature and every checksum, schema and CRC of a release; non-zero exit on any problem."""
+    _verify(release, public_key)
 
 
 release_app = typer.Typer(help="Work with a released dataset.", no_args_is_help=True)
@@ -254,9 +260,12 @@ app.add_typer(release_app, name="release")
 
 
 @release_app.command("verify")
-def release_verify(release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)")) -> None:
-    """Recheck every checksum, schema and CRC of a release; non-zero exit on any problem."""
-    _verify(release)
+def release_verify(
+    release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)"),
+    public_key: Optional[str] = typer.Option(None, "--public-key", help=_PUBLIC_KEY_HELP),
+) -> None:
+    """Recheck the steward's signature and every checksum, schema and CRC of a release; non-zero exit on any problem."""
+    _verify(release, public_key)
 
 
 @app.command()

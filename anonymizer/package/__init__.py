@@ -7,6 +7,7 @@
   the skeleton formats pose a :class:`~anonymizer.package.rig.SkeletonRig`;
 - :mod:`~anonymizer.package.release`: the release folder, its manifest and ``verify_release``;
   :mod:`~anonymizer.package.card`: dataset card, licence and Croissant from ``release/`` templates;
+  :mod:`~anonymizer.package.signing`: the steward's Ed25519 signature of the manifest;
 - :mod:`~anonymizer.package.stage` and :mod:`~anonymizer.package.assemble`: the pipeline's units.
 
 Reading a release is :mod:`anonymizer.release`'s job.

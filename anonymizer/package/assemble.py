@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
 from anonymizer.core.artifacts import StageStore
 from anonymizer.core.codeversion import code_version
 from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file
@@ -58,11 +60,14 @@ def release_build_key(config, package_keys: dict[str, str]) -> str:
     }))[:24]
 
 
-def assemble_release(config, store: StageStore, keys: dict[str, dict[str, str]], final: Path) -> Path | None:
+def assemble_release(
+    config, store: StageStore, keys: dict[str, dict[str, str]], final: Path, signing_key: Ed25519PrivateKey
+) -> Path | None:
     """Build ``<final>/<dataset name>/<version>/`` from every clip's package output.
 
-    ``final`` is the run's release root (``OUT/release``). Returns the release folder, or None
-    when no subject passed the gate. A rebuild from the same package outputs, config and
+    ``final`` is the run's release root (``OUT/release``); ``signing_key`` the steward's
+    (:func:`~anonymizer.package.signing.release_signing_key`), which signs the manifest. Returns
+    the release folder, or None when no subject passed the gate. A rebuild from the same package outputs, config and
     templates leaves the release untouched.
     """
     sessions: list[PackagedSession] = []
@@ -74,5 +79,6 @@ def assemble_release(config, store: StageStore, keys: dict[str, dict[str, str]],
         package_keys[clip_id] = clip_keys["package"]
         sessions.extend(packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary))
     return build_release(
-        config.package, sessions, Path(final), build=release_build_key(config, package_keys), shape_mitigation=config.audit.reid
+        config.package, sessions, Path(final), build=release_build_key(config, package_keys),
+        signing_key=signing_key, shape_mitigation=config.audit.reid,
     )

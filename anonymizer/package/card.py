@@ -6,6 +6,10 @@
   its distribution (every Parquet shard with its SHA-256) and record set (the frame columns)
   added here.
 
+The card also states the data steward's Ed25519 public key and its fingerprint, the key
+``manifest.sig`` verifies under (:mod:`anonymizer.package.signing`); :func:`card_public_key`
+reads it back.
+
 The body model decides the licence section (``licences/<body model>.md``): anny's assets are
 CC0 and its code Apache-2.0; SMPL-A parameters carry the SMPL and SMIL terms. A body model with
 no licence text is refused. Texts a :class:`~anonymizer.package.config.CardConfig` leaves unset
@@ -15,6 +19,7 @@ come from ``card-defaults.json``.
 from __future__ import annotations
 
 import json
+import re
 import string
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +29,7 @@ from anonymizer.audit.config import Mitigation, ReidConfig
 from anonymizer.core.artifacts import FileEntry
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.errors import ReleaseError
+from anonymizer.package.signing import PUBLIC_KEY_FILE, SIGNATURE_FILE, fingerprint
 
 TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "release"
 CARD_TEMPLATE = "README.md.tmpl"
@@ -36,6 +42,10 @@ FREE_BODY_MODELS = frozenset({"anny"})
 _RAI_KEYS = ("description", "data_collection", "personal_information", "limitations", "biases", "use_cases", "citation")
 _SIZE_CATEGORIES = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
                     (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"))  # fmt: skip
+
+# The card's line stating the steward's key; verification reads the key back from it.
+_KEY_LINE = "- Ed25519 public key (raw, hex): `{}`"
+_KEY_PATTERN = re.compile(r"^- Ed25519 public key \(raw, hex\): `([0-9a-f]{64})`$", re.M)
 
 LOADING_EXAMPLE = '''import anonymizer.release
 release = anonymizer.release.open("path/to/release")
@@ -62,6 +72,7 @@ class ReleaseStats:
     waived: dict[str, list[str]]  # subject -> waived gate checks
     override_reason: str | None
     shape_mitigation: ReidConfig | None = None  # what the released shapes underwent; None: not recorded
+    public_key: str | None = None  # the steward's raw Ed25519 public key, hex; None: not signed
 
 
 def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
@@ -101,6 +112,29 @@ def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
         f"shape stands. The shape parameters, height, 3D joints, skeletons and mesh videos all show that shape, "
         f"not the fitted one; {kept}"
     )
+
+
+def signature_text(public_key: str | None) -> str:
+    """The card's paragraph on the manifest's signature and the key it verifies under."""
+    if public_key is None:
+        return "**This release is not signed**: nothing but its checksums vouches for it."
+    return (
+        "The data steward signed the manifest (Ed25519): `{sig}` is the signature of `{manifest}`'s exact "
+        "bytes, `{pub}` the steward's public key (PEM):\n\n{line}\n- fingerprint: `{fp}`\n\n"
+        "A copy of this card travels with the release and can be rewritten with it: compare the fingerprint "
+        "with the one the steward publishes, or pin it (`anonymizer verify --public-key {fp} <folder>`). "
+        "Without this package:\n\n```\n"
+        "openssl pkeyutl -verify -pubin -inkey {pub} -rawin -in {manifest} -sigfile {sig}\n```"
+    ).format(
+        sig=SIGNATURE_FILE, pub=PUBLIC_KEY_FILE, manifest="manifest.json",
+        line=_KEY_LINE.format(public_key), fp=fingerprint(bytes.fromhex(public_key)),
+    )
+
+
+def card_public_key(text: str) -> str | None:
+    """The steward's raw public key (hex) a dataset card states; None when it states none or several."""
+    found = _KEY_PATTERN.findall(text)
+    return found[0] if len(found) == 1 else None
 
 
 def template_files(template_dir: Path = TEMPLATE_DIR) -> list[Path]:
@@ -178,6 +212,7 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "body_model_licence": licence_text(stats.body_model, template_dir),
         "gate_text": gate,
         "shape_text": shape_text(stats.shape_mitigation, stats.body_model),
+        "signature_text": signature_text(stats.public_key),
         **texts,
     }
 

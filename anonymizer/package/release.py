@@ -5,7 +5,9 @@ Layout (``<root>/<dataset name>/<version>/``)::
     README.md                      dataset card, Hugging Face front matter
     LICENSE.md                     data licence and the body model's terms
     croissant.json                 Croissant 1.0 JSON-LD with the responsible-AI fields
-    manifest.json                  this module's ReleaseManifest, written last
+    manifest.json                  this module's ReleaseManifest, written last but one
+    manifest.sig                   the steward's Ed25519 signature of manifest.json, written last
+    manifest.pub                   the steward's public key (PEM), also stated in the card
     schemas/                       JSON Schemas of the release's JSON documents
     data/<split>-<k>-of-<n>.parquet   the frame table (see parquet_shard)
     subjects/<subject>/subject.json   SubjectDocument
@@ -15,7 +17,9 @@ Layout (``<root>/<dataset name>/<version>/``)::
 ``manifest.json`` lists every other file with its size and SHA-256, the version of every schema
 and format the release uses, its subjects, sessions and frame count, and the release-gate
 record: the checks waived, why, and for which subjects. It holds no timestamp: two builds of
-the same data give the same manifest, and no capture or build date leaks.
+the same data give the same manifest, and no capture or build date leaks. The steward signs it
+(:mod:`~anonymizer.package.signing`) with a key derived from the steward secret, so the signature
+is as reproducible as the manifest, and whoever rewrites a file and its digest cannot re-sign.
 
 A release is built in ``<version>.incomplete/`` and swapped in whole. Its ``build`` key hashes
 its inputs, so a rebuild with the same inputs leaves the folder untouched.
@@ -36,6 +40,7 @@ from typing import Any
 
 import jsonschema
 import yaml
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from jsonschema.validators import validator_for
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -46,6 +51,7 @@ from anonymizer.core.hashing import sha256_file
 from anonymizer.package.bvh import verify_bvh
 from anonymizer.package.card import (
     ReleaseStats,
+    card_public_key,
     croissant_problems,
     render_card,
     render_croissant,
@@ -68,6 +74,15 @@ from anonymizer.package.messages import (
     schema_id,
 )
 from anonymizer.package.parquet_shard import PARQUET_SCHEMA_VERSION, reshard, verify_parquet
+from anonymizer.package.signing import (
+    PUBLIC_KEY_FILE,
+    SIGNATURE_FILE,
+    public_key_pem,
+    raw_public_key,
+    sign_manifest,
+    signature_problems,
+    signed_by,
+)
 from anonymizer.package.usd_shard import USD_SUFFIXES, validate_usd
 
 logger = logging.getLogger(__name__)
@@ -165,10 +180,13 @@ def build_release(
     root: Path,
     *,
     build: str,
+    signing_key: Ed25519PrivateKey,
     shape_mitigation: ReidConfig | None = None,
 ) -> Path | None:
     """Build ``<root>/<name>/<version>/`` from packaged sessions; return it (None if no session).
 
+    ``signing_key`` is the steward's (:func:`~anonymizer.package.signing.release_signing_key`):
+    it signs the manifest, and the card and ``manifest.pub`` state its public half.
     ``shape_mitigation`` is the generalisation the sessions' shapes underwent; the manifest and
     the card state it.
 
@@ -182,7 +200,8 @@ def build_release(
         if final.exists():
             shutil.rmtree(final)
         return None
-    if _unchanged(final, build):
+    public_key = raw_public_key(signing_key)
+    if _unchanged(final, build, public_key):
         logger.info("release %s is up to date", final)
         return final
     sessions = sorted(sessions, key=lambda s: (s.subject_id, s.document.session_id))
@@ -253,8 +272,10 @@ def build_release(
         waived={k: [c.value for c in v] for k, v in waived.items()},
         override_reason=config.override_reason,
         shape_mitigation=shape_mitigation,
+        public_key=public_key.hex(),
     )
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
+    _write_text(staging / PUBLIC_KEY_FILE, public_key_pem(public_key), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
     shard_entries = [ledger.add_file(p) for p in shards]
     _write_json(staging / CROISSANT_FILE, render_croissant(config, stats, shard_entries), ledger)
@@ -279,15 +300,17 @@ def build_release(
         files=ledger.entries(),
     )
     write_json_atomic(staging / MANIFEST_NAME, manifest)
+    sign_manifest(staging, signing_key)
     _swap(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
     return final
 
 
-def _unchanged(final: Path, build: str) -> bool:
-    """Whether ``final`` holds a whole release of this build (names and sizes checked)."""
+def _unchanged(final: Path, build: str, public_key: bytes) -> bool:
+    """Whether ``final`` holds a whole release of this build signed with this key (names and
+    sizes checked, and the signature)."""
     path = final / MANIFEST_NAME
-    if not path.is_file():
+    if not path.is_file() or not signed_by(final, public_key):
         return False
     try:
         manifest = ReleaseManifest.model_validate_json(path.read_text(encoding="utf-8"))
@@ -298,6 +321,7 @@ def _unchanged(final: Path, build: str) -> bool:
     listed = {e.path: e.size for e in manifest.files}
     on_disk = {p.relative_to(final).as_posix(): p.stat().st_size for p in final.rglob("*") if p.is_file()}
     on_disk.pop(MANIFEST_NAME, None)
+    on_disk.pop(SIGNATURE_FILE, None)
     return listed == on_disk
 
 
@@ -344,10 +368,12 @@ def find_releases(path: str | Path) -> list[Path]:
     return sorted(p.parent for p in path.glob(f"*/*/{MANIFEST_NAME}") if p.is_file())
 
 
-def verify_release(path: str | Path, schema_dir: Path | None = None) -> list[str]:
+def verify_release(path: str | Path, schema_dir: Path | None = None, public_key: str | None = None) -> list[str]:
     """Every problem found in a release, or in every release under ``path``; empty means verified.
 
-    Checks: the manifest parses; every listed file exists with its size and SHA-256 and no file
+    Checks: ``manifest.sig`` is a valid signature of ``manifest.json`` under the steward's key
+    the card states, ``manifest.pub`` holds that key and, given ``public_key`` (the raw key in hex
+    or its ``SHA256:`` fingerprint), it is that key; the manifest parses; every listed file exists with its size and SHA-256 and no file
     is unlisted; MCAP shards read with every CRC on, their schemas are this code's and every
     message fits the session; Parquet shards have the frame table's schema and their page CRCs
     hold; USD files pass ``UsdValidation`` and resolve as a skinned skeleton; BVH and GLB files
@@ -366,7 +392,7 @@ def verify_release(path: str | Path, schema_dir: Path | None = None) -> list[str
     problems = []
     for release in releases:
         prefix = "" if release == path else release.relative_to(path).as_posix() + "/"
-        problems.extend(prefix + p for p in _verify_one(release, schema_dir))
+        problems.extend(prefix + p for p in _verify_one(release, schema_dir, public_key))
     return problems
 
 
@@ -375,8 +401,11 @@ def _relative(problem: str, path: Path, rel: str) -> str:
     return rel + problem.removeprefix(str(path)) if problem.startswith(str(path)) else problem
 
 
-def _verify_one(release: Path, schema_dir: Path | None) -> list[str]:
-    problems: list[str] = []
+def _verify_one(release: Path, schema_dir: Path | None, public_key: str | None) -> list[str]:
+    card = release / CARD_FILE
+    card_key = card_public_key(card.read_text(encoding="utf-8", errors="replace")) if card.is_file() else None
+    # First, as one line: with the signature broken, nothing else can be trusted.
+    problems = signature_problems(release, card_key, CARD_FILE, public_key)
     manifest: ReleaseManifest | None = None
     manifest_path = release / MANIFEST_NAME
     try:
@@ -384,7 +413,9 @@ def _verify_one(release: Path, schema_dir: Path | None) -> list[str]:
     except (ValidationError, ValueError, OSError) as exc:
         problems.append(f"{MANIFEST_NAME}: invalid ({exc})")
     if manifest is not None:
-        problems.extend(verify_folder(release, manifest.files))
+        # The signature cannot be listed in what it signs.
+        unlisted_signature = f"{SIGNATURE_FILE}: not listed in the manifest"
+        problems.extend(p for p in verify_folder(release, manifest.files) if p != unlisted_signature)
         if manifest.files != sorted(manifest.files, key=lambda e: PurePosixPath(e.path).parts):
             problems.append(f"{MANIFEST_NAME}: files are not sorted by path")
         if manifest.schema_versions != schema_versions():
@@ -539,8 +570,8 @@ def _verify_video(path: Path) -> list[str]:
     return []
 
 
-def verify_or_raise(path: str | Path) -> None:
+def verify_or_raise(path: str | Path, public_key: str | None = None) -> None:
     """Raise :class:`VerificationError` listing every problem of the release(s) at ``path``."""
-    problems = verify_release(path)
+    problems = verify_release(path, public_key=public_key)
     if problems:
         raise VerificationError(problems)

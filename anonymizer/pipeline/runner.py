@@ -33,6 +33,7 @@ from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
 from anonymizer.package.assemble import assemble_release
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
 from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_code_version
+from anonymizer.package.signing import release_signing_key
 
 if TYPE_CHECKING:
     from anonymizer.fit.stage import FitCues
@@ -238,7 +239,7 @@ def run_pipeline(
         previous = {c: result.keys[c][stage.value] for c in live}
 
     _update_private_map(private_dir, store, result, live, fit_cues)
-    assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir)
+    assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret))
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result

@@ -239,9 +239,9 @@ class Release:
 
         return FrameDataset(self, window=window, stride=stride, fields=fields)
 
-    def verify(self) -> list[str]:
+    def verify(self, public_key: str | None = None) -> list[str]:
         """Every problem :func:`verify` finds in this release."""
-        return verify_release(self.path)
+        return verify_release(self.path, public_key=public_key)
 
 
 def open(path: str | Path) -> Release:  # noqa: A001 - the documented one-line entry point
@@ -254,7 +254,9 @@ def open(path: str | Path) -> Release:  # noqa: A001 - the documented one-line e
     return Release(releases[0])
 
 
-def verify(path: str | Path) -> list[str]:
-    """Every problem in the release(s) at ``path``: checksums, schemas, CRCs; empty means intact."""
-    return verify_release(path)
+def verify(path: str | Path, public_key: str | None = None) -> list[str]:
+    """Every problem in the release(s) at ``path``: the steward's signature, checksums, schemas,
+    CRCs; empty means intact. ``public_key`` pins the steward's key (64 hex digits or its
+    ``SHA256:`` fingerprint, as the dataset card states them)."""
+    return verify_release(path, public_key=public_key)
 

@@ -31,9 +31,11 @@ from anonymizer.package.assemble import assemble_release
 from anonymizer.package.config import GateCheck, PackageConfig
 from anonymizer.package.gate import ROLES_FILE, decide, load_roles
 from anonymizer.package.release import verify_release
+from anonymizer.package.signing import release_signing_key
 from anonymizer.package.synthetic import synthetic_batches, synthetic_session
 
 CHILD, ADULT = 1, 2
+KEY = release_signing_key(b"steward-secret-of-the-tests-0123456789")
 
 
 def _track(track_id: int, n_frames: int = 12) -> FitTrack:
@@ -213,7 +215,7 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     formats = sorted(p.suffix for p in (folder / "subjects" / child.subject_id).iterdir())
     assert formats == [".bvh", ".glb", ".mcap", ".usdz"]
 
-    release = assemble_release(_PipelineStub(PackageConfig(include_mesh_video=False)), StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "release")
+    release = assemble_release(_PipelineStub(PackageConfig(include_mesh_video=False)), StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "release", KEY)
     manifest = json.loads((release / "manifest.json").read_text())
     assert manifest["subjects"] == [child.subject_id] and manifest["gate"] == {"overrides": [], "reason": None, "waived": {}}
     assert verify_release(release) == []
@@ -225,7 +227,7 @@ def test_stage_without_roles_refuses_everyone_unless_overridden(tmp_path, monkey
     assert summary["subjects"] == [] and summary["refused"] == 2 and not (folder / "subjects").exists()
     assert assemble_release(
         _PipelineStub(PackageConfig(include_mesh_video=False)), StageStore(tmp_path / "strict" / "work"),
-        {"c0000000000000001": {"package": "pkg"}}, tmp_path / "strict" / "release",
+        {"c0000000000000001": {"package": "pkg"}}, tmp_path / "strict" / "release", KEY,
     ) is None
 
     config = PackageConfig(
@@ -234,7 +236,7 @@ def test_stage_without_roles_refuses_everyone_unless_overridden(tmp_path, monkey
     )
     folder, summary = _run_stage(tmp_path / "waived", config, None, _audit(child, adult, passed=True), monkeypatch)
     assert summary["subjects"] == sorted([child.subject_id, adult.subject_id])
-    release = assemble_release(_PipelineStub(config), StageStore(tmp_path / "waived" / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "waived" / "release")
+    release = assemble_release(_PipelineStub(config), StageStore(tmp_path / "waived" / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "waived" / "release", KEY)
     manifest = json.loads((release / "manifest.json").read_text())
     assert manifest["gate"]["overrides"] == ["consent", "role"]
     assert manifest["gate"]["reason"] == "synthetic clip, no real child"

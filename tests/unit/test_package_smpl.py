@@ -220,11 +220,15 @@ def test_an_smpl_a_release_without_the_licensed_mesh_verifies(tmp_path, info, ri
     from anonymizer.package.assemble import packaged_sessions
     from anonymizer.package.config import PackageConfig
     from anonymizer.package.release import build_release, verify_release
+    from anonymizer.package.signing import release_signing_key
     from anonymizer.package.stage import write_session
 
     config = PackageConfig(dataset_name="smpl-kids", include_mesh_video=False)
     write_session(info, synthetic_batches(info, batch_size=10), tmp_path / "work", config, rig.without_mesh())
-    release = build_release(config, packaged_sessions(tmp_path / "work", {}), tmp_path / "release", build="b1")
+    release = build_release(
+        config, packaged_sessions(tmp_path / "work", {}), tmp_path / "release", build="b1",
+        signing_key=release_signing_key(b"steward-secret-of-the-tests-0123456789"),
+    )
     assert release is not None and verify_release(release) == []
     stage = Usd.Stage.Open(str(next(release.rglob("*.usdz"))))
     assert not any(p.IsA(UsdGeom.Mesh) or p.IsA(UsdSkel.BlendShape) for p in stage.Traverse())

@@ -19,6 +19,7 @@ from anonymizer.package.card import ReleaseStats, render_card
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.release import build_release, verify_release
+from anonymizer.package.signing import release_signing_key
 from anonymizer.package.stage import write_session
 from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
 from anonymizer.pipeline.schemas import validate_record
@@ -26,6 +27,7 @@ from anonymizer.pipeline.schemas import validate_record
 REPO = Path(__file__).resolve().parents[2]
 SESSIONS = (("s0000000000000aaa", "c00000000000000a1", 40), ("s0000000000000aaa", "c00000000000000a2", 25), ("s0000000000000bbb", "c00000000000000b1", 30))
 CONFIG = PackageConfig(dataset_name="kids-motion", version="1.2.0", parquet_rows_per_shard=60)
+KEY = release_signing_key(b"steward-secret-of-the-tests-0123456789")
 
 
 def _session_infos():
@@ -43,7 +45,7 @@ def _build(root: Path, config: PackageConfig = CONFIG, build: str = "build-1") -
         rig = SkeletonRig.from_anny(body, info.phenotype, info.pose_bones)
         write_session(info, synthetic_batches(info, batch_size=16, seed=k), work, config, rig)
         sessions.extend(packaged_sessions(work, {}))
-    release = build_release(config, sessions, root / "release", build=build)
+    release = build_release(config, sessions, root / "release", build=build, signing_key=KEY)
     assert release is not None
     return release
 
@@ -72,7 +74,7 @@ def test_layout_and_manifest(built):
     assert built.parts[-2:] == ("kids-motion", "1.2.0")
     files = {p.relative_to(built).as_posix() for p in built.rglob("*") if p.is_file()}
     manifest = _manifest(built)
-    assert {e["path"] for e in manifest["files"]} == files - {"manifest.json"}
+    assert {e["path"] for e in manifest["files"]} == files - {"manifest.json", "manifest.sig"}
     assert {"README.md", "LICENSE.md", "croissant.json"} <= files
     assert {f"data/train-0000{k}-of-00002.parquet" for k in range(2)} <= files
     for subject, session, _ in SESSIONS:
@@ -198,12 +200,12 @@ def test_a_rebuild_of_the_same_inputs_touches_nothing(tmp_path):
     release = _build(tmp_path)
     before = {p: p.stat().st_mtime_ns for p in release.rglob("*")}
     sessions = [s for k in range(3) for s in packaged_sessions(tmp_path / "work" / f"package-{k}", {})]
-    assert build_release(CONFIG, sessions, tmp_path / "release", build="build-1") == release
+    assert build_release(CONFIG, sessions, tmp_path / "release", build="build-1", signing_key=KEY) == release
     assert {p: p.stat().st_mtime_ns for p in release.rglob("*")} == before
-    build_release(CONFIG, sessions[:1], tmp_path / "release", build="build-2")
+    build_release(CONFIG, sessions[:1], tmp_path / "release", build="build-2", signing_key=KEY)
     assert _manifest(release)["sessions"] == [SESSIONS[0][1]] and verify_release(release) == []
     # Everyone refused (a withdrawn consent): the release goes, it does not linger.
-    assert build_release(CONFIG, [], tmp_path / "release", build="build-3") is None
+    assert build_release(CONFIG, [], tmp_path / "release", build="build-3", signing_key=KEY) is None
     assert not release.exists()
 
 
