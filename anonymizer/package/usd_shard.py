@@ -25,8 +25,13 @@ the peak grew by 137 MB from 20,000 to 135,000 frames, ``benchmarks/package.py``
 ``clip_frames`` frames into one clip layer, saves it and lets it go, so memory holds one clip
 whatever the session's length; the root layer references the clips with identity clip times
 and a manifest (without one, USD would open every clip to build it). The package is assembled
-on close by ``Sdf.ZipFileWriter``, which copies the finished layers in one by one. Readers see
+on close by :func:`write_usdz`, which copies the finished layers in one by one. Readers see
 one stage: ``attr.Get(t)`` and UsdSkel resolve through the clips transparently.
+
+**Byte-reproducible.** The same session gives the same bytes on every run: every zip entry is
+dated 1980-01-01 00:00 (the zip format's earliest date) with a fixed host system and file mode,
+in a fixed order. ``Sdf.ZipFileWriter`` dates each entry with its layer file's modification
+time, the packaging time, so it is not used.
 
 The mesh and skeleton are authored once and only the animated joints' transforms per frame, so a
 frame costs about 0.5 KB (anny: 17 rotations and translations) where a point cache costs 12
@@ -56,6 +61,8 @@ import functools
 import logging
 import re
 import shutil
+import struct
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +91,10 @@ _ANIMATED = {  # SkelAnimation attributes the clips carry -> value type
     "translations": Sdf.ValueTypeNames.Float3Array,
 }
 _BLEND_WEIGHTS = ("blendShapeWeights", Sdf.ValueTypeNames.FloatArray)
+USDZ_ALIGNMENT = 64  # bytes: a USDZ entry's data must start at a multiple of it (readers map it)
+_USDZ_PAD_FIELD = 0x1986  # the zip extra-field id USD's own packager pads with
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # the earliest date a zip entry can hold: no packaging time
+_LOCAL_HEADER = 30  # bytes of a zip local file header before its name and extra field
 
 
 def usd_joint_name(bone: str) -> str:
@@ -225,15 +236,13 @@ class SessionUsdWriter(SealedOutput):
             self._close_clip()
             root = self._parts_dir / self.root_name
             self._write_root(root)
-            writer = Sdf.ZipFileWriter.CreateNew(str(self.tmp))
             # The root layer comes first: a package's default layer is its first file.
             files = [(root, self.root_name), (self._parts_dir / CLIP_DIR / MANIFEST_NAME, f"{CLIP_DIR}/{MANIFEST_NAME}")]
             files += [(self._parts_dir / _clip_name(k), _clip_name(k)) for k in range(self.n_clips)]
-            for local, inside in files:
-                if not writer.AddFile(str(local), inside):
-                    raise StageError("package", self.info.session_id, f"cannot add {inside} to {self.tmp.name}")
-            if not writer.Save():
-                raise StageError("package", self.info.session_id, f"cannot save {self.tmp.name}")
+            try:
+                write_usdz(self.tmp, files)
+            except (OSError, zipfile.LargeZipFile) as exc:
+                raise StageError("package", self.info.session_id, f"cannot write {self.tmp.name} ({exc})") from exc
         finally:
             shutil.rmtree(self._parts_dir, ignore_errors=True)
         size = self.tmp.stat().st_size
@@ -338,6 +347,32 @@ class SessionUsdWriter(SealedOutput):
                 targets.append(shape.GetPath())
             binding.CreateBlendShapesAttr(Vt.TokenArray(shapes))
             binding.CreateBlendShapeTargetsRel().SetTargets(targets)
+
+
+def write_usdz(target: Path, files: list[tuple[Path, str]]) -> None:
+    """Write a USDZ package of ``files`` (local file, name inside), in that order.
+
+    A USDZ is a zip whose entries are stored uncompressed with their data aligned to
+    :data:`USDZ_ALIGNMENT` bytes; each local header is padded to it with an extra field, as USD's
+    packager does. Entry dates, host system and attributes are fixed, so the bytes depend on the
+    files' names and contents only. No zip64: USD's reader has none, so a package over 4 GiB
+    raises ``zipfile.LargeZipFile`` instead of being unreadable.
+    """
+    offset = 0  # of the next local header: the archive holds only what this loop writes
+    with zipfile.ZipFile(target, "w", compression=zipfile.ZIP_STORED, allowZip64=False) as archive:
+        for local, inside in files:
+            entry = zipfile.ZipInfo(inside, date_time=_ZIP_EPOCH)
+            entry.compress_type = zipfile.ZIP_STORED
+            entry.create_system = 0
+            entry.external_attr = 0o600 << 16  # a regular file, as zipfile would set for a zero here
+            entry.file_size = local.stat().st_size
+            name_size = len(inside.encode("utf-8"))
+            pad = -(offset + _LOCAL_HEADER + name_size + 4) % USDZ_ALIGNMENT
+            entry.extra = struct.pack("<HH", _USDZ_PAD_FIELD, pad) + bytes(pad)
+            with open(local, "rb") as source, archive.open(entry, "w") as sink:
+                shutil.copyfileobj(source, sink, 1 << 20)
+            assert entry.header_offset == offset and not entry.flag_bits & 0x08, "a seekable, stored zip entry"
+            offset += _LOCAL_HEADER + name_size + len(entry.extra) + entry.file_size
 
 
 def skinned_points(path: str | Path, frame: int) -> np.ndarray:
