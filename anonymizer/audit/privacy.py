@@ -1,7 +1,9 @@
 """Privacy scan: no output file may hold a source name, path, tag, timestamp or the secret.
 
 The scan reads every file's raw bytes, and the decompressed messages of MCAP files (their
-chunks are zstd-compressed, so a raw scan alone would miss text inside them). What it looks for
+chunks are zstd-compressed, so a raw scan alone would miss text inside them). Names are matched
+as whole tokens, and a name that is a lone word only where it is used as a name (see the
+comment above :class:`_Needle`). What it looks for
 is known only in memory; a finding names the file and the kind of text, never the text.
 
 Besides the tokens of the sources, it flags what no output should carry whatever the source:
@@ -38,13 +40,105 @@ class SensitiveToken:
     what: str  # e.g. "source file name", "container tag", "steward secret"
 
 
-def _needles(token: SensitiveToken) -> list[bytes]:
+# How a token is matched, and why.
+#
+# Every token is matched as a whole token: the characters on either side of it, where the
+# token itself starts or ends with a letter or digit, must not be ASCII letters or digits. A
+# source's name inside a longer word ("loop" in "loops") is not that name. The test is the same
+# on text and on binary files, where a byte outside [A-Za-z0-9] is a boundary: "_" and "-" are
+# boundaries, so "IMG_0042" is still found in "IMG_0042_frames.json".
+#
+# A token that is a lone word (letters only: the stem of "text.mp4", "loop.mp4", "zero.mp4")
+# cannot be told from the same word of the language, which a README ("exits non-zero"), a
+# Croissant file or a protobuf schema in an MCAP shard ("text", "LINE_LOOP") holds for its own
+# reasons. Such a token is a leak only where it is used as a name:
+#   - followed by a file extension: "loop.json", "loop.mcap";
+#   - a component of a path: next to a "/" or "\" ("clips/loop/", "loop/frames.json"), unless
+#     that path is a URL ("https://example.org/zero/": a link of the card, not a source) or the
+#     word is a media type before its subtype ("text/plain").
+# The file name itself ("text.mp4"), the paths, timestamps and metadata values are not lone
+# words, so they are found wherever they stand as tokens. The secret is found anywhere: it is
+# random, and a piece of it inside longer hex is still the secret.
+_WORD_CHARS = frozenset(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789")
+_PATH_SEPARATORS = frozenset(b"/\\")
+_MEDIA_TYPES = frozenset({"application", "audio", "example", "font", "haptics", "image", "message", "model", "multipart", "text", "video"})
+_MAX_EXTENSION = 5  # characters of a file extension
+_URL_LOOKBACK = 512  # characters searched back for the "://" of a URL around a path
+_RUN_STOPS = frozenset(b" \t\r\n\"'<>()[]{},;|`")
+
+
+@dataclass(frozen=True)
+class _Needle:
+    data: bytes
+    unit: int  # bytes per character: 1 (UTF-8), 2 (UTF-16-LE)
+    what: str
+    word: str = ""  # the token, when it is a lone word matched only where used as a name
+    whole_token: bool = True
+
+
+def _needles(token: SensitiveToken) -> list[_Needle]:
+    """The token's byte forms, ASCII-lowercased like the data they are searched in (so any case
+    of an ASCII name matches); the upper and lower forms cover the case of other letters."""
     variants = {token.text, token.text.lower(), token.text.upper()}
-    out = []
-    for v in variants:
-        out.append(v.encode("utf-8"))
-        out.append(v.encode("utf-16-le"))
-    return [n for n in out if len(n) >= _MIN_TOKEN]
+    word = token.text if token.text.isalpha() else ""
+    forms = {(v.encode(encoding).lower(), unit) for v in variants for encoding, unit in (("utf-8", 1), ("utf-16-le", 2))}
+    return [_Needle(data, unit, token.what, word) for data, unit in sorted(forms) if len(data) >= _MIN_TOKEN]
+
+
+def _char(data: bytes, i: int, unit: int) -> int | None:
+    """The ASCII code of the character at byte ``i`` (None: outside the data; 0x80: not ASCII)."""
+    if i < 0 or i + unit > len(data):
+        return None
+    if unit == 2 and data[i + 1] != 0:
+        return 0x80
+    return data[i] if data[i] < 0x80 else 0x80
+
+
+def _whole_token(data: bytes, start: int, end: int, needle: _Needle) -> bool:
+    u = needle.unit
+    if _char(data, start, u) in _WORD_CHARS and _char(data, start - u, u) in _WORD_CHARS:
+        return False
+    return not (_char(data, end - u, u) in _WORD_CHARS and _char(data, end, u) in _WORD_CHARS)
+
+
+def _in_url(data: bytes, start: int, unit: int) -> bool:
+    """Whether the run of characters that ends at ``start`` holds a URL's "://"."""
+    run = bytearray()
+    i = start - unit
+    while i >= 0 and len(run) < _URL_LOOKBACK:
+        c = _char(data, i, unit)
+        if c is None or c < 0x20 or c in _RUN_STOPS or c == 0x80:
+            break
+        run.append(c)
+        i -= unit
+    return b"//:" in run  # read backwards
+
+
+def _used_as_name(data: bytes, start: int, end: int, needle: _Needle) -> bool:
+    """Whether a lone-word token at ``data[start:end]`` stands as a file or folder name."""
+    u = needle.unit
+    after = _char(data, end, u)
+    if after == ord("."):
+        n = 0
+        while n <= _MAX_EXTENSION and _char(data, end + (n + 1) * u, u) in _WORD_CHARS:
+            n += 1
+        if 1 <= n <= _MAX_EXTENSION:
+            return True
+    before = _char(data, start - u, u)
+    slash_after = after in _PATH_SEPARATORS and not (after == ord("/") and needle.word.lower() in _MEDIA_TYPES)
+    return (before in _PATH_SEPARATORS or slash_after) and not _in_url(data, start, u)
+
+
+def _occurs(needle: _Needle, data: bytes) -> bool:
+    if not needle.whole_token:
+        return needle.data in data
+    start = data.find(needle.data)
+    while start >= 0:
+        end = start + len(needle.data)
+        if _whole_token(data, start, end, needle) and (not needle.word or _used_as_name(data, start, end, needle)):
+            return True
+        start = data.find(needle.data, start + 1)
+    return False
 
 
 def _mcap_payloads(path: Path) -> bytes:
@@ -102,14 +196,14 @@ def _video_tags(path: Path) -> list[str]:
     return sorted(set(found))
 
 
-def _needle_list(tokens: list[SensitiveToken], secret: bytes | None) -> list[tuple[bytes, str]]:
-    needles: list[tuple[bytes, str]] = []
+def _needle_list(tokens: list[SensitiveToken], secret: bytes | None) -> list[_Needle]:
+    needles: list[_Needle] = []
     for token in tokens:
         if len(token.text) >= _MIN_TOKEN:
-            needles.extend((n, token.what) for n in _needles(token))
+            needles.extend(_needles(token))
     if secret:
-        needles.append((secret, "steward secret"))
-        needles.append((secret.hex().encode(), "steward secret"))
+        needles.append(_Needle(secret.lower(), 1, "steward secret", whole_token=False))
+        needles.append(_Needle(secret.hex().encode(), 1, "steward secret", whole_token=False))
     return needles
 
 
@@ -117,10 +211,11 @@ def scan_bytes(name: str, data: bytes, tokens: list[SensitiveToken], secret: byt
     """Findings in one file's content before it is written (``name``: its path relative to the output)."""
     findings = []
     seen = set()
-    for needle, what in _needle_list(tokens, secret):
-        if what not in seen and (needle in data or needle in name.encode("utf-8")):
-            findings.append(LeakFinding(file=name, what=what))
-            seen.add(what)
+    lowered, encoded_name = data.lower(), name.encode("utf-8").lower()
+    for needle in _needle_list(tokens, secret):
+        if needle.what not in seen and (_occurs(needle, lowered) or _occurs(needle, encoded_name)):
+            findings.append(LeakFinding(file=name, what=needle.what))
+            seen.add(needle.what)
     if _TIMESTAMP.search(data):
         findings.append(LeakFinding(file=name, what="date and time stamp"))
     return findings
