@@ -2,15 +2,28 @@
 
 A unit of a stage writes into ``<root>/<stage>/<key>.incomplete/``. When it finishes, the manifest
 (every file with size and SHA-256) is written last and the folder is renamed to ``<key>/``. Done
-means "a valid manifest exists and every file it lists has its recorded size", never "a file
-exists": a killed run leaves only an ``.incomplete`` folder, which the next run removes and redoes.
+means "a valid manifest exists and every file it lists has its recorded size and digest", never
+"a file exists": a killed run leaves only an ``.incomplete`` folder, which the next run removes
+and redoes, and a sealed output whose files were edited since counts as absent and is rebuilt.
+
+Rehashing every output on every run would cost as much as reading the whole work area, so
+``<root>/<stage>/<key>.checked`` records a stamp of each file's status (device, inode, size,
+mtime and ctime, hashed) as last verified. A file whose stamp still matches, and whose ctime is
+older than that record, has not been written since and is not read again; any write, rename onto
+it or new hard link changes its ctime, and its content is then hashed against the manifest.
+
+Files leave the work area as copies (:func:`copy_file`), never as hard links: a link would let an
+edit of the copy reach the sealed output.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
+import stat
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -18,10 +31,15 @@ from typing import Any, Iterator
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anonymizer.core.errors import VerificationError
-from anonymizer.core.hashing import sha256_file
+from anonymizer.core.hashing import sha256_bytes, sha256_file
+
+logger = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
 STAGE_MANIFEST_VERSION = "1.0.0"
+CHECKED_SUFFIX = ".checked"
+# How long sealing waits, at most, for the clock to pass the files' last change (see _record_checked).
+_CHECKED_WAIT_S = 0.2
 
 
 class FileEntry(BaseModel):
@@ -80,8 +98,16 @@ class StageStore:
     def path(self, stage: str, key: str) -> Path:
         return self.root / stage / key
 
+    def checked_path(self, stage: str, key: str) -> Path:
+        return self.root / stage / (key + CHECKED_SUFFIX)
+
     def load(self, stage: str, key: str) -> StageManifest | None:
-        """The manifest of a complete output, or None when the output is absent or not whole."""
+        """The manifest of a complete output, or None when the output is absent, not whole or damaged.
+
+        Every listed file must have its recorded size and SHA-256 (hashed only when its status
+        changed since it was last verified, see the module docstring). A damaged file is logged
+        as a warning naming it; the caller then rebuilds the output as if it were absent.
+        """
         folder = self.path(stage, key)
         manifest_path = folder / MANIFEST_NAME
         if not manifest_path.is_file():
@@ -89,14 +115,78 @@ class StageStore:
         try:
             manifest = StageManifest.model_validate_json(manifest_path.read_text(encoding="utf-8"))
         except (ValidationError, ValueError, OSError):
+            logger.warning("%s/%s/%s is unreadable: the output counts as absent and is rebuilt", stage, key, MANIFEST_NAME)
             return None
         if manifest.stage != stage or manifest.key != key:
+            logger.warning("%s/%s/%s names another output: the output counts as absent and is rebuilt", stage, key, MANIFEST_NAME)
             return None
+        problems = self._damage(stage, key, manifest)
+        if problems:
+            logger.warning(
+                "%s/%s is damaged (%s): the output counts as absent and is rebuilt",
+                stage, key, "; ".join(problems),
+            )
+            return None
+        return manifest
+
+    def _damage(self, stage: str, key: str, manifest: StageManifest) -> list[str]:
+        """Every listed file that is missing or differs from the manifest; refreshes the record
+        of verified stamps when files had to be hashed and all of them held."""
+        folder = self.path(stage, key)
+        checked, checked_ns = self._read_checked(stage, key)
+        problems: list[str] = []
+        hashed = False
         for entry in manifest.files:
             target = folder / entry.path
-            if not target.is_file() or target.stat().st_size != entry.size:
-                return None
-        return manifest
+            try:
+                status = target.stat()
+            except OSError:
+                problems.append(f"{entry.path}: missing")
+                continue
+            if not stat.S_ISREG(status.st_mode):
+                problems.append(f"{entry.path}: not a regular file")
+                continue
+            if status.st_size != entry.size:
+                problems.append(f"{entry.path}: size {status.st_size} != recorded {entry.size}")
+                continue
+            if checked.get(entry.path) == _stamp(status) and checked_ns is not None and status.st_ctime_ns < checked_ns:
+                continue
+            hashed = True
+            if sha256_file(target) != entry.sha256:
+                problems.append(f"{entry.path}: sha256 differs from the manifest")
+        if hashed and not problems:
+            self._record_checked(stage, key, folder, manifest)
+        return problems
+
+    def _read_checked(self, stage: str, key: str) -> tuple[dict[str, str], int | None]:
+        """(path -> stamp as last verified, mtime of that record in ns); empty when absent."""
+        path = self.checked_path(stage, key)
+        try:
+            written_ns = path.stat().st_mtime_ns
+            stamps = json.loads(path.read_text(encoding="utf-8"))["stamps"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return {}, None
+        if not isinstance(stamps, dict):
+            return {}, None
+        return {str(k): str(v) for k, v in stamps.items()}, written_ns
+
+    def _record_checked(self, stage: str, key: str, folder: Path, manifest: StageManifest) -> None:
+        """Record the stamps of an output's files, just verified against ``manifest``.
+
+        File times tick coarsely (a few ms): a write in the same tick as the record would keep
+        its stamp. So the record must be newer than every file's last change; when it is not,
+        it is written again a moment later, and after ``_CHECKED_WAIT_S`` left as it is (those
+        files are then hashed on each load, which is slower, never wrong).
+        """
+        path = self.checked_path(stage, key)
+        deadline = time.monotonic() + _CHECKED_WAIT_S
+        while True:
+            statuses = {e.path: (folder / e.path).stat() for e in manifest.files}
+            write_json_atomic(path, {"stamps": {p: _stamp(s) for p, s in statuses.items()}})
+            newest = max((s.st_ctime_ns for s in statuses.values()), default=0)
+            if path.stat().st_mtime_ns > newest or time.monotonic() > deadline:
+                return
+            time.sleep(0.005)
 
     @contextmanager
     def writing(
@@ -118,6 +208,7 @@ class StageStore:
         incomplete = final.with_name(key + ".incomplete")
         if incomplete.exists():
             shutil.rmtree(incomplete)
+        self.checked_path(stage, key).unlink(missing_ok=True)
         incomplete.mkdir(parents=True)
         writer = StageWriter(incomplete)
         yield writer
@@ -136,7 +227,44 @@ class StageStore:
             # A stale output of this key without a valid manifest: replace it.
             shutil.rmtree(final)
         os.replace(incomplete, final)
+        self._record_checked(stage, key, final, manifest)
         writer.manifest = manifest
+
+
+def _stamp(status: os.stat_result) -> str:
+    """A digest of what changes whenever a file is written, replaced or linked to."""
+    fields = (status.st_dev, status.st_ino, status.st_size, status.st_mtime_ns, status.st_ctime_ns)
+    return sha256_bytes(":".join(map(str, fields)).encode("ascii"))[:24]
+
+
+def copy_file(source: Path, target: Path) -> Path:
+    """Copy ``source`` to ``target`` (a new file, never a link to ``source``); return ``target``.
+
+    ``os.copy_file_range`` lets a filesystem that shares extents (btrfs, XFS) make a reflink,
+    whose blocks are copied on write, so an edit of either file never reaches the other; other
+    filesystems copy in the kernel, and a plain byte copy is the fallback. An existing
+    ``target`` is unlinked first, so a stale hard link is never written through.
+    """
+    source, target = Path(source), Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.unlink(missing_ok=True)
+    with open(source, "rb") as src, open(target, "xb") as dst:
+        size = os.fstat(src.fileno()).st_size
+        copied = 0
+        try:
+            while copied < size:
+                n = os.copy_file_range(src.fileno(), dst.fileno(), size - copied)
+                if n == 0:
+                    break
+                copied += n
+        except (AttributeError, OSError):
+            copied = -1  # no copy_file_range here (another OS, an old kernel, across filesystems)
+        if copied != size:
+            src.seek(0)
+            dst.seek(0)
+            dst.truncate()
+            shutil.copyfileobj(src, dst, 1 << 20)
+    return target
 
 
 class StageWriter:

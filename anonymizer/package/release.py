@@ -45,7 +45,7 @@ from jsonschema.validators import validator_for
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anonymizer.audit.config import ReidConfig
-from anonymizer.core.artifacts import MANIFEST_NAME, FileEntry, verify_folder, write_json_atomic
+from anonymizer.core.artifacts import MANIFEST_NAME, FileEntry, copy_file, verify_folder, write_json_atomic
 from anonymizer.core.errors import VerificationError
 from anonymizer.core.hashing import sha256_file
 from anonymizer.package.bvh import verify_bvh
@@ -228,7 +228,7 @@ def build_release(
         folder = staging / "subjects" / subject_id
         for s in subject_sessions:
             for fmt, source in sorted(s.files.items()):
-                ledger.add_file(_link(source, folder / s.document.files[fmt]))
+                ledger.add_file(copy_file(source, folder / s.document.files[fmt]))
             if s.video is not None:
                 videos.setdefault(s.document.session_id, s.video)
         document = SubjectDocument(
@@ -240,7 +240,7 @@ def build_release(
         )
         _write_json(folder / SUBJECT_FILE, document_json(document), ledger)
     for session_id, video in sorted(videos.items()):
-        ledger.add_file(_link(video, staging / "clips" / session_id / VIDEO_FILE))
+        ledger.add_file(copy_file(video, staging / "clips" / session_id / VIDEO_FILE))
     shards = reshard(
         [s.table_part for s in sessions],
         staging / DATA_DIR,
@@ -323,15 +323,6 @@ def _unchanged(final: Path, build: str, public_key: bytes) -> bool:
     on_disk.pop(MANIFEST_NAME, None)
     on_disk.pop(SIGNATURE_FILE, None)
     return listed == on_disk
-
-
-def _link(source: Path, target: Path) -> Path:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copyfile(source, target)
-    return target
 
 
 def _write_json(path: Path, payload: Any, ledger: FileLedger) -> None:
