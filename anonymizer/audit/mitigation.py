@@ -145,6 +145,8 @@ def compute_released_shapes(
             )
             for clip_id, t in tracks
         ]
+    if not tracks:
+        return []  # a run in which nobody was fitted releases no shape, and needs no body model
     if body is None:
         raise ValueError("a shape mitigation needs the body model for standing heights")
     for clip_id, t in tracks:
