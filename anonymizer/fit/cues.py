@@ -38,7 +38,7 @@ class ScaleCue(str, Enum):
 class SubjectPrior(BaseModel):
     """What the roster says about one tracked subject."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     age_months: float | None = Field(None, ge=0, le=1500)
     sex: Literal["female", "male"] | None = None
@@ -51,9 +51,12 @@ class CalibratedCamera(BaseModel):
     ``rotation``/``translation`` map world points to the OpenCV camera frame
     (x_cam = R x_world + t, metres). The floor is the world plane ``normal . x = offset`` with
     ``normal`` pointing up (default: the plane z = 0 of a z-up world).
+
+    Every number must be finite: TOML reads ``nan`` and ``inf``, JSON ``NaN`` and ``Infinity``,
+    and one of them would poison every projection (and cannot join a stage key).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     fx: float = Field(gt=0)
     fy: float = Field(gt=0)
