@@ -6,7 +6,7 @@ Output folder (work area, never published as such)::
     subjects/<subject>/<clip>.{mcap,usdz,bvh,glb}
     parts/<subject>/<clip>.parquet            the session's rows of the frame table
     sessions/<subject>/<clip>.json            SessionDocument
-    clips/<clip>/mesh.mp4                     when include_mesh_video
+    clips/<clip>/mesh.mp4                     when include_mesh_video: the released tracks alone
 
 The stage reads ``roles.json`` from the fit output and the audit from the audit output (see
 :mod:`anonymizer.package.gate`). Shape, height, age and ``joints3d`` are the released ones of the
@@ -21,14 +21,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Iterable
 
 from anonymizer.audit.mitigation import clip_released_shapes, released_frames, released_track
 from anonymizer.audit.records import ClipAudit
-from anonymizer.core.artifacts import write_json_atomic
+from anonymizer.core.artifacts import copy_file, write_json_atomic
 from anonymizer.core.errors import StageError
 from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack, TrackedFrame, read_jsonl
 from anonymizer.package.bvh import SessionBvhWriter
@@ -143,6 +142,43 @@ def session_rig(track: FitTrack, config: PackageConfig, spec, bodies: dict[str, 
     raise StageError("package", track.subject_id, f"no skeleton rig for body model {track.body_model!r}")
 
 
+def write_released_video(
+    spec,
+    clip,
+    camera,
+    tracks: list[FitTrack],
+    released: set[int],
+    shapes: dict,
+    target: Path,
+    body=None,
+) -> None:
+    """Write the clip's mesh video as released: the meshes of the ``released`` tracks, nobody else's.
+
+    The render stage's video draws every fitted track, refused ones included, because the audit
+    checks them all; it never enters a release as it is. When every track is released, that
+    video is exactly this one (same renderer, config, colours and shapes; the encoder is
+    deterministic) and is copied. Otherwise the released tracks are rendered again with the same
+    renderer, coloured by their order among themselves, so no colour hints at a refused track.
+    One video per clip rather than one per subject: the subjects of a clip keep their shared
+    scene, and everyone in it is released anyway.
+    """
+    from anonymizer.fit.body import build_body
+    from anonymizer.fit.stage import FRAMES_FILE
+    from anonymizer.render.stage import VIDEO_FILE, render_mesh_video
+
+    chosen = [t for t in tracks if t.track_id in released]
+    if len(chosen) == len(tracks):
+        copy_file(spec.input_dir("render") / VIDEO_FILE, target)
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    frames = read_jsonl(spec.input_dir("fit") / FRAMES_FILE, FitFrame)
+    body = body if body is not None else build_body(spec.pipeline.fit)
+    render_mesh_video(target, clip, camera, chosen, frames, shapes, body, spec.pipeline.render)
+    logger.info(
+        "mesh video of clip %s: %d of %d tracks rendered, the refused ones left out", clip.clip_id, len(chosen), len(tracks)
+    )
+
+
 def _load_audit(folder: Path) -> ClipAudit | None:
     from anonymizer.audit.stage import load_audit
 
@@ -204,13 +240,7 @@ def run(spec, folder: Path, progress) -> dict:
         sessions.append(track.subject_id)
         progress(1)
     if config.include_mesh_video and sessions:
-        clip_dir = folder / CLIPS_DIR / clip.clip_id
-        clip_dir.mkdir(parents=True)
-        source = spec.input_dir("render") / VIDEO_FILE
-        try:
-            os.link(source, clip_dir / VIDEO_FILE)
-        except OSError:
-            shutil.copyfile(source, clip_dir / VIDEO_FILE)
+        write_released_video(spec, clip, camera, tracks, released, shapes, folder / CLIPS_DIR / clip.clip_id / VIDEO_FILE, pose_body)
     return {
         "subjects": sorted(sessions),
         "refused": len(decisions) - len(sessions),

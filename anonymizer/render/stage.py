@@ -4,21 +4,28 @@ Frames are drawn from the fitted pose and the *released* shape alone (the run's 
 input, see :mod:`anonymizer.audit.mitigation`: the fitted shape under mitigation ``none``, the
 generalised one otherwise, with the translation the package stage releases), at the source's
 size, frame rate and camera; no source pixel is ever read here.
+
+The render stage draws every fitted track (the audit checks each of them);
+:func:`render_mesh_video` is also what the package stage calls to draw the released tracks alone.
 """
 
 from __future__ import annotations
 
 from itertools import groupby
 from pathlib import Path
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
 from anonymizer.audit.mitigation import clip_released_shapes, released_frames
+from anonymizer.audit.records import ReleasedShape
 from anonymizer.body.anny_model import AnnyBody
+from anonymizer.core.records import FitFrame, FitTrack
 from anonymizer.fit.body import build_body
 from anonymizer.fit.stage import load_fit
 from anonymizer.ingest.stage import load_clip
+from anonymizer.render.config import RenderConfig
 from anonymizer.render.offscreen import MeshRenderer
 from anonymizer.render.video import H264Writer
 
@@ -57,33 +64,55 @@ def region_colours(base: tuple[float, float, float], regions: np.ndarray, tints:
     return out
 
 
-def run(spec, folder: Path, progress) -> dict:
-    clip = load_clip(spec.input_dir("ingest"))
-    camera, tracks, frames = load_fit(spec.input_dir("fit"))
-    body = build_body(spec.pipeline.fit)
+def render_mesh_video(
+    path: Path,
+    clip,
+    camera,
+    tracks: Sequence[FitTrack],
+    frames: Iterable[FitFrame],
+    shapes: dict[int, ReleasedShape],
+    body,
+    config: RenderConfig,
+    progress: Callable[[int], None] = lambda n: None,
+) -> int:
+    """Render the meshes of ``tracks``, and of no other track, into the H.264 video ``path``.
+
+    Every frame of the clip is written (``clip``: its ClipInfo; a frame without any of these
+    tracks is background alone). A track is coloured by its position in ``tracks``, posed with
+    its released shape ``shapes[track_id]``; records of tracks not in ``tracks`` are skipped.
+    Returns the frames written; ``progress`` is called once per frame.
+    """
     faces = body.faces.numpy()
-    palette = spec.config.palette
+    palette = config.palette
     regions = body.vertex_regions()
-    colour = {t.track_id: region_colours(palette[i % len(palette)], regions, spec.config.region_tints) for i, t in enumerate(tracks)}
-    shapes = clip_released_shapes(spec, "render", tracks)
+    colour = {t.track_id: region_colours(palette[i % len(palette)], regions, config.region_tints) for i, t in enumerate(tracks)}
     phenotype = {t.track_id: shapes[t.track_id].phenotype for t in tracks}
     # Pose each track's records with its released shape (the fit's own records when not
     # generalised), then render frame by frame.
     per_track: dict[int, list] = {}
     for record in frames:
-        per_track.setdefault(record.track_id, []).append(record)
+        if record.track_id in colour:
+            per_track.setdefault(record.track_id, []).append(record)
     posed = sorted(
         (r for track_id, records in per_track.items() for r in released_frames(body, shapes[track_id], records)),
         key=lambda r: (r.frame, r.track_id),
     )
     by_frame = {f: list(group) for f, group in groupby(posed, key=lambda r: r.frame)}
-    with MeshRenderer(camera, spec.config) as renderer, H264Writer(folder / VIDEO_FILE, clip.width, clip.height, clip.fps, crf=spec.config.crf, preset=spec.config.preset) as writer:
+    with MeshRenderer(camera, config) as renderer, H264Writer(path, clip.width, clip.height, clip.fps, crf=config.crf, preset=config.preset) as writer:
         for index in range(clip.n_frames):
-            records = by_frame.get(index, [])
             meshes = []
-            for record in records:
+            for record in by_frame.get(index, []):
                 verts = posed_vertices(body, phenotype[record.track_id], [record])[0]
                 meshes.append((verts, faces, colour[record.track_id]))
             writer.write(renderer.render(meshes))
             progress(1)
-    return {"frames": clip.n_frames, "tracks": len(tracks)}
+    return clip.n_frames
+
+
+def run(spec, folder: Path, progress) -> dict:
+    clip = load_clip(spec.input_dir("ingest"))
+    camera, tracks, frames = load_fit(spec.input_dir("fit"))
+    shapes = clip_released_shapes(spec, "render", tracks)
+    body = build_body(spec.pipeline.fit)
+    n_frames = render_mesh_video(folder / VIDEO_FILE, clip, camera, tracks, frames, shapes, body, spec.config, progress)
+    return {"frames": n_frames, "tracks": len(tracks)}
