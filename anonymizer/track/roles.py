@@ -14,6 +14,9 @@ track that is a confirmed, consented child (:func:`releasable`).
 ``consent``    ``yes``/``no`` (``true``/``false``, ``1``/``0``): consent to release
 =============  ===========================================================================
 
+Missing consent means no consent. A roster that lacks the ``consent``, ``age_months`` or
+``height_cm`` column altogether, or lists no subject, is read with a warning naming what it lacks.
+
 **Override** (one per clip, ``<overrides_dir>/<clip_id>.toml``, written by the steward after
 looking at the tracks; :func:`override_template` drafts one)::
 
@@ -42,24 +45,33 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
 from anonymizer.core.errors import InputError
 from anonymizer.core.records import Role, RoleBasis, TrackRole
 from anonymizer.track.config import RolesConfig
 
+logger = logging.getLogger(__name__)
+
 _TRUE = {"yes", "y", "true", "1"}
 _FALSE = {"no", "n", "false", "0", ""}
 ROSTER_COLUMNS = ("label", "role", "age_months", "sex", "height_cm", "consent")
+# Optional columns whose absence from a whole roster is almost always a mistake, and what it costs.
+_MISSING_COLUMN_COST = {
+    "consent": "no subject has consented, so nobody is released",
+    "age_months": "no age prior and no matching by age",
+    "height_cm": "no measured-height prior and no matching by height",
+}
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class RosterSubject(_Frozen):
@@ -91,6 +103,13 @@ class TrackOverride(_Frozen):
 class ClipOverrides(_Frozen):
     clip: str | None = None
     track: list[TrackOverride] = Field(default_factory=list)
+    # The file it was read from, for messages only: private attributes join neither the dump
+    # nor the fit's key, so moving the steward's folder refits nothing.
+    _file: Path | None = PrivateAttr(None)
+
+    @property
+    def file(self) -> Path | None:
+        return self._file
 
 
 @dataclass(frozen=True)
@@ -165,6 +184,7 @@ def load_roster(path: str | Path) -> Roster:
         if not isinstance(rows, list) or set(data) - {"subject"}:
             raise InputError(path, "a TOML roster holds only [[subject]] tables")
         where = [f"subject[{i}]." for i in range(len(rows))]
+        columns = {k for row in rows if isinstance(row, dict) for k in row}
     else:
         reader = csv.DictReader(io.StringIO(text))
         header = [h.strip() for h in (reader.fieldnames or [])]
@@ -173,6 +193,7 @@ def load_roster(path: str | Path) -> Roster:
             raise InputError(path, f"the header must name label and role and only {', '.join(ROSTER_COLUMNS)}" + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
         rows = list(reader)
         where = [f"row {i + 2} " for i in range(len(rows))]
+        columns = set(header)
     subjects = []
     for prefix, row in zip(where, rows):
         if not isinstance(row, dict):
@@ -186,7 +207,20 @@ def load_roster(path: str | Path) -> Roster:
     problems.extend(f"label {label!r} appears more than once" for label in sorted({l for l in labels if labels.count(l) > 1}))
     if problems:
         raise InputError(path, "; ".join(problems))
+    _warn_what_is_missing(path, columns, subjects)
     return Roster(subjects=subjects)
+
+
+def _warn_what_is_missing(path: Path, columns: set[str], subjects: list[RosterSubject]) -> None:
+    if not subjects:
+        logger.warning("%s: the roster lists no subject: no track can be named as a roster subject, so nobody is released", path)
+        return
+    missing = [c for c in _MISSING_COLUMN_COST if c not in columns]
+    if missing:
+        logger.warning(
+            "%s: the roster has no %s column%s: %s", path, ", ".join(missing), "s" if len(missing) > 1 else "",
+            "; ".join(_MISSING_COLUMN_COST[c] for c in missing),
+        )
 
 
 def overrides_path(overrides_dir: Path, clip_id: str) -> Path:
@@ -221,6 +255,7 @@ def load_overrides(path: str | Path, clip_id: str | None = None) -> ClipOverride
             problems.append(f"track[{index}]: give exactly one of subject and role")
     if problems:
         raise InputError(path, "; ".join(problems))
+    overrides._file = path
     return overrides
 
 
@@ -258,7 +293,7 @@ def assign_roles(
 
     Raises:
         InputError: the override names a track the clip lacks or a label the roster lacks
-            (``overrides_file`` is the file named in the message).
+            (the message names the file ``overrides`` was read from, else ``overrides_file``).
     """
     by_track = {e.track_id: e for e in evidence}
     decided: dict[int, RoleDecision] = {}
@@ -281,7 +316,7 @@ def assign_roles(
             label,
         )
     if problems:
-        raise InputError(overrides_file or "override file", "; ".join(problems))
+        raise InputError((overrides.file if overrides else None) or overrides_file or "override file", "; ".join(problems))
     if roster is not None:
         open_tracks = [e for e in evidence if e.track_id not in decided]
         taken = {d.label for d in decided.values() if d.label}
