@@ -280,7 +280,7 @@ def _probe_image(path: Path) -> SourceProbe:
 def _probe_folder(folder: Path, config: IngestConfig) -> SourceProbe:
     images = _folder_images(folder)
     if not images:
-        raise InputError(folder, "folder holds no images (" + ", ".join(sorted(IMAGE_SUFFIXES)) + ")")
+        raise InputError(folder, "folder holds no images (" + ", ".join(sorted(IMAGE_SUFFIXES)) + ")" + _dead_links(folder))
     sensitive = _path_strings(folder) | _mtime_strings(folder)
     pairs = []
     size: tuple[int, int] | None = None
@@ -333,6 +333,19 @@ def _folder_images(folder: Path) -> list[Path]:
     if ignored:
         logger.info("ignoring %d entries of an image folder that are not images", ignored)
     return sorted(images, key=lambda p: (_natural_key(p.name), p.name))
+
+
+def _dead_links(folder: Path) -> str:
+    """Why a folder's image-named entries are not images, when they are links that loop or
+    lead nowhere: otherwise "no images" would hide that every frame is there by name."""
+    try:
+        dead = sorted(p.name for p in folder.iterdir() if p.is_symlink() and not p.exists())
+    except OSError:
+        return ""
+    if not dead:
+        return ""
+    shown = ", ".join(dead[:3]) + (f" and {len(dead) - 3} more" if len(dead) > 3 else "")
+    return f"; {len(dead)} symbolic link(s) in it loop or lead nowhere ({shown})"
 
 
 def _natural_key(name: str) -> tuple:

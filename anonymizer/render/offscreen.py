@@ -373,7 +373,9 @@ class SceneRenderer:
             self._scene.remove_node(node)
         self._dynamic = [self._scene.add(self._to_pyrender(mesh)) for mesh in meshes]
         color, depth = self._renderer.render(self._scene)
-        return RenderedFrame(color=np.ascontiguousarray(color), depth=np.ascontiguousarray(depth))
+        # Copies: pyrender returns flipped views of its read-only buffer, which ascontiguousarray
+        # leaves as they are when the frame is one row high (a 1x1 video).
+        return RenderedFrame(color=np.array(color), depth=np.array(depth))
 
     def close(self) -> None:
         """Free the GL context (idempotent)."""
