@@ -13,6 +13,10 @@ says no more about the action than an unrelated clip, 1 when it says as much as 
 said twice. Per action, a floor pair counts for both its actions. A failed call is recorded
 against its clip; the result is complete only when every description and score was obtained
 and every scenario has scores.
+
+Descriptions of originals are text derived from source pixels (clothing, hair, the room), and so
+is a judge's rationale about them: their cache entries are marked private, and only the mesh
+videos' descriptions may be cached beside the outputs.
 """
 
 from __future__ import annotations
@@ -156,7 +160,8 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
         clip = clips[index]
         frames = clip.original_frames if kind == "original" else clip.mesh_frames
         try:
-            return task, describer.describe(frames, config.describer_prompt, repeat=repeat)
+            # Only a mesh video shows no source pixel: what is said of an original stays private.
+            return task, describer.describe(frames, config.describer_prompt, repeat=repeat, private=kind == "original")
         except AdapterError as exc:
             failures.append(CallFailure(clip_id=clip.clip_id, what=f"describe {kind}" + (f" (repeat {repeat})" if repeat else ""), problem=exc.problem))
             logger.warning("clip %s: describing the %s failed: %s", clip.clip_id, kind, exc)
@@ -186,7 +191,8 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
         if first is None or second is None:
             return job, None  # the description's failure is already recorded
         try:
-            return job, judge.judge(first, second, config.judge_prompt).similarity_pct
+            # Every pair holds an original's description, and a rationale may repeat it.
+            return job, judge.judge(first, second, config.judge_prompt, private=True).similarity_pct
         except AdapterError as exc:
             where = clips[i].clip_id
             failures.append(CallFailure(clip_id=where, what=f"judge {scenario.value}", problem=exc.problem))

@@ -20,7 +20,9 @@ def audit_command(
     pipeline: Path = typer.Argument(..., help="pipeline TOML file (its [audit] section holds adapters, prompts and gates)"),
     labels: Path = typer.Option(..., "--labels", "-l", help="steward's CSV: source,action,person[,track] (kept private)"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder of the run (reused; missing stages are run)"),
-    private_dir: Path = typer.Option(..., "--private-dir", help="steward-only folder, outside --out"),
+    private_dir: Path = typer.Option(
+        ..., "--private-dir", help="steward-only folder, outside --out: the pseudonym map, and what the model said about the originals"
+    ),
     key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
     describer: Optional[str] = typer.Option(None, "--describer", help="override [audit.action.describer].adapter, e.g. fake-motion"),
     judge: Optional[str] = typer.Option(None, "--judge", help="override [audit.action.judge].adapter, e.g. embedding-minilm"),

@@ -45,6 +45,12 @@ class AdapterConfig(_Frozen):
     max_concurrency: int = Field(2, ge=1, description="calls in flight at once")
     temperature: float | None = Field(None, ge=0, le=2, description="sampling temperature (None: the model's default)")
     max_tokens: int = Field(800, ge=16, description="longest answer, tokens")
+    max_answer_bytes: int = Field(
+        64 * 1024,
+        ge=1024,
+        description="longest answer accepted, bytes of UTF-8 text; a longer one is refused (an HTTP adapter stops "
+        "reading the body once it cannot hold a shorter one), and the call fails",
+    )
 
 
 class ActionConfig(_Frozen):
@@ -61,6 +67,10 @@ class ActionConfig(_Frozen):
     repeats: int = Field(2, ge=2, le=10, description="descriptions of each original (their agreement is the ceiling)")
     bootstrap_samples: int = Field(2000, ge=100, description="resamples for the 95 % intervals")
     seed: int = 0
+    cache_max_entries: int = Field(20_000, ge=1, description="responses each audit cache keeps; the least recently used go first")
+    cache_max_bytes: int = Field(
+        64 * 2**20, ge=2**20, description="bytes each audit cache keeps on disk; the least recently used responses go first"
+    )
 
 
 class PixelLeakConfig(_Frozen):

@@ -184,21 +184,34 @@ def measure_reidentification(
     )
 
 
-def reliable_adapters(config, cache_dir: Path | None, describer=None, judge=None) -> tuple[ReliableDescriber, ReliableJudge]:
-    """The configured (or given) describer and judge behind the response cache, retries and limits."""
+def reliable_adapters(
+    config, cache_dir: Path | None, describer=None, judge=None, private_cache_dir: Path | None = None
+) -> tuple[ReliableDescriber, ReliableJudge]:
+    """The configured (or given) describer and judge behind the response caches, retries and limits.
+
+    ``cache_dir`` keeps what may lie beside the outputs (descriptions of mesh videos);
+    ``private_cache_dir`` what was said about the originals (None: no cache for it).
+    """
     action = config.audit.action
-    cache = ResponseCache(cache_dir)
+
+    def cache(folder: Path | None) -> ResponseCache:
+        return ResponseCache(folder, max_entries=action.cache_max_entries, max_bytes=action.cache_max_bytes)
+
+    public, private = cache(cache_dir), cache(private_cache_dir)
     describer = describer if describer is not None else load_describer(action.describer)
     judge = judge if judge is not None else load_judge(action.judge)
     if not isinstance(describer, ReliableDescriber):
         describer = ReliableDescriber(
             describer,
             CallPolicy.from_config(action.describer),
-            cache,
+            public,
             settings={"frames": action.frames_per_clip, "max_side": action.frame_max_side_px, "temperature": action.describer.temperature},
+            private_cache=private,
         )
     if not isinstance(judge, ReliableJudge):
-        judge = ReliableJudge(judge, CallPolicy.from_config(action.judge), cache, settings={"temperature": action.judge.temperature})
+        judge = ReliableJudge(
+            judge, CallPolicy.from_config(action.judge), public, settings={"temperature": action.judge.temperature}, private_cache=private
+        )
     return describer, judge
 
 
@@ -221,6 +234,7 @@ def run_audit(
     progress=None,
     executor=None,
     cache_dir: Path | None = None,
+    private_cache_dir: Path | None = None,
     fit_cues=None,
 ) -> AuditOutcome:
     """Run (or reuse) the pipeline over the labelled sources and write the full audit report.
@@ -232,7 +246,9 @@ def run_audit(
             put behind the response cache, retries and limits of the config.
         body: the body model for the kinematic cost of mitigation (built from ``config.fit``
             when None, as the render and package stages build theirs: anny or SMPL-A).
-        cache_dir: the response cache (default ``<out>/work/audit-cache``).
+        cache_dir: the response cache of the mesh videos' descriptions (default ``<out>/work/audit-cache``).
+        private_cache_dir: the response cache of what was said about the originals, text derived
+            from source pixels (default ``<private_dir>/audit-cache``, never in the output tree).
     """
     from anonymizer.core.artifacts import StageStore, write_json_atomic
     from anonymizer.core.records import Camera, TrackedFrame, read_jsonl
@@ -321,7 +337,13 @@ def run_audit(
         thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
         labelled[track.subject_id] = (clip_id, label.action)
 
-    describer, judge = reliable_adapters(config, Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR, describer, judge)
+    describer, judge = reliable_adapters(
+        config,
+        Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
+        describer,
+        judge,
+        private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
+    )
     action = measure_action_preservation(action_clips, describer, judge, action_config) if action_clips else None
 
     reid = None

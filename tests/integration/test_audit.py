@@ -107,6 +107,15 @@ def test_a_rerun_costs_no_model_call(audited):
     assert len(list(cache.rglob("*.json"))) > 0
 
 
+def test_only_mesh_descriptions_are_cached_beside_the_outputs(audited):
+    public = [json.loads(p.read_text()) for p in (audited["out"] / "work" / "audit-cache").rglob("*.json")]
+    private = [json.loads(p.read_text()) for p in (audited["private"] / "audit-cache").rglob("*.json")]
+    assert len(public) == len(CLIPS) and all(set(e) == {"text"} for e in public)  # one per mesh video
+    repeats = audited["config"].audit.action.repeats
+    assert sum(set(e) == {"text"} for e in private) == repeats * len(CLIPS)  # the originals'
+    assert any("similarity_pct" in e for e in private)  # and every judgement
+
+
 def test_reports_hold_no_source_name_path_person_label_or_secret(audited):
     out = audited["outcome"]
     for path in (out.json_path, out.html_path):

@@ -5,6 +5,7 @@ Importing this package loads no model client; each adapter imports its client wh
 
 from anonymizer.audit.adapters.base import (
     AdapterError,
+    AnswerTooLargeError,
     Describer,
     JpegFrame,
     Judge,
@@ -18,6 +19,7 @@ from anonymizer.audit.adapters.registry import DESCRIBER_GROUP, JUDGE_GROUP, ava
 
 __all__ = [
     "AdapterError",
+    "AnswerTooLargeError",
     "CallPolicy",
     "DESCRIBER_GROUP",
     "Describer",

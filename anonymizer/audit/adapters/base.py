@@ -65,6 +65,19 @@ class TransientAdapterError(AdapterError):
     """A model call failed in a way a retry may fix (timeout, connection, 429, 5xx)."""
 
 
+class AnswerTooLargeError(AdapterError):
+    """An answer passed the configured size (``max_answer_bytes``); it is refused, not truncated:
+    a cut description or judgement would be scored as if it were whole."""
+
+
+def check_answer_size(adapter: str, text: str, max_answer_bytes: int) -> str:
+    """``text`` itself, or :class:`AnswerTooLargeError` when its UTF-8 form is longer than the cap."""
+    size = len(text.encode("utf-8"))
+    if size > max_answer_bytes:
+        raise AnswerTooLargeError(adapter, f"the answer holds {size} bytes of text, more than max_answer_bytes = {max_answer_bytes}")
+    return text
+
+
 def is_loopback(base_url: str | None) -> bool:
     """True when ``base_url`` names this machine (127.0.0.0/8, ::1, localhost)."""
     if not base_url:

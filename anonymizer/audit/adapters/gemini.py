@@ -8,9 +8,12 @@ local proxy). The client's own retries are off; :mod:`anonymizer.audit.adapters.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from typing import Sequence
+
+import pydantic
 
 from anonymizer.audit.adapters.base import (
     JUDGE_ANSWER_FORMAT,
@@ -18,11 +21,13 @@ from anonymizer.audit.adapters.base import (
     JpegFrame,
     Judgement,
     TransientAdapterError,
+    check_answer_size,
     is_loopback,
     judge_request,
     parse_judgement,
     require_local_or_allowed,
 )
+from anonymizer.audit.adapters.http import capped_client
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +66,7 @@ class _Gemini:
             base_url=config.base_url,
             timeout=int(config.timeout_s * 1000),  # milliseconds
             retry_options=types.HttpRetryOptions(attempts=1),
+            httpx_client=capped_client(self.name, config.timeout_s, config.max_answer_bytes),
         )
         self._client = genai.Client(api_key=key, http_options=http_options)
         self._transport = _transport_errors()
@@ -80,10 +86,15 @@ class _Gemini:
             raise AdapterError(self.name, f"request refused (HTTP {exc.code})") from exc
         except self._transport as exc:
             raise TransientAdapterError(self.name, f"transport failure ({type(exc).__name__})") from exc
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            # A cut-off or garbled body; a server that does this once may answer well the next time.
+            raise TransientAdapterError(self.name, f"the answer is not valid JSON ({type(exc).__name__})") from exc
+        except pydantic.ValidationError as exc:
+            raise AdapterError(self.name, f"the answer does not have the shape of a response ({exc.error_count()} problem(s))") from exc
         text = response.text
-        if not text:
+        if not isinstance(text, str) or not text:
             raise AdapterError(self.name, "the response holds no text")
-        return text
+        return check_answer_size(self.name, text, self.config.max_answer_bytes)
 
 
 class GeminiDescriber(_Gemini):

@@ -9,6 +9,7 @@ off: :mod:`anonymizer.audit.adapters.calls` retries, so every attempt is counted
 from __future__ import annotations
 
 import base64
+import json
 import logging
 import os
 from typing import Sequence
@@ -19,11 +20,13 @@ from anonymizer.audit.adapters.base import (
     JpegFrame,
     Judgement,
     TransientAdapterError,
+    check_answer_size,
     is_loopback,
     judge_request,
     parse_judgement,
     require_local_or_allowed,
 )
+from anonymizer.audit.adapters.http import capped_client
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +49,13 @@ class _OpenAIChat:
         import openai
 
         self._openai = openai
-        self._client = openai.OpenAI(base_url=config.base_url, api_key=key or _LOCAL_KEY, timeout=config.timeout_s, max_retries=0)
+        self._client = openai.OpenAI(
+            base_url=config.base_url,
+            api_key=key or _LOCAL_KEY,
+            timeout=config.timeout_s,
+            max_retries=0,
+            http_client=capped_client(self.name, config.timeout_s, config.max_answer_bytes),
+        )
 
     def _complete(self, messages: list[dict]) -> str:
         openai = self._openai
@@ -67,9 +76,21 @@ class _OpenAIChat:
             raise AdapterError(self.name, f"request refused (HTTP {exc.status_code})") from exc
         except openai.OpenAIError as exc:
             raise AdapterError(self.name, f"{type(exc).__name__}: {exc}") from exc
-        if not response.choices or not response.choices[0].message.content:
-            raise AdapterError(self.name, "the response holds no message")
-        return response.choices[0].message.content
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            # A cut-off or garbled body; a server that does this once may answer well the next time.
+            raise TransientAdapterError(self.name, f"the answer is not valid JSON ({type(exc).__name__})") from exc
+        return check_answer_size(self.name, _message_text(self.name, response), self.config.max_answer_bytes)
+
+
+def _message_text(adapter: str, response) -> str:
+    """The first choice's text. The client builds its response objects without validating them,
+    so a server's JSON of the wrong shape surfaces here, as any type in any field."""
+    choices = getattr(response, "choices", None)
+    message = getattr(choices[0], "message", None) if isinstance(choices, list) and choices else None
+    content = getattr(message, "content", None)
+    if not isinstance(content, str) or not content:
+        raise AdapterError(adapter, "the response holds no message")
+    return content
 
 
 class OpenAIChatDescriber(_OpenAIChat):
