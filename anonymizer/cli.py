@@ -1,7 +1,8 @@
 """Command line: ``anonymizer run | demo | verify | schemas``.
 
 This is the edge of the library: logging, progress bars and exit codes live here, never in the
-stages. Every :class:`AnonymizerError` becomes one clear line and a non-zero exit.
+stages. Every :class:`AnonymizerError` becomes one clear line and a non-zero exit; Ctrl-C says
+what was kept and exits 130.
 """
 
 from __future__ import annotations
@@ -78,6 +79,28 @@ def _fail(exc: AnonymizerError) -> None:
     raise typer.Exit(2)
 
 
+def _interrupted(out: Path) -> None:
+    """Ctrl-C during a run: what is kept and how to go on, then the shell's exit status for SIGINT."""
+    from anonymizer.pipeline.config import STAGE_ORDER
+    from anonymizer.pipeline.runner import WORK_DIR
+
+    work = out / WORK_DIR
+    # A sealed output has its manifest; an interrupted unit left only a .incomplete folder.
+    kept: dict[str, int] = {}
+    for manifest in sorted(work.glob("*/*/manifest.json")) if work.is_dir() else []:
+        stage = manifest.parent.parent.name
+        kept[stage] = kept.get(stage, 0) + 1
+    order = [s.value for s in STAGE_ORDER]
+    stages = sorted(kept, key=lambda stage: (order.index(stage) if stage in order else len(order), stage))
+    per_stage = f" ({', '.join(f'{stage} {kept[stage]}' for stage in stages)})" if kept else ""
+    console.print(
+        f"[bold red]interrupted:[/] {sum(kept.values())} finished stage output(s){per_stage} kept under {work}. "
+        "Run the same command again to resume: finished outputs are reused, the rest is redone.",
+        soft_wrap=True,
+    )
+    raise typer.Exit(130)
+
+
 def _print_run(result) -> None:
     for stage, stats in result.stages.items():
         console.print(f"  {stage:<10} ran {stats.ran}, cached {stats.cached}, failed {stats.failed}")
@@ -94,6 +117,8 @@ def _print_run(result) -> None:
             f"  privacy: {privacy.scanned_files} files scanned, {len(privacy.findings)} finding(s), "
             f"{privacy.audio_streams_in_outputs} audio stream(s) -> {'pass' if privacy.passed else 'FAIL'}"
         )
+    for notice in result.notices:
+        console.print(f"  {notice.text}", soft_wrap=True)
     if result.failures:
         console.print(f"[bold red]{len(result.failures)} input(s) failed:[/]")
         for failure in result.failures:
@@ -148,6 +173,8 @@ def run(
             result = run_pipeline(config, input, out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:
         _fail(exc)
+    except KeyboardInterrupt:
+        _interrupted(out)
     _print_run(result)
     console.print(f"release: {result.release_dir}\nreport:  {result.report_path}")
     if result.failures:
@@ -174,6 +201,8 @@ def demo(
             outcome = run_demo(out, private_dir, action=action, seconds=seconds, width=width, height=height, pipeline_path=pipeline, progress=progress)
     except AnonymizerError as exc:
         _fail(exc)
+    except KeyboardInterrupt:
+        _interrupted(out)
     _print_run(outcome.result)
     acc = outcome.accuracy
     if not acc:

@@ -4,7 +4,9 @@ For each clip, stage N's key hashes stage N's name, code version and config with
 stage N-1 (the clip's pseudonym for ingest). A unit whose key already has a complete output is
 skipped, so a rerun does no work, a changed config reruns that stage and the ones after it, and a
 killed run resumes where it stopped. A failing input is reported and skipped by later stages;
-the other inputs still finish.
+the other inputs still finish. An input in which nobody is found is no failure: it is reported as
+a :class:`Notice`. Inputs of the same content are processed once, and each is reported. One run at
+a time holds an output folder (:mod:`anonymizer.pipeline.lock`).
 
 Between the fit and the render, one run-level step fixes the shape every track is released with
 (:mod:`anonymizer.audit.mitigation`): ``work/shapes/<key>/`` hashes ``[audit.reid]`` and every
@@ -32,6 +34,7 @@ from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
 from anonymizer.package.assemble import assemble_release
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
+from anonymizer.pipeline.lock import output_lock
 from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_code_version
 from anonymizer.package.signing import release_signing_key
 
@@ -87,6 +90,14 @@ class Failure:
 
 
 @dataclass
+class Notice:
+    """A normal outcome worth a line of its own (nobody found, an input given twice)."""
+
+    source: str  # shown on the steward's terminal only
+    text: str  # the whole sentence, naming the source
+
+
+@dataclass
 class RunResult:
     out_dir: Path
     clips: dict[str, str] = field(default_factory=dict)  # clip id -> source (memory only)
@@ -94,6 +105,7 @@ class RunResult:
     keys: dict[str, dict[str, str]] = field(default_factory=dict)  # clip -> stage -> key
     shapes_key: str | None = None  # the run-level released-shapes output (work/shapes/<key>)
     failures: list[Failure] = field(default_factory=list)
+    notices: list[Notice] = field(default_factory=list)
     report: RunReport | None = None
 
     @property
@@ -139,16 +151,25 @@ def run_pipeline(
     ``fit_cues`` are what the fit knows beyond pixels (a calibrated camera, the roster and a
     clip's override file), for every clip, per clip id, or from a function of the clip id; their
     content joins the fit's key, so an edited roster or override refits.
+
+    Raises:
+        OutputInUse: another run holds ``out_dir``.
     """
     out_dir = Path(out_dir)
     private_dir = Path(private_dir)
     ensure_outside(private_dir, out_dir)
+    with output_lock(out_dir):
+        return _run_locked(config, inputs, out_dir, private_dir, secret, progress, executor, fit_cues)
+
+
+def _run_locked(config, inputs, out_dir: Path, private_dir: Path, secret: bytes, progress, executor, fit_cues) -> RunResult:
     progress = progress or NullProgress()
     executor = executor or make_executor(config)
     store = StageStore(out_dir / WORK_DIR)
     result = RunResult(out_dir=out_dir)
 
     sources: dict[str, Path] = {}
+    duplicates: dict[str, list[Path]] = {}  # clip id -> the later inputs of the same content
     for raw in inputs:
         path = Path(raw)
         try:
@@ -162,7 +183,7 @@ def run_pipeline(
             result.failures.append(Failure(str(path), "ingest", f"cannot read ({exc.strerror})"))
             continue
         if clip_id in sources:
-            logger.info("%s has the same content as %s; processed once", path, sources[clip_id])
+            duplicates.setdefault(clip_id, []).append(path)
             continue
         sources[clip_id] = path
     result.clips = {c: str(p) for c, p in sources.items()}
@@ -227,22 +248,78 @@ def run_pipeline(
                     continue
                 stats.failed += 1
                 failed.add(spec.clip_id)
-                problem = error.problem if isinstance(error, (InputError,)) else str(error)
-                if not isinstance(error, AnonymizerError):
-                    problem = f"{type(error).__name__}: {error}"
-                result.failures.append(Failure(str(sources[spec.clip_id]), stage.value, problem))
+                result.failures.append(Failure(str(sources[spec.clip_id]), stage.value, _problem(error, sources[spec.clip_id])))
         progress.finish(stage.value)
         stats.seconds = time.perf_counter() - started if specs else 0.0
         stats.frames = frames_total
         result.stages[stage.value] = stats
         live = [c for c in live if c not in failed]
         previous = {c: result.keys[c][stage.value] for c in live}
+        if stage == StageName.FIT:
+            result.notices.extend(_nobody_fitted(store, result, live, sources))
 
+    _report_duplicates(config, result, sources, duplicates)
     _update_private_map(private_dir, store, result, live, fit_cues)
     assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret))
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
     result.report = _write_report(config, store, result, live, tokens, secret)
     return result
+
+
+def _problem(error: BaseException, source: Path) -> str:
+    """The failure of a unit as one line: its problem, and the file at fault when that is not
+    the input itself (a steward's override or roster)."""
+    if isinstance(error, InputError):
+        return error.problem if Path(error.file) == source else str(error)
+    if isinstance(error, AnonymizerError):
+        return str(error)
+    return f"{type(error).__name__}: {error}"
+
+
+def _nobody_fitted(store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path]) -> list[Notice]:
+    """A notice for each live clip whose fit holds no track: nobody found, or nobody fittable."""
+    from anonymizer.fit.stage import load_fit
+
+    notices = []
+    for clip_id in live:
+        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
+        if tracks:
+            continue
+        manifest = store.load("track", result.keys[clip_id]["track"])
+        tracked = int(manifest.summary.get("tracks", 0)) if manifest is not None else 0
+        source = str(sources[clip_id])
+        if tracked:
+            text = f"no person fitted in {source}: {tracked} track(s), each too short or with too few visible keypoints"
+        else:
+            text = f"no person found in {source}"
+        notices.append(Notice(source, text))
+    return notices
+
+
+def _report_duplicates(config: PipelineConfig, result: RunResult, sources: dict[str, Path], duplicates: dict[str, list[Path]]) -> None:
+    """Give every input that repeats an earlier one's content the outcome of that one, named.
+
+    Where the first failed its ingest, each repeat is probed itself: what stops a source there
+    (links that loop, an empty folder) belongs to its path, not to the content both share.
+    """
+    from anonymizer.ingest.source import probe_source
+
+    for clip_id, repeats in duplicates.items():
+        first = str(sources[clip_id])
+        failures = [f for f in result.failures if f.source == first]
+        notices = [n for n in result.notices if n.source == first]
+        for path in repeats:
+            same = f"same content as {first}"
+            if any(f.stage == StageName.INGEST.value for f in failures):
+                try:
+                    probe_source(path, config.ingest)
+                except InputError as exc:
+                    result.failures.append(Failure(str(path), StageName.INGEST.value, _problem(exc, path)))
+                    continue
+            result.failures.extend(Failure(str(path), f.stage, f"{f.problem} ({same})") for f in failures)
+            result.notices.extend(Notice(str(path), f"{path}: {same}, processed once: {n.text}") for n in notices)
+            if not failures and not notices:
+                result.notices.append(Notice(str(path), f"{path}: {same}, processed once"))
 
 
 def _release_shapes(
