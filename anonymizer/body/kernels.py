@@ -94,13 +94,17 @@ def regressed_lbs(
     the per-frame work is (K x J) instead of (S x J). Exact, not an approximation.
 
     Args:
-        rest_points: (1, S, 3) rest positions, metres.
+        rest_points: (1 or B, S, 3) rest positions, metres: one rest shape for every frame, or
+            one per frame (several subjects posed in one batch).
         weights: (S, J) dense skinning weights.
         regressor: (K, S) keypoint regressor over the same S vertices.
         bone_transforms: (B, J, 4, 4) skinning transforms.
     Returns:
         (B, K, 3) posed keypoints.
     """
-    hom = torch.cat([rest_points[0], torch.ones_like(rest_points[0, :, :1])], dim=-1)  # (S, 4)
-    moments = torch.einsum("ksc,sj->kjc", regressor[:, :, None] * hom[None], weights)  # (K, J, 4)
-    return torch.einsum("bjrc,kjc->bkr", bone_transforms[:, :, :3, :], moments)
+    hom = torch.cat([rest_points, torch.ones_like(rest_points[..., :1])], dim=-1)  # (1 or B, S, 4)
+    if hom.shape[0] == 1:
+        moments = torch.einsum("ksc,sj->kjc", regressor[:, :, None] * hom[0][None], weights)  # (K, J, 4)
+        return torch.einsum("bjrc,kjc->bkr", bone_transforms[:, :, :3, :], moments)
+    moments = torch.einsum("ks,bsc,sj->bkjc", regressor, hom, weights)  # (B, K, J, 4)
+    return torch.einsum("bjrc,bkjc->bkr", bone_transforms[:, :, :3, :], moments)

@@ -133,3 +133,25 @@ def test_kernels_cuda_match_cpu():
     cuda = articulate(*(t.cuda() for t in (points, rest_joints, rotmats)), parents, weights.cuda(), posedirs.cuda())
     for a, b in zip(cpu, cuda):
         assert torch.allclose(a, b.cpu(), atol=1e-12)
+
+
+def test_regressed_keypoints_of_several_rest_shapes_in_one_batch():
+    """One rest shape per frame (several subjects in one batch) poses each frame with its own
+    shape: the first row's shape once served every frame."""
+    from anonymizer.body.kernels import dense_lbs, regressed_lbs
+
+    torch.manual_seed(0)
+    s, j, k, b = 12, 4, 3, 5
+    rest = torch.randn(b, s, 3, dtype=torch.float64)
+    weights = torch.rand(s, j, dtype=torch.float64)
+    weights = weights / weights.sum(1, keepdim=True)
+    regressor = torch.rand(k, s, dtype=torch.float64)
+    regressor = regressor / regressor.sum(1, keepdim=True)
+    transforms = torch.eye(4, dtype=torch.float64).repeat(b, j, 1, 1)
+    transforms[..., :3, 3] = torch.randn(b, j, 3, dtype=torch.float64)
+    batched = regressed_lbs(rest, weights, regressor, transforms)
+    for i in range(b):
+        one = regressed_lbs(rest[i : i + 1], weights, regressor, transforms[i : i + 1])
+        skinned = torch.einsum("ks,bsd->bkd", regressor, dense_lbs(rest[i : i + 1], weights, transforms[i : i + 1]))
+        torch.testing.assert_close(batched[i : i + 1], one)
+        torch.testing.assert_close(batched[i : i + 1], skinned)
