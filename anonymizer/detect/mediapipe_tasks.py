@@ -15,7 +15,9 @@ merged overlapping people; the project's tracker links frames instead) on severa
 each frame: crops around the people of the previous frame, the whole frame, and tiles; see
 :class:`~anonymizer.detect.config.MediaPipeConfig`. A pose whose landmarks reach a crop's inner
 edge may be cut by it, so it is kept only when no other region sees that person whole; repeats
-are recognised by OKS.
+are recognised by OKS, and by a face where a kept person's face is. A follow crop shows only the
+followed person's surroundings and takes only a pose closer to theirs than to anyone else's, so
+that one person's face is never joined to another's legs (see :meth:`MediaPipePoseDetector._search`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from anonymizer.detect.base import DetectorBase, check_frame
 from anonymizer.detect.config import MediaPipeConfig
 from anonymizer.detect.layouts import Layout, keypoint_box, map_keypoints, person_from_points
 from anonymizer.detect.native_output import native_stderr_to_log
-from anonymizer.detect.similarity import box_iou, mirrored, oks
+from anonymizer.detect.similarity import box_cover, box_iou, face_distance, mirrored, oks
 
 logger = logging.getLogger(__name__)
 
@@ -62,10 +64,22 @@ MASK_VALUE = 128
 # A pose found in a follow crop is taken for the followed person only when this alike.
 FOLLOW_MIN_IOU = 0.4
 FOLLOW_MAX_GROWTH = 1.25
+# A follow crop shows only the followed person's previous box grown by this share of its height
+# on every side (a child walking at 1 m/s, 3 m away, moves about 0.03 heights a frame).
+FOLLOW_KEEP_MARGIN = 0.12
 # A left-right swapped repeat is a duplicate only in much the same box and when, swapped back,
 # it lies on the kept pose almost exactly.
 MIRROR_SAME_BOX_IOU = 0.6
 MIRROR_MIN_OKS = 0.85
+# Frames the whole-frame and tile passes run every frame after someone followed was lost: a child
+# crossing behind another at a walk is hidden and coming out again for about half a second.
+SEARCH_AFTER_LOSS_FRAMES = 12
+# Extra runs over one whole-frame or tile region, each after what the last run found is painted out.
+REGION_REPEATS = 2
+# A pose lying this much inside a kept person's box, its face within this share of their height of
+# theirs, is them again.
+GHOST_MIN_COVER = 0.8
+SAME_FACE = 0.15
 # Landmarks at least this likely to be in frame (presence) span a person's box.
 BOX_MIN_PRESENCE = 0.5
 
@@ -161,6 +175,18 @@ def _like(box, previous) -> bool:
     return bool(iou >= FOLLOW_MIN_IOU and 1 / FOLLOW_MAX_GROWTH <= growth <= FOLLOW_MAX_GROWTH)
 
 
+def _keep_only(image: np.ndarray, box, origin: tuple[int, int], margin: float) -> np.ndarray:
+    """A copy of ``image`` (a crop whose top-left corner is ``origin`` in frame pixels) painted
+    :data:`MASK_VALUE` outside ``box`` (frame pixels) grown by ``margin`` of its height."""
+    grow = margin * max(box[3] - box[1], 1.0)
+    ox, oy = origin
+    x0, y0 = max(int(np.floor(box[0] - grow)) - ox, 0), max(int(np.floor(box[1] - grow)) - oy, 0)
+    x1, y1 = max(int(np.ceil(box[2] + grow)) - ox, 0), max(int(np.ceil(box[3] + grow)) - oy, 0)
+    out = np.full_like(image, MASK_VALUE)
+    out[y0:y1, x0:x1] = image[y0:y1, x0:x1]
+    return out
+
+
 def follow_region(box, width: int, height: int, padding: float) -> tuple[int, int, int, int]:
     """Square region (x0, y0, x1, y1 pixels) around a box, its larger side times ``padding``,
     shifted inside the frame where it can be; the landmarker letterboxes to a square, so a square
@@ -242,8 +268,9 @@ class MediaPipePoseDetector(DetectorBase):
 
     def reset(self) -> None:
         """Forget the previous frame (call between clips)."""
-        self._previous = []
+        self._previous: list[_Candidate] = []
         self._calls = 0
+        self._searching = 0  # frames left of searching the whole frame and the tiles every frame
 
     def detect(self, frame_rgb: np.ndarray) -> list[Person2D]:
         """Every person found in one frame (frames of a clip in order; see :class:`MediaPipeConfig`).
@@ -259,26 +286,46 @@ class MediaPipePoseDetector(DetectorBase):
         kept: list[_Candidate] = []
         held: list[_Candidate] = []  # cut by a crop's edge: kept only if no other region saw them whole
         work = np.array(frame_rgb, copy=True) if config.mask_found else frame_rgb
-        followed = sorted(self._previous, key=lambda box: -box[3]) if config.follow_previous else []
-        for box in followed:  # nearest (lowest in the frame) first, so it is painted out first
-            self._search(work, follow_region(box, width, height, config.follow_padding), kept, held, crop=True, follow=box)
-        lost = any(not kept or box_iou(np.array([box]), np.array([c.box for c in kept])).max() < 0.3 for box in followed)
+        followed = sorted(self._previous, key=lambda c: -c.box[3]) if config.follow_previous else []
+        for person in followed:  # nearest (lowest in the frame) first, so it is painted out first
+            self._search(work, follow_region(person.box, width, height, config.follow_padding), kept, held, crop=True, follow=person)
+        found_again = {id(self._closest_previous(c)) for c in kept + held} if followed else set()
+        if any(id(p) not in found_again for p in followed):
+            # Someone followed was not found again: occluded, often by whoever they cross. They
+            # come out beside the person in front, too close and too small for the whole frame
+            # pass to see them, so the tiles look too, every frame for a while.
+            self._searching = SEARCH_AFTER_LOSS_FRAMES
+        lost = self._searching > 0
+        self._searching = max(self._searching - 1, 0)
         # The tile pass is offset from the whole-frame pass so that their costs fall on different frames.
         tiles_due = lost or self._calls == 0 or self._calls % config.tile_every == config.tile_every // 2
         if lost or tiles_due or not followed or self._calls % config.full_frame_every == 0:
-            self._search(work, (0, 0, width, height), kept, held, crop=False)
+            self._search_until_done(work, (0, 0, width, height), kept, held, crop=False)
         if tiles_due:
             for region in tile_regions(width, height, config.tile_grid, config.tile_overlap):
-                self._search(work, region, kept, held, crop=True)
+                self._search_until_done(work, region, kept, held, crop=True)
         for candidate in sorted(held, key=lambda c: -c.score):
             if not self._duplicate(candidate, kept):
                 kept.append(candidate)
-        self._previous = [c.box for c in kept]
+        self._previous = list(kept)
         self._calls += 1
         return [
             Person2D(box=c.box, score=c.score, keypoints=[tuple(map(float, p)) for p in c.points])
             for c in kept
         ]
+
+    def _search_until_done(self, work: np.ndarray, region: tuple[int, int, int, int], kept: list[_Candidate], held: list[_Candidate], crop: bool) -> None:
+        """:meth:`_search` one region again while it finds someone new (and paints them out).
+
+        BlazePose's person detector keeps one of two people whose boxes overlap much, so a child
+        standing in front of an adult hides the adult from the pass that finds the child; with
+        the child painted out, the next pass over the same region finds the adult.
+        """
+        for _ in range(1 + REGION_REPEATS):
+            before = [id(k) for k in kept]
+            self._search(work, region, kept, held, crop=crop)
+            if not self.config.mask_found or [id(k) for k in kept] == before:
+                return
 
     def _search(
         self,
@@ -287,20 +334,27 @@ class MediaPipePoseDetector(DetectorBase):
         kept: list[_Candidate],
         held: list[_Candidate],
         crop: bool,
-        follow: tuple[float, float, float, float] | None = None,
+        follow: _Candidate | None = None,
     ) -> None:
         """Run the landmarker on one region of ``work``; keep new people and paint them out.
 
-        With ``follow`` (a box of the previous frame), only a pose like that person is taken:
-        overlapping it by :data:`FOLLOW_MIN_IOU` with a height within :data:`FOLLOW_MAX_GROWTH`.
-        A follow crop also holds whoever stands near, and BlazePose then sometimes joins one
-        person's upper body to another's legs; the other passes find the neighbours.
+        With ``follow`` (a person of the previous frame), the crop shows only that person's
+        previous box grown by :data:`FOLLOW_KEEP_MARGIN`, and only a pose like that person is
+        taken: overlapping its box by :data:`FOLLOW_MIN_IOU`, with a height within
+        :data:`FOLLOW_MAX_GROWTH`, and closer (OKS) to its previous pose than to anyone else's.
+        A follow crop also holds whoever stands near, and BlazePose, which finds a person by the
+        face, then joins the face and upper body of someone behind to the followed person's legs;
+        hiding what lies beyond the box hides that face where it stands higher, and the pose test
+        drops such a pose where it does not. The other passes find the neighbours.
         """
         height, width = work.shape[:2]
         x0, y0, x1, y1 = region
         if x1 - x0 < 2 or y1 - y0 < 2:
             return
-        for landmarks in self._poses(work[y0:y1, x0:x1]):
+        image = work[y0:y1, x0:x1]
+        if follow is not None:
+            image = _keep_only(image, follow.box, (x0, y0), FOLLOW_KEEP_MARGIN)
+        for landmarks in self._poses(image):
             xy = np.column_stack([landmarks[:, 0] * (x1 - x0) + x0, landmarks[:, 1] * (y1 - y0) + y0])
             # The box spans every landmark likely in frame, seen or occluded: visibility is often
             # low on a child's legs seen side on, and a box of the upper body alone would not
@@ -309,7 +363,7 @@ class MediaPipePoseDetector(DetectorBase):
             points = map_keypoints(np.column_stack([xy, landmarks[:, 2]]), Layout.BLAZEPOSE33)
             person = person_from_points(points, width, height, box=box, min_keypoint_confidence=self.min_keypoint_confidence)
             candidate = _Candidate(np.asarray(person.keypoints), person.box, person.score, False)
-            if follow is not None and not _like(person.box, follow):
+            if follow is not None and not (_like(person.box, follow.box) and self._closest_previous(candidate) is follow):
                 continue
             if crop:
                 # Every landmark counts here, even those predicted beyond the crop: a person the
@@ -325,6 +379,12 @@ class MediaPipePoseDetector(DetectorBase):
             if self.config.mask_found:
                 self._paint_out(work, xy, box)
 
+    def _closest_previous(self, candidate: _Candidate) -> _Candidate:
+        """The person of the previous frame whose pose is closest (OKS) to ``candidate``'s."""
+        area = np.array([(p.box[2] - p.box[0]) * (p.box[3] - p.box[1]) for p in self._previous])
+        similarity = oks(np.stack([p.points for p in self._previous]), candidate.points[None], area)[:, 0]
+        return self._previous[int(np.argmax(similarity))]
+
     def _duplicate(self, candidate: _Candidate, kept: list[_Candidate]) -> bool:
         """Whether ``candidate`` is a person already kept; a better-scored repeat replaces it."""
         if not kept:
@@ -338,6 +398,13 @@ class MediaPipePoseDetector(DetectorBase):
         same_box = box_iou(np.array([candidate.box]), np.array([k.box for k in kept]))[0] >= MIRROR_SAME_BOX_IOU
         mirror = oks(points, mirrored(candidate.points)[None], area)[:, 0]
         similarity = np.where(same_box & (mirror >= MIRROR_MIN_OKS), np.maximum(similarity, mirror), similarity)
+        # It also reports them again as a ghost inside their painted-out skeleton: a pose lying
+        # within the kept person's box, with its face on theirs (a ghost never replaces them).
+        # Someone else standing there (a child in front of an adult) shows a face of their own.
+        within = box_cover(np.array([candidate.box]), np.array([k.box for k in kept]))[0] >= GHOST_MIN_COVER
+        same_face = np.array([face_distance(candidate.points, k.points) <= SAME_FACE * max(k.box[3] - k.box[1], 1.0) for k in kept])
+        if (within & same_face).any():
+            return True
         best = int(np.argmax(similarity))
         if similarity[best] < self.config.duplicate_oks:
             return False

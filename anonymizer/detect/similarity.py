@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anonymizer.core.records import KEYPOINT_NAMES, NUM_KEYPOINTS
+from anonymizer.core.records import FACE_KEYPOINTS, KEYPOINT_NAMES, NUM_KEYPOINTS
 
 # COCO-17 then, in KEYPOINT_NAMES order, COCO-WholeBody's foot sigmas.
 KEYPOINT_SIGMAS = np.array(
@@ -38,6 +38,16 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0)
 
 
+def box_cover(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Share of each (N, 4) box ``a`` (x0, y0, x1, y1) lying inside each (M, 4) box ``b`` -> (N, M)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    width = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    height = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    return np.where(area_a[:, None] > 0, width * height / np.maximum(area_a[:, None], 1e-9), 0.0)
+
+
 def oks(a: np.ndarray, b: np.ndarray, area: np.ndarray, min_confidence: float = OKS_MIN_CONFIDENCE) -> np.ndarray:
     """Object keypoint similarity of every pair.
 
@@ -58,6 +68,16 @@ def oks(a: np.ndarray, b: np.ndarray, area: np.ndarray, min_confidence: float = 
     per_point = np.exp(-d2 / (2 * variances * scale))
     count = both.sum(-1)
     return np.where(count > 0, (per_point * both).sum(-1) / np.maximum(count, 1), 0.0)
+
+
+def face_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Pixels between the faces (mean of the face keypoints, confident or not) of two (23, C) poses.
+
+    BlazePose finds a person by the face: two poses with one face are one person's, however their
+    bodies differ, and two faces apart are two people, however much body they share.
+    """
+    face = list(FACE_KEYPOINTS)
+    return float(np.linalg.norm(np.asarray(a, dtype=np.float64)[face, :2].mean(0) - np.asarray(b, dtype=np.float64)[face, :2].mean(0)))
 
 
 def _mirror_index() -> list[int]:
