@@ -40,7 +40,7 @@ from typing import Iterable
 import numpy as np
 
 from anonymizer.core.records import FrameDetections, Person2D
-from anonymizer.detect.similarity import box_iou, oks
+from anonymizer.detect.similarity import box_cover, box_iou, face_distance, oks
 from anonymizer.track.config import TrackConfig
 
 logger = logging.getLogger(__name__)
@@ -48,6 +48,12 @@ logger = logging.getLogger(__name__)
 _BLOCKED = 1e6  # cost of a forbidden pair
 # Share of the Kalman correction applied for a detection that overlaps another person's.
 CROWDED_GAIN = 0.2
+# Two detections overlap when this share of one's box lies inside the other's (for people of one
+# size, IoU 0.4 is about a share of 0.57).
+OVERLAP_MIN_COVER = 0.35
+# Two faces this far apart (share of the taller person's box height), more than a head's height,
+# are two people's.
+FACES_APART = 0.15
 
 
 class TrackState(str, Enum):
@@ -75,6 +81,7 @@ class Observation:
     score: float
     confident_keypoints: int
     stage: MatchStage
+    crowded: bool = False  # the track's predicted box overlapped another live track's
 
 
 def _xyah(box: np.ndarray) -> np.ndarray:
@@ -112,15 +119,33 @@ class _Track:
         return points
 
 
+def _faces_apart(a: Person2D, b: Person2D) -> bool:
+    """Whether two detections' faces (the mean of their face keypoints) lie more than
+    :data:`FACES_APART` of the taller box's height apart."""
+    height = max(a.box[3] - a.box[1], b.box[3] - b.box[1], 1.0)
+    return face_distance(a.keypoints, b.keypoints) > FACES_APART * height
+
+
 def overlapping(persons: list[Person2D], config: TrackConfig) -> set[int]:
-    """Indices of detections (at least ``min_score``) whose box overlaps another's by ``flag_overlap_iou``."""
+    """Indices of detections (at least ``min_score``) whose box overlaps another's by ``flag_overlap_iou``,
+    or whose box, or the other's, lies within the other by :data:`OVERLAP_MIN_COVER`."""
     kept = [i for i, p in enumerate(persons) if p.score >= config.min_score]
     if len(kept) < 2:
         return set()
     boxes = np.array([persons[i].box for i in kept], dtype=np.float64)
+    return {kept[i] for i in np.nonzero(_overlaps(boxes, config).any(1))[0]}
+
+
+def _overlaps(boxes: np.ndarray, config: TrackConfig) -> np.ndarray:
+    """(N, N) whether each pair of (N, 4) boxes overlaps (never a box with itself)."""
     iou = box_iou(boxes, boxes)
-    np.fill_diagonal(iou, 0.0)
-    return {kept[i] for i in np.nonzero((iou >= config.flag_overlap_iou).any(1))[0]}
+    # IoU alone misses the overlaps that mix keypoints most: a child in front of an adult, and
+    # a child half hidden behind another, whose box spans only the half that shows. Both boxes
+    # are then small beside the other's, and their IoU low, however much of them it covers.
+    cover = box_cover(boxes, boxes)
+    crowded = (iou >= config.flag_overlap_iou) | (np.maximum(cover, cover.T) >= OVERLAP_MIN_COVER)
+    np.fill_diagonal(crowded, False)
+    return crowded
 
 
 class OnlineTracker:
@@ -134,7 +159,8 @@ class OnlineTracker:
         self._tracks: list[_Track] = []
         self._ended: list[_Track] = []
         self._next_id = 0
-        self._crowded: set[int] = set()
+        self._crowded: set[int] = set()  # detections of this frame overlapping another
+        self._crowded_tracks: set[int] = set()  # tracks whose predicted box overlaps another's
 
     def update(self, frame: FrameDetections) -> list[int | None]:
         """Associate one frame's detections; return the raw track id of each (None: ignored)."""
@@ -146,6 +172,14 @@ class OnlineTracker:
             track.mean, track.covariance = self._kalman.predict(track.mean, track.covariance)
         scores = np.array([p.score for p in persons])
         self._crowded = overlapping(persons, config)
+        # Where the tracks say people are counts too: the detector boxes only what shows of a
+        # half-hidden child. Lost tracks do not count: a hidden child's prediction drifts, and
+        # would hold whoever it drifts over to a stale template.
+        live = [t for t in self._tracks if t.state == TrackState.CONFIRMED]
+        self._crowded_tracks = set()
+        if len(live) >= 2:
+            near = _overlaps(np.stack([t.predicted_box() for t in live]), config).any(1)
+            self._crowded_tracks = {t.track_id for t, n in zip(live, near) if n}
         high = [i for i, p in enumerate(persons) if p.score >= config.high_score]
         low = [i for i, p in enumerate(persons) if config.min_score <= p.score < config.high_score]
         assigned: dict[int, int] = {}
@@ -188,10 +222,14 @@ class OnlineTracker:
         return sorted(self._ended, key=lambda t: t.track_id)
 
     def _overlaps_taken(self, persons: list[Person2D], index: int, assigned: dict[int, int]) -> bool:
+        """Whether detection ``index`` repeats one already taken: in much the same box, with the face
+        in the same place. BlazePose finds a person by the face, so a pose with a face of its own
+        is someone else, however much of the taken person's body it borrowed (an adult behind a
+        child is found as the adult's head on the child's legs)."""
         if index not in self._crowded or not assigned:
             return False
-        taken = np.array([persons[i].box for i in assigned], dtype=np.float64)
-        return bool((box_iou(np.array([persons[index].box]), taken) >= self.config.birth_max_iou).any())
+        taken = [i for i in assigned if box_iou(np.array([persons[index].box]), np.array([persons[i].box]))[0, 0] >= self.config.birth_max_iou]
+        return any(not _faces_apart(persons[index], persons[i]) for i in taken)
 
     def _cost(self, tracks: list[_Track], persons: list[Person2D]) -> np.ndarray:
         """(T, D) match cost; ``_BLOCKED`` where the shift gate forbids a pair."""
@@ -209,14 +247,15 @@ class OnlineTracker:
         shift = np.linalg.norm(centres_t - centres_d, axis=-1) / heights
         return np.where(shift <= config.max_shift, 1.0 - similarity, _BLOCKED)
 
-    def _observation(self, frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage) -> Observation:
+    def _observation(self, frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage, crowded: bool = False) -> Observation:
         confident = int((np.asarray(person.keypoints)[:, 2] >= self.config.flag_keypoint_confidence).sum())
-        return Observation(frame, index, track_id, tuple(person.box), float(person.score), confident, stage)
+        return Observation(frame, index, track_id, tuple(person.box), float(person.score), confident, stage, crowded)
 
     def _apply(self, track: _Track, frame: int, index: int, person: Person2D, stage: MatchStage) -> None:
         box = np.asarray(person.box, dtype=np.float64)
         mean, covariance = self._kalman.update(track.mean, track.covariance, _xyah(box))
-        if index in self._crowded:
+        crowded = track.track_id in self._crowded_tracks
+        if crowded or index in self._crowded:
             # Overlapping people: BlazePose may have joined one's upper body to the other's legs.
             # Move only a little towards the box and keep the velocity and keypoint template, so
             # the track comes out of a crossing the way it went in.
@@ -228,7 +267,7 @@ class OnlineTracker:
         track.mean, track.covariance = mean, covariance
         track.last_frame = frame
         track.hits += 1
-        track.observations.append(self._observation(frame, index, track.track_id, person, stage))
+        track.observations.append(self._observation(frame, index, track.track_id, person, stage, crowded))
         if track.state == TrackState.LOST:
             track.state = TrackState.CONFIRMED
         elif track.state == TrackState.TENTATIVE and track.hits >= self.config.birth_frames:

@@ -7,8 +7,9 @@ writes the :class:`~anonymizer.core.records.TrackedFrame` records.
 Final track ids are 0, 1, ... in order of first appearance. An observation is flagged when its
 detection scored below ``high_score`` (``low_score``), had fewer than ``flag_min_keypoints``
 keypoints of at least ``flag_keypoint_confidence`` (``few_keypoints``), or overlapped another
-person's box by ``flag_overlap_iou`` or more (``overlap``: during a crossing the keypoints of two
-people mix). Flagged observations are kept out of ``tracks.jsonl``, so the fit interpolates over
+person's box by ``flag_overlap_iou`` or more, or its track's predicted box overlapped another
+track's (``overlap``: during a crossing the keypoints of two people mix; see
+:func:`~anonymizer.track.bytetrack.overlapping`). Flagged observations are kept out of ``tracks.jsonl``, so the fit interpolates over
 them instead of fitting them as if they were good, and are listed per track in the summary.
 """
 
@@ -118,7 +119,8 @@ def track_clip(frames: Iterable[FrameDetections], config: TrackConfig) -> Tracki
         observations = sorted(chains[root_id], key=lambda o: o.frame)
         flagged = []
         for observation in observations:
-            flags = _flags(observation, (observation.frame, observation.index) in overlaps, config)
+            overlap = observation.crowded or (observation.frame, observation.index) in overlaps
+            flags = _flags(observation, overlap, config)
             assignments[(observation.frame, observation.index)] = (final_id, flags)
             if flags:
                 flagged.append(FlaggedFrame(frame=observation.frame, reasons=sorted(flags, key=lambda f: f.value)))
