@@ -6,11 +6,21 @@ The clip (4 s, 25 fps, 640 x 480) is rendered with :mod:`anonymizer.detect.synth
 default MediaPipe multi-person detector and the tracker, then are scored with ``motmetrics``,
 matching a tracked person to a true one by keypoints (OKS >= 0.5, as pose-tracking benchmarks
 do), flagged observations included: they are tracked, only kept out of the fit.
+
+The crossings must not pass by luck of the pixels: every bar holds for variants of the clip too,
+each rendered once per module: other clothing and gait phases, the people a few centimetres
+apart from where they were (which once gave two identity switches where the child passes the
+adult), the other offscreen OpenGL backend where this machine has it, and the detections jittered
+by up to 1.5 px before tracking.
 """
 
 from __future__ import annotations
 
+import pickle
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,22 +40,94 @@ COUNTED_VISIBLE = 0.2
 FOUND_VISIBLE = 0.5
 
 
-@pytest.fixture(scope="module")
-def clip():
-    from anonymizer.detect.config import MediaPipeConfig
-    from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
+# Per scene: (x, z) start of each walker and clothing / gait-phase seeds.
+SCENES = {
+    "as-drawn": {"starts": ((-1.7, 3.6), (1.7, 4.3), (2.2, 5.6)), "seeds": (1, 2, 3)},
+    "other-seeds": {"starts": ((-1.7, 3.6), (1.7, 4.3), (2.2, 5.6)), "seeds": (11, 12, 13)},
+    "shifted": {"starts": ((-1.75, 3.6), (1.66, 4.3), (2.25, 5.6)), "seeds": (1, 2, 3)},
+}
+JITTER_PX = 1.5
+# Each variant: (scene, OpenGL backend or None for this process's own, keypoint jitter px).
+VARIANTS = {
+    "as-drawn": ("as-drawn", None, 0.0),
+    "as-drawn-jittered": ("as-drawn", None, JITTER_PX),
+    "other-seeds": ("other-seeds", None, 0.0),
+    "shifted": ("shifted", None, 0.0),
+    "other-backend": ("as-drawn", "other", 0.0),
+}
+_RENDER_CHILD = """
+import pickle, sys
+from anonymizer.render.offscreen import select_backend
+select_backend(sys.argv[1])
+sys.path.insert(0, sys.argv[2])
+from test_tracking import render_scene
+with open(sys.argv[3], "wb") as out:
+    pickle.dump(render_scene(sys.argv[4]), out)
+"""
+
+
+def render_scene(scene: str) -> list:
+    """The scene's frames (:class:`~anonymizer.detect.synthetic.SceneFrame`), in this process."""
     from anonymizer.detect.synthetic import SceneSynth, Walker
 
+    starts, seeds = SCENES[scene]["starts"], SCENES[scene]["seeds"]
     walkers = [
-        Walker(age_years=6.0, start=(-1.7, 3.6), velocity=(0.85, 0.0), yaw_deg=60, gait_hz=1.7, seed=1),
-        Walker(age_years=8.0, start=(1.7, 4.3), velocity=(-0.85, 0.0), yaw_deg=-60, gait_hz=1.6, gender=0.9, seed=2),
-        Walker(age_years=35.0, start=(2.2, 5.6), velocity=(-0.15, 0.0), yaw_deg=-20, gait_hz=0.8, gender=0.2, seed=3),
+        Walker(age_years=6.0, start=starts[0], velocity=(0.85, 0.0), yaw_deg=60, gait_hz=1.7, seed=seeds[0]),
+        Walker(age_years=8.0, start=starts[1], velocity=(-0.85, 0.0), yaw_deg=-60, gait_hz=1.6, gender=0.9, seed=seeds[1]),
+        Walker(age_years=35.0, start=starts[2], velocity=(-0.15, 0.0), yaw_deg=-20, gait_hz=0.8, gender=0.2, seed=seeds[2]),
     ]
-    truth, detections = [], []
-    with SceneSynth(walkers, fps=25.0) as synth, MediaPipePoseDetector(MediaPipeConfig()) as detector:
-        for frame in synth.frames(N_FRAMES):
-            truth.append(frame.people)
-            detections.append(FrameDetections(frame=frame.index, persons=detector.detect(frame.image)))
+    with SceneSynth(walkers, fps=25.0) as synth:
+        return list(synth.frames(N_FRAMES))
+
+
+def _other_backend_frames(scene: str, tmp_path) -> list:
+    """The scene rendered by the OpenGL backend this process does not run (a platform is chosen
+    once per process, so in a child process); skips where that backend is missing."""
+    from anonymizer.render.offscreen import _egl_usable, _osmesa_usable, select_backend
+
+    other = "osmesa" if select_backend("auto") == "egl" else "egl"
+    if not (_osmesa_usable() if other == "osmesa" else _egl_usable()):
+        pytest.skip(f"no {other} OpenGL backend on this machine")
+    out = tmp_path / "frames.pickle"
+    subprocess.run([sys.executable, "-c", _RENDER_CHILD, other, str(Path(__file__).parent), str(out), scene], check=True)
+    with open(out, "rb") as stream:
+        return pickle.load(stream)
+
+
+_detected: dict[tuple[str, str | None], tuple[list, list]] = {}
+
+
+def _jittered(detections: list[FrameDetections], amplitude: float, seed: int = 0) -> list[FrameDetections]:
+    """Every keypoint and box edge moved by up to ``amplitude`` px, uniformly at random."""
+    from anonymizer.core.records import Person2D
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for frame in detections:
+        persons = []
+        for person in frame.persons:
+            points = np.array(person.keypoints, dtype=np.float64)
+            points[:, :2] += rng.uniform(-amplitude, amplitude, (len(points), 2))
+            box = np.array(person.box) + rng.uniform(-amplitude, amplitude, 4)
+            persons.append(Person2D(box=tuple(map(float, box)), score=person.score, keypoints=[tuple(map(float, p)) for p in points]))
+        out.append(FrameDetections(frame=frame.frame, persons=persons))
+    return out
+
+
+@pytest.fixture(scope="module", params=list(VARIANTS))
+def clip(request, tmp_path_factory):
+    from anonymizer.detect.config import MediaPipeConfig
+    from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
+
+    scene, backend, jitter = VARIANTS[request.param]
+    if (scene, backend) not in _detected:
+        frames = render_scene(scene) if backend is None else _other_backend_frames(scene, tmp_path_factory.mktemp("frames"))
+        with MediaPipePoseDetector(MediaPipeConfig()) as detector:
+            detections = [FrameDetections(frame=frame.index, persons=detector.detect(frame.image)) for frame in frames]
+        _detected[(scene, backend)] = ([frame.people for frame in frames], detections)
+    truth, detections = _detected[(scene, backend)]
+    if jitter:
+        detections = _jittered(detections, jitter)
     result = track_clip(detections, TrackConfig())
     return {"truth": truth, "detections": detections, "result": result, "tracked": list(tracked_frames(detections, result, include_flagged=True))}
 
