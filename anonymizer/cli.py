@@ -213,6 +213,11 @@ def demo(
         f"accuracy vs ground truth: PA-MPJPE {acc['pa_mpjpe_mm']:.1f} mm, MPJPE {acc['mpjpe_mm']:.1f} mm, "
         f"height error {acc['height_error_cm']:+.1f} cm (true {acc['true_height_m']:.3f} m, fitted {acc['fitted_height_m']:.3f} m)"
     )
+    if "keypoints_only_height_m" in acc:
+        console.print(
+            f"height from keypoints alone (no roster, no camera): {acc['keypoints_only_height_m']:.3f} "
+            f"+- {acc['keypoints_only_height_sd_m']:.3f} m, error {acc['keypoints_only_height_error_cm']:+.1f} cm"
+        )
     if not outcome.result.ok:
         raise typer.Exit(1)
 
@@ -295,6 +300,57 @@ def release_verify(
 ) -> None:
     """Recheck the steward's signature and every checksum, schema and CRC of a release; non-zero exit on any problem."""
     _verify(release, public_key)
+
+
+estimator_app = typer.Typer(help="The keypoint estimator of size and age (AionHMR-b-kp).", no_args_is_help=True)
+app.add_typer(estimator_app, name="estimator")
+
+
+@estimator_app.command("train")
+def estimator_train(
+    out: Path = typer.Option(..., "--out", help="folder for aionhmr-b-kp.safetensors and its .json (the package's: anonymizer/estimate/data)"),
+    subjects: Optional[int] = typer.Option(None, help="synthetic training subjects (default: the shipped weights' number)"),
+    epochs: Optional[int] = typer.Option(None, help="training passes (default: the shipped weights' number)"),
+    seed: int = typer.Option(0),
+    cache: Optional[Path] = typer.Option(None, help="keep the generated synthetic data here and reuse it"),
+) -> None:
+    """Regenerate the synthetic training data and retrain the estimator (seeded, CPU)."""
+    from anonymizer.estimate.train import main as train_main
+
+    argv = ["--out", str(out), "--seed", str(seed)] + (["--subjects", str(subjects)] if subjects else []) + (["--epochs", str(epochs)] if epochs else [])
+    raise typer.Exit(train_main(argv + (["--cache", str(cache)] if cache else [])))
+
+
+@estimator_app.command("finetune")
+def estimator_finetune(
+    run_out: Path = typer.Argument(..., help="a run's output folder (its work/ holds the fits)"),
+    out: Path = typer.Option(..., "--out", help="folder for the fine-tuned weights and finetune-report.json; keep it private"),
+    base: Optional[Path] = typer.Option(None, "--base", help="weights to start from (default: the shipped ones)"),
+    holdout: float = typer.Option(0.25, help="share of clips held back and scored before and after"),
+    epochs: int = typer.Option(20),
+    include_keypoints_only: bool = typer.Option(False, "--include-keypoints-only", help="also learn from fits whose size came from keypoints alone"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Fine-tune the estimator on a run's own fits (AionHMR-a fits as pseudo ground truth), then
+    use it with [fit] estimator_path. The weights are learnt from children's keypoints: keep them
+    with the private material."""
+    _setup_logging(quiet)
+    from anonymizer.fit.finetune import finetune
+
+    try:
+        report = finetune(run_out / "work", out, base=base, holdout=holdout, epochs=epochs, include_keypoints_only=include_keypoints_only)
+    except AnonymizerError as exc:
+        _fail(exc)
+    before, after = report["held_back_before"], report["held_back_after"]
+    console.print(
+        f"fine-tuned on {report['windows_trained']} windows of {report['clips_trained']} clip(s); "
+        f"held back {report['clips_held_back']} clip(s) ({after['windows']} windows):\n"
+        f"  |height error|  {before['height_abs_err_pct']:.2f} % -> {after['height_abs_err_pct']:.2f} %\n"
+        f"  age-parameter MAE  {before['age_param_mae']:.4f} -> {after['age_param_mae']:.4f}\n"
+        f"weights: {report['weights']} (use as [fit] estimator_path)",
+        soft_wrap=True,
+    )
+    print(json.dumps(report))
 
 
 @app.command()

@@ -41,8 +41,8 @@ POSE_BONES: tuple[str, ...] = (
 
 # anny's mapping from its age parameter to years (anny/data/shape_calibration, the
 # "morphological_age_mapping" shared by boys.pth and girls.pth).
-_AGE_PARAM_ANCHORS = (0.0, 0.05, 0.215, 0.415, 0.67, 0.77, 0.83, 1.0)
-_AGE_YEARS_ANCHORS = (0.0, 1.0, 4.0, 11.0, 16.0, 18.0, 64.0, 110.0)
+AGE_PARAM_ANCHORS = (0.0, 0.05, 0.215, 0.415, 0.67, 0.77, 0.83, 1.0)
+AGE_YEARS_ANCHORS = (0.0, 1.0, 4.0, 11.0, 16.0, 18.0, 64.0, 110.0)
 
 # Rotation from anny's body frame (z up, facing -y) to a camera frame (y down, z forward) in
 # which the body stands upright and faces the camera.
@@ -61,11 +61,11 @@ def _interp(x: torch.Tensor, xs: tuple[float, ...], ys: tuple[float, ...]) -> to
 
 
 def age_param_to_years(age: torch.Tensor) -> torch.Tensor:
-    return _interp(age, _AGE_PARAM_ANCHORS, _AGE_YEARS_ANCHORS)
+    return _interp(age, AGE_PARAM_ANCHORS, AGE_YEARS_ANCHORS)
 
 
 def years_to_age_param(years: torch.Tensor) -> torch.Tensor:
-    return _interp(years, _AGE_YEARS_ANCHORS, _AGE_PARAM_ANCHORS)
+    return _interp(years, AGE_YEARS_ANCHORS, AGE_PARAM_ANCHORS)
 
 
 def bone_region(label: str) -> str:
@@ -161,22 +161,56 @@ class AnnyBody:
         self._all_weights = dense.to(dtype)  # (V, J)
         self._subset_weights = dense[subset].to(dtype)  # (S, J)
         self._orient_to_camera = ANNY_TO_CAMERA_FACING.to(device=self.device, dtype=dtype)
+        self._rest_cache: tuple[torch.Tensor, dict[str, torch.Tensor]] | None = None
+        self._grad_rest: tuple[torch.Tensor, int, dict[str, torch.Tensor]] | None = None
 
     @property
     def n_regressor_vertices(self) -> int:
         return int(self._subset.numel())
 
-    def _rest(self, phenotype: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Rest model for (P, 6) phenotypes, computed by anny in float64 then cast."""
+    def _coefficients(self, phenotype: torch.Tensor) -> torch.Tensor:
+        """anny's blendshape coefficients of (P, 6) phenotypes, float64, no local changes."""
         model = self._model
         pheno64 = phenotype.to(dtype=model.dtype)
-        coeffs = model._get_phenotype_blendshape_coefficients(
+        return model._get_phenotype_blendshape_coefficients(
             pheno64,
             torch.zeros((pheno64.shape[0], len(model.local_change_labels)), dtype=model.dtype, device=self.device),
             torch.zeros((pheno64.shape[0], len(model.facial_action_labels)), dtype=model.dtype, device=self.device),
         )
-        rest = model.get_rest_model(coeffs)
-        return {"rest_vertices": rest["rest_vertices"], "rest_bone_poses": rest["rest_bone_poses"]}
+
+    def _rest(self, phenotype: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Rest model for (P, 6) phenotypes, computed by anny in float64 then cast.
+
+        The rest model of the last phenotype that needed no gradient is kept: a fit poses one
+        fixed shape hundreds of times (its first stage, its restarts), and building the rest
+        model is most of a forward pass.
+        """
+        cached = None if phenotype.requires_grad else self._cached_rest(phenotype)
+        if cached is not None:
+            return cached
+        full = self._model.get_rest_model(self._coefficients(phenotype))
+        rest = {"rest_vertices": full["rest_vertices"], "rest_bone_poses": full["rest_bone_poses"]}
+        if phenotype.requires_grad:
+            # The very tensor a loss also asks the height of: its graph is shared, not rebuilt.
+            self._grad_rest = (phenotype, phenotype._version, rest)
+        else:
+            self._rest_cache = (phenotype.detach().clone(), rest)
+        return rest
+
+    def _cached_rest(self, phenotype: torch.Tensor) -> dict[str, torch.Tensor] | None:
+        """The kept rest model of ``phenotype``: by value for a fixed one; for one with a gradient,
+        only the very tensor the last forward pass built it from, and only once (:meth:`height`
+        right after the forward of the same loss)."""
+        if phenotype.requires_grad:
+            kept, self._grad_rest = self._grad_rest, None
+            if kept is not None and kept[0] is phenotype and kept[1] == phenotype._version:
+                return kept[2]
+            return None
+        if self._rest_cache is not None:
+            key, rest = self._rest_cache
+            if key.shape == phenotype.shape and key.dtype == phenotype.dtype and torch.equal(key, phenotype):
+                return rest
+        return None
 
     def _delta_transforms(
         self, global_orient: torch.Tensor, transl: torch.Tensor, body_pose: torch.Tensor
@@ -211,6 +245,35 @@ class AnnyBody:
             return BodyOutput(keypoints=keypoints, joints=joints, vertices=verts)
         keypoints = regressed_lbs(rest_vertices[:, self._subset], self._subset_weights, self._regressor_sparse, bone_transforms)
         return BodyOutput(keypoints=keypoints, joints=joints, vertices=None)
+
+    def pose_subjects(
+        self,
+        shapes: torch.Tensor,
+        subject: torch.Tensor,
+        global_orient: torch.Tensor,
+        transl: torch.Tensor,
+        body_pose: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keypoints of many frames of a few subjects, each subject's rest model built once.
+
+        :meth:`pose` builds the rest model of every row's phenotype, which dominates its cost;
+        generating training data poses each subject in several frames.
+
+        Args:
+            shapes: (P, 6) phenotypes.
+            subject: (B,) int64 index into ``shapes`` of each frame.
+            global_orient, transl, body_pose: as :meth:`pose`, (B, ...).
+        Returns:
+            ((B, 23, 3) keypoints in metres, (P,) standing heights in metres).
+        """
+        rest = self._rest(shapes)
+        z = rest["rest_vertices"][..., 2]
+        heights = (z.max(1).values - z.min(1).values).to(self.dtype)
+        deltas = self._delta_transforms(global_orient, transl, body_pose)
+        bone_transforms, _ = self._model.get_bone_transforms(deltas, rest["rest_bone_poses"][subject])
+        points = rest["rest_vertices"][:, self._subset][subject].to(self.dtype)
+        keypoints = regressed_lbs(points, self._subset_weights, self._regressor_sparse, bone_transforms.to(self.dtype))
+        return keypoints, heights
 
     def pose(
         self,
@@ -257,7 +320,10 @@ class AnnyBody:
 
     def height(self, phenotype: torch.Tensor) -> torch.Tensor:
         """(P,) rest-pose standing height in metres (top of head to sole, along anny's z)."""
-        z = self._rest(phenotype)["rest_vertices"][..., 2]
+        cached = self._cached_rest(phenotype)
+        # The rest vertices alone: the bones' rest orientations (a Procrustes per bone) are not needed.
+        vertices = cached["rest_vertices"] if cached is not None else self._model.get_rest_vertices(self._coefficients(phenotype))
+        z = vertices[..., 2]
         return (z.max(1).values - z.min(1).values).to(self.dtype)
 
     def initial_shape(self, age_years: float = 6.0) -> torch.Tensor:

@@ -109,6 +109,10 @@ class FitTrack(_Frozen):
     pose_bones: list[str] = Field(description="bones whose rotations FitFrame.body_pose holds, in order")
     phenotype: dict[str, float] = Field(description="body-model shape parameters")
     age_years: float | None = Field(default=None, description="apparent age from the body model")
+    age_sd_years: float | None = Field(default=None, ge=0, description="one-SD uncertainty of age_years, where known")
+    adult_probability: float | None = Field(
+        default=None, ge=0, le=1, description="the keypoint estimator's probability that the person is 16 or older (an adult's proportions)"
+    )
     height_m: float = Field(gt=0, description="rest-pose standing height")
     height_sd_m: float = Field(ge=0, description="one-SD uncertainty of height_m")
     scale_cues: list[str] = Field(description="what fixed the size: keypoints, roster_age, measured_height, camera_floor")
@@ -164,3 +168,6 @@ class TrackRole(_Frozen):
     confirmed: bool = Field(description="True only when the roster or an override assigned the role")
     consented: bool = Field(description="the roster records consent for this subject's release")
     apparent_age_years: float | None = None
+    role_confidence: float | None = Field(
+        default=None, ge=0, le=1, description="a proposed child/adult role: the keypoint estimator's probability of it"
+    )

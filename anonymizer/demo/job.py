@@ -15,6 +15,9 @@ from anonymizer.core.pseudonym import load_secret
 
 logger = logging.getLogger(__name__)
 
+DEMO_HEIGHT_Z = 1.2  # the demo child's height, in SD of the WHO reference above its age's median
+KEYPOINTS_ONLY_FRAMES = 24
+
 
 @dataclass
 class DemoOutcome:
@@ -76,8 +79,11 @@ def run_demo(
     from anonymizer.body.anny_model import AnnyBody
     from anonymizer.demo.synth import who_height_param
 
-    # A child as tall as the WHO median for its age, like the roster's height prior expects.
-    spec = SynthSpec(action=action, seconds=seconds, width=width, height=height, height_param=round(who_height_param(AnnyBody(), 6.0), 4))
+    # A child off the WHO median for its age (+1.2 SD): the roster's height prior expects the
+    # median, so the cued fit has to find the difference and cannot flatter itself.
+    spec = SynthSpec(
+        action=action, seconds=seconds, width=width, height=height, height_param=round(who_height_param(AnnyBody(), 6.0, DEMO_HEIGHT_Z), 4)
+    )
     source_dir = private_dir / "sources"
     source_dir.mkdir(parents=True, exist_ok=True)
     stem = f"demo-child-{action}-{width}x{height}-{seconds:g}s"
@@ -102,6 +108,37 @@ def run_demo(
         from anonymizer.core.artifacts import StageStore
         from anonymizer.pipeline.runner import WORK_DIR
 
-        fit_dir = StageStore(out_dir / WORK_DIR).path("fit", result.keys[clip_ids[0]]["fit"])
+        store = StageStore(out_dir / WORK_DIR)
+        fit_dir = store.path("fit", result.keys[clip_ids[0]]["fit"])
         accuracy = evaluate_synthetic(fit_dir, truth)
+        accuracy.update(keypoints_only_height(store.path("track", result.keys[clip_ids[0]]["track"]), store.path("ingest", result.keys[clip_ids[0]]["ingest"]), truth, config.fit))
     return DemoOutcome(result=result, accuracy=accuracy, truth_path=truth_path)
+
+
+def keypoints_only_height(track_dir: Path, ingest_dir: Path, truth, fit_config) -> dict[str, float]:
+    """The height the fit finds for track 0 of the demo clip with no roster and no camera (what a
+    steward's first run gets), on frames spread over the clip: beside the cued fit's error."""
+    import numpy as np
+
+    from anonymizer.core.records import TrackedFrame, read_jsonl
+    from anonymizer.fit.aionhmr import default_camera, fit_sequence
+    from anonymizer.fit.body import build_body
+    from anonymizer.fit.stage import load_estimator
+    from anonymizer.ingest.stage import load_clip
+    from anonymizer.track.stage import TRACKS_FILE
+
+    observed = [np.asarray(p.person.keypoints) for f in read_jsonl(track_dir / TRACKS_FILE, TrackedFrame) for p in f.persons if p.track_id == 0]
+    if not observed:
+        return {}
+    pick = np.unique(np.linspace(0, len(observed) - 1, min(KEYPOINTS_ONLY_FRAMES, len(observed))).round().astype(int))
+    keypoints = np.stack([observed[i] for i in pick])
+    clip = load_clip(ingest_dir)
+    estimator = load_estimator(fit_config)
+    estimate = estimator.estimate(keypoints) if estimator is not None else None
+    body = build_body(fit_config)
+    fit = next(iter(fit_sequence(body, default_camera(clip.width, clip.height, fit_config), keypoints, fit_config, estimate=estimate)))
+    return {
+        "keypoints_only_height_m": fit.height_m,
+        "keypoints_only_height_sd_m": fit.height_sd_m,
+        "keypoints_only_height_error_cm": (fit.height_m - truth.height_m) * 100,
+    }

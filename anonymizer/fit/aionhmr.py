@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 import torch
@@ -35,7 +35,11 @@ from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import ScaleCue, SubjectPrior, combine_sd
 from anonymizer.fit.losses import bisquare, geman_mcclure, project, smoothness, weighted_error_px
 from anonymizer.fit.priors import PosePrior, neutral_pose, start_pose
+from anonymizer.fit.growth import height_for_age
 from anonymizer.fit.shape import ShapeSpace, height_target, initial_phenotype, shape_space
+
+if TYPE_CHECKING:
+    from anonymizer.estimate.model import SizeAgeEstimate
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +71,8 @@ class TrackFitResult:
     error_px: np.ndarray  # (T,)
     focal_scale: float = 1.0
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # (T,) indices into the input
+    age_sd_years: float | None = None  # one-SD uncertainty of age_years, where something measured it
+    objective: float = math.nan  # the final stage-2 cost per frame (data, smoothness, priors)
 
 
 def _smooth_term(joints: torch.Tensor, config: FitConfig) -> torch.Tensor:
@@ -84,7 +90,7 @@ def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
     return geman_mcclure(residual_sq, config.robust_sigma_px)
 
 
-__all__ = ["TrackFitResult", "default_camera", "fit_sequence", "fit_track", "floor_point", "floor_terms", "initial_phenotype"]
+__all__ = ["TrackFitResult", "choose_start", "default_camera", "fit_sequence", "fit_track", "floor_point", "floor_terms", "initial_phenotype"]
 
 
 def _facing_orientation(body: BodyModel, space: ShapeSpace, pheno: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
@@ -196,6 +202,7 @@ def _misfit(uv: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Ten
 def _try_start_poses(
     body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor, transl: torch.Tensor, pose: torch.Tensor,
     orient0: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, stage1_conf: torch.Tensor, camera: Camera, config: FitConfig,
+    estimated: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> None:
     """Restart stage 1 from the other start poses on the frames the neutral pose explains badly;
     keep, per frame, whichever start fits all keypoints best (``orient``, ``transl`` and ``pose``
@@ -206,6 +213,9 @@ def _try_start_poses(
     ``start_pose_misfit`` pay for the extra restarts, so standing and walking fits cost what
     they did; a warm-started frame (a window after the first) restarts only when its warm start
     fits badly, say where the child sat down, and keeps the warm start unless a restart fits better.
+    ``estimated`` ((T, 3) orientations, (T, NB, 3) poses) is the keypoint estimator's reading of
+    each frame, tried as one more start: it has seen lying, kneeling and squatting bodies that
+    the fixed start poses do not cover.
     """
     with torch.no_grad():
         joints = body(pheno, orient, transl, pose)["keypoints"]
@@ -213,10 +223,11 @@ def _try_start_poses(
     rows = torch.nonzero(best > config.start_pose_misfit).flatten()
     if len(rows) == 0:
         return
-    for name in config.start_poses:
-        template = start_pose(body.pose_bones, name, body.dtype, body.device)
-        trial_pose = template.expand(len(rows), -1, -1).clone()
-        trial_orient = orient0[rows].clone().requires_grad_(True)
+    starts = [(name, start_pose(body.pose_bones, name, body.dtype, body.device).expand(len(rows), -1, -1).clone(), orient0[rows]) for name in config.start_poses]
+    if estimated is not None:
+        starts.append(("estimate", estimated[1][rows].clone(), estimated[0][rows]))
+    for name, trial_pose, start_orient in starts:
+        trial_orient = start_orient.clone().requires_grad_(True)
         trial_transl = transl.detach()[rows].clone().requires_grad_(True)
 
         def closure():
@@ -347,6 +358,8 @@ def fit_track(
     phenotype: np.ndarray | None = None,
     init: dict[str, np.ndarray] | None = None,
     pose_prior: PosePrior | None = None,
+    estimate: "SizeAgeEstimate | None" = None,
+    start_shape: np.ndarray | None = None,
 ) -> TrackFitResult:
     """Fit one track (or one window of it).
 
@@ -362,6 +375,11 @@ def fit_track(
         init: start values ``global_orient`` (T, 3), ``transl`` (T, 3), ``body_pose`` (T, NB, 3),
             for any subset of the frames marked by ``init["mask"]`` (T,) bool.
         pose_prior: the pose prior; by default the one ``config`` names.
+        estimate: the keypoint estimator's reading of these frames. Without a roster age or
+            height it sets the shape's start and, without a floor, a height and age prior with
+            its own SD (which is then the height's reported SD); its per-frame orientation and
+            pose are one more start for frames the neutral pose fits badly.
+        start_shape: (K,) shape to start from instead (one of :func:`fit_sequence`'s age starts).
     """
     dtype = body.dtype
     kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=body.device)
@@ -372,7 +390,19 @@ def fit_track(
     space = shape_space(body)
     pose_prior = pose_prior if pose_prior is not None else build_pose_prior(config, body)
 
-    start_pheno = space.start(body, prior, config) if fit_shape else torch.as_tensor(phenotype[None], dtype=dtype)
+    target = height_target(prior, config)
+    # The estimate stands in for a roster: it sets the start and, where the floor does not fix
+    # the size, a prior as wide as its own uncertainty.
+    estimated_shape = estimate is not None and target is None
+    use_estimate_prior = estimated_shape and floor is None
+    if not fit_shape:
+        start_pheno = torch.as_tensor(phenotype[None], dtype=dtype)
+    elif start_shape is not None:
+        start_pheno = torch.as_tensor(np.asarray(start_shape)[None], dtype=dtype, device=body.device)
+    elif estimated_shape:
+        start_pheno = space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype)
+    else:
+        start_pheno = space.start(body, prior, config)
     # The free shape parameters L-BFGS moves (anny: logits of its phenotype; SMPL-A: betas, alpha).
     pheno_logit = space.to_free(start_pheno).clone().requires_grad_(fit_shape)
     start_logit = pheno_logit.detach().clone()
@@ -392,7 +422,6 @@ def fit_track(
 
     stage1_conf = torch.zeros_like(conf)
     stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
-    target = height_target(prior, config)
     cues: list[ScaleCue] = []
     if target is not None:
         cues.append(target[2])
@@ -403,7 +432,8 @@ def fit_track(
         sole_offsets = _sole_offsets(body, start_pheno)
 
     def loss_fn(weights: torch.Tensor, stage2: bool, with_floor: bool) -> torch.Tensor:
-        pheno = space.to_shape(pheno_logit)
+        # Stage 1 moves no shape: a detached one lets the body model reuse its rest model.
+        pheno = space.to_shape(pheno_logit if stage2 else pheno_logit.detach())
         joints = body(pheno, orient, transl, pose)["keypoints"]
         scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
         uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
@@ -420,15 +450,28 @@ def fit_track(
                 total = total + config.weight_shape * batch * ((pheno_logit - start_logit) ** 2).sum() / 10
                 years = space.age_years(pheno) if (prior is not None and prior.age_months is not None) else None
                 if years is not None:
-                    total = total + batch * config.weight_age_prior * ((years - prior.age_months / 12) / config.age_prior_sd_years) ** 2
+                    age_sd = prior.age_sd_years or config.age_prior_sd_years
+                    total = total + batch * config.weight_age_prior * ((years - prior.age_months / 12) / age_sd) ** 2
                 if target is not None:
                     height = body.height(pheno)[0]
                     total = total + batch * config.weight_height_prior * ((height - target[0]) / target[1]) ** 2
+                if use_estimate_prior:
+                    height = body.height(pheno)[0]
+                    total = total + batch * config.weight_height_prior * ((height - estimate.height_m) / estimate.height_sd_m) ** 2
+                    years = space.age_years(pheno)
+                    if years is not None:
+                        total = total + batch * config.weight_age_prior * ((years - estimate.age_years) / max(estimate.age_sd_years, 0.05)) ** 2
         return total / batch
 
     _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, False), config.stage1_iterations, config)
-    if config.start_poses:
-        _try_start_poses(body, space.to_shape(pheno_logit.detach()), orient, transl, pose, orient0, kp, conf, stage1_conf, camera, config)
+    estimated_pose = None
+    if estimate is not None and body.name == "anny" and estimate.body_pose.shape[0] == batch:
+        estimated_pose = (
+            torch.as_tensor(estimate.global_orient, dtype=dtype, device=body.device),
+            torch.as_tensor(estimate.body_pose, dtype=dtype, device=body.device),
+        )
+    if config.start_poses or estimated_pose is not None:
+        _try_start_poses(body, space.to_shape(pheno_logit.detach()), orient, transl, pose, orient0, kp, conf, stage1_conf, camera, config, estimated_pose)
     if floor is not None:
         if fit_shape and (prior is None or (prior.age_months is None and prior.height_m is None)):
             # No roster: the floor says how far the feet are, hence how much larger or smaller
@@ -452,6 +495,7 @@ def fit_track(
     _lbfgs(params, lambda: loss_fn(conf, True, floor is not None), config.stage2_iterations, config)
 
     with torch.no_grad():
+        objective = float(loss_fn(conf, True, floor is not None))
         pheno = space.to_shape(pheno_logit)
         joints = body(pheno, orient, transl, pose)["keypoints"]
         focal_scale = float(torch.exp(log_focal)) if (config.optimise_camera_scale and floor is None) else 1.0
@@ -466,7 +510,14 @@ def fit_track(
         sds.append(_floor_height_sd(joints, kp, conf, camera, floor, height))
     if not cues:
         cues.append(ScaleCue.KEYPOINTS)
-        sds.append(config.keypoints_only_height_rel_sd * height)
+        # Reprojection cannot tell size from distance: the estimate's own SD, or the fixed one.
+        sds.append(estimate.height_sd_m if use_estimate_prior else config.keypoints_only_height_rel_sd * height)
+    age_sd = None
+    if age_years is not None:
+        if prior is not None and prior.age_months is not None:
+            age_sd = prior.age_sd_years or config.age_prior_sd_years
+        elif estimated_shape:
+            age_sd = estimate.age_sd_years
     return TrackFitResult(
         phenotype=pheno[0].detach().double().cpu().numpy(),
         height_m=height,
@@ -480,6 +531,8 @@ def fit_track(
         error_px=error.double().cpu().numpy(),
         focal_scale=focal_scale,
         frames=np.arange(batch),
+        age_sd_years=age_sd,
+        objective=objective,
     )
 
 
@@ -503,22 +556,29 @@ def fit_sequence(
     *,
     prior: SubjectPrior | None = None,
     floor: tuple[np.ndarray, float] | None = None,
+    estimate: "SizeAgeEstimate | None" = None,
 ) -> Iterator[TrackFitResult]:
     """Fit a whole track, in windows when it is longer than ``window_frames``.
 
     Yields consecutive pieces whose ``frames`` index the input; each piece is final when
     yielded, so a caller can write it out and memory stays flat in track length. One shape is
     fitted first, on ``shape_frames`` frames spread over the track, and kept for every window.
+    Without a scale cue the shape starts where :func:`choose_start` says. ``estimate`` is the
+    keypoint estimator's reading of the whole track (its per-frame arrays index ``keypoints``).
     """
     total = len(keypoints)
     window = config.window_frames
     pose_prior = build_pose_prior(config, body)
+    start = choose_start(body, camera, keypoints, config, prior=prior, floor=floor, estimate=estimate, pose_prior=pose_prior)
     if window == 0 or total <= window:
-        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor, pose_prior=pose_prior)
+        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor, pose_prior=pose_prior, estimate=estimate, start_shape=start)
         return
     overlap = min(config.window_overlap, window // 2)
     pick = np.unique(np.linspace(0, total - 1, min(config.shape_frames, total)).round().astype(int))
-    shape = fit_track(body, camera, keypoints[pick], config, prior=prior, floor=floor, pose_prior=pose_prior)
+    shape = fit_track(
+        body, camera, keypoints[pick], config, prior=prior, floor=floor, pose_prior=pose_prior,
+        estimate=estimate.take(pick) if estimate is not None else None, start_shape=start,
+    )  # fmt: skip
     phenotype = shape.phenotype
     step = window - overlap
     pending: TrackFitResult | None = None  # the previous window's last `overlap` frames, not yet final
@@ -536,9 +596,13 @@ def fit_sequence(
                 "transl": _pad(pending.transl, length),
                 "body_pose": _pad(pending.body_pose, length),
             }
-        piece = fit_track(body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init, pose_prior=pose_prior)
+        piece = fit_track(
+            body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init, pose_prior=pose_prior,
+            estimate=estimate.take(slice(start, stop)) if estimate is not None else None,
+        )  # fmt: skip
         piece = _shift(piece, start)
         piece.height_m, piece.height_sd_m, piece.cues, piece.age_years = shape.height_m, shape.height_sd_m, shape.cues, shape.age_years
+        piece.age_sd_years = shape.age_sd_years
         if pending is not None:
             piece = _blend(pending, piece)
         last = stop >= total
@@ -548,6 +612,57 @@ def fit_sequence(
             return
         pending = _take(piece, slice(keep, len(piece.frames)))
         start += step
+
+
+def choose_start(
+    body: BodyModel,
+    camera: Camera,
+    keypoints: np.ndarray,
+    config: FitConfig,
+    *,
+    prior: SubjectPrior | None = None,
+    floor: tuple[np.ndarray, float] | None = None,
+    estimate: "SizeAgeEstimate | None" = None,
+    pose_prior: PosePrior | None = None,
+) -> np.ndarray | None:
+    """(K,) the shape a track's fit starts from when no scale cue fixes it, else None.
+
+    The estimator's start (or the fixed one without an estimator) and one start at each of
+    ``age_starts_years`` (the WHO median height of that age; with an estimate, those within 3 of
+    its SDs) are each fitted, briefly, on
+    ``age_start_frames`` frames spread over the track; the start whose fit costs least, by robust
+    reprojection and priors (the estimate's included), wins. Proportions decide where the
+    estimate is unsure: an infant's limbs and head do not fit an adult's shape at any size.
+    """
+    if height_target(prior, config) is not None or floor is not None or not config.age_starts_years:
+        return None
+    space = shape_space(body)
+    if estimate is not None:
+        starts = [("estimate", space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype))]
+    else:
+        starts = [("default", space.start(body, prior, config))]
+    for years in config.age_starts_years:
+        height = height_for_age(years * 12)[0]
+        # A start more than 3 SD from the estimate's height would lose to its prior anyway.
+        if estimate is None or abs(math.log(height / estimate.height_m)) <= 3 * estimate.height_sd_m / estimate.height_m:
+            starts.append((f"{years:g} years", space.start_at(body, years, height)))
+    total = len(keypoints)
+    pick = np.unique(np.linspace(0, total - 1, min(config.age_start_frames, total)).round().astype(int))
+    sub = estimate.take(pick) if estimate is not None else None
+    # A comparison, not the fit: fewer iterations, and the estimate's pose the only restart.
+    trial_config = config.model_copy(
+        update={"stage1_iterations": min(config.stage1_iterations, 15), "stage2_iterations": min(config.stage2_iterations, 25), "start_poses": ()}
+    )
+    costs = []
+    for name, shape in starts:
+        trial = fit_track(
+            body, camera, keypoints[pick], trial_config, prior=prior, pose_prior=pose_prior, estimate=sub,
+            start_shape=shape[0].detach().cpu().numpy(),
+        )  # fmt: skip
+        costs.append(trial.objective)
+        logger.debug("shape start %s: cost %.4g, height %.2f m", name, trial.objective, trial.height_m)
+    best = int(np.nanargmin(costs))
+    return starts[best][1][0].detach().cpu().numpy()
 
 
 def _pad(values: np.ndarray, length: int) -> np.ndarray:
@@ -567,7 +682,7 @@ def _take(piece: TrackFitResult, index: slice) -> TrackFitResult:
         phenotype=piece.phenotype, height_m=piece.height_m, height_sd_m=piece.height_sd_m, cues=piece.cues,
         age_years=piece.age_years, global_orient=piece.global_orient[index], transl=piece.transl[index],
         body_pose=piece.body_pose[index], joints3d=piece.joints3d[index], error_px=piece.error_px[index],
-        focal_scale=piece.focal_scale, frames=piece.frames[index],
+        focal_scale=piece.focal_scale, frames=piece.frames[index], age_sd_years=piece.age_sd_years, objective=piece.objective,
     )
 
 

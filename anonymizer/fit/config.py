@@ -80,7 +80,23 @@ class FitConfig(BaseModel):
     )
     weight_smooth_stage2: float | None = Field(None, ge=0, description="stage 2's smoothness weight when it differs")
     optimise_camera_scale: bool = Field(False, description="stage 2 also scales the focal length (the paper's camera scale)")
-    init_age_years: float = Field(6.0, ge=0, le=90, description="anny: age the phenotype starts from without a roster (a child)")
+    init_age_years: float = Field(
+        6.0, ge=0, le=90, description="anny: age the phenotype starts from without a roster or estimator (a child)"
+    )
+    estimator: Literal["aionhmr-b-kp", "none"] = Field(
+        "aionhmr-b-kp",
+        description="without a roster age or height, the learned keypoint estimator (anonymizer.estimate) sets the shape's "
+        "start and a height and age prior with its own SD; none: the fixed start of init_age_years",
+    )
+    estimator_path: Path | None = Field(
+        None, exclude=True, description="fine-tuned estimator weights (.safetensors beside its .json); default: the shipped ones"
+    )
+    age_starts_years: tuple[float, ...] = Field(
+        (0.75, 2.5, 7.0, 30.0),
+        description="without a scale cue, also start the shape at these ages (at the WHO median height) and keep the start "
+        "that fits best by robust reprojection and priors; () for the estimator's start alone",
+    )
+    age_start_frames: int = Field(12, ge=1, description="frames, spread over the track, on which the age starts are compared")
     init_alpha: float = Field(1.0, description="smpl-a: kid-direction weight the shape starts from without a height cue (paper: 1)")
     start_poses: tuple[Literal["seated", "all_fours", "arms_raised"], ...] = Field(
         ("seated", "all_fours", "arms_raised"), description="start poses stage 1 also tries on frames the neutral pose fits badly"
@@ -125,7 +141,7 @@ class FitConfig(BaseModel):
         if problems:
             # A ConfigError passes through pydantic unwrapped, so the caller sees this message.
             raise ConfigError("[fit] " + "; ".join(problems))
-        for name in ("model_path", "kid_template_path", "vposer_path"):
+        for name in ("model_path", "kid_template_path", "vposer_path", "estimator_path"):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ModelFileError(path, f"({name}) does not exist" if not Path(path).exists() else f"({name}) is not a file")
@@ -144,9 +160,10 @@ class FitConfig(BaseModel):
     @computed_field(description="SHA-256 of each user-supplied model file, by field name (what stage keys see of them)")
     @property
     def model_files(self) -> dict[str, str]:
+        # The shipped estimator weights are package data of the fit's code, in its code version.
         return {
             name: _file_digest(Path(path).resolve(), *_stat(Path(path)))
-            for name in ("model_path", "kid_template_path", "vposer_path")
+            for name in ("model_path", "kid_template_path", "vposer_path", "estimator_path")
             if (path := getattr(self, name)) is not None
         }
 

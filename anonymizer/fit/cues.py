@@ -41,6 +41,7 @@ class SubjectPrior(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     age_months: float | None = Field(None, ge=0, le=1500)
+    age_sd_years: float | None = Field(None, gt=0, description="how sure the age is; default the fit's age_prior_sd_years")
     sex: Literal["female", "male"] | None = None
     height_m: float | None = Field(None, gt=0.3, lt=2.5, description="measured standing height")
 

@@ -64,6 +64,11 @@ class ShapeSpace(Protocol):
         """(1, K) shape a fit starts from."""
         ...
 
+    def start_at(self, body, age_years: float, height_m: float, phenotype: dict[str, float] | None = None) -> torch.Tensor:
+        """(1, K) shape of a subject ``age_years`` old and ``height_m`` tall (the estimator's
+        reading, or one of the fit's age starts); anny also takes the other phenotype values."""
+        ...
+
     def to_free(self, shape: torch.Tensor) -> torch.Tensor:
         """(1, K) free parameters of a (1, K) shape."""
         ...
@@ -100,18 +105,24 @@ def initial_phenotype(body, prior: SubjectPrior | None, config: FitConfig) -> to
         pheno[0, _GENDER] = 1.0 if prior.sex == "female" else 0.0  # anny: 0 male, 1 female
     target = height_target(prior, config)
     if target is not None:
-        lo, hi = 0.0, 1.0
-        with torch.no_grad():
-            for _ in range(14):
-                mid = (lo + hi) / 2
-                trial = pheno.clone()
-                trial[0, _HEIGHT] = mid
-                if float(body.height(trial)[0]) < target[0]:
-                    lo = mid
-                else:
-                    hi = mid
-        pheno[0, _HEIGHT] = (lo + hi) / 2
+        _match_height(body, pheno, target[0])
     return pheno.clamp(_PHENO_EPS, 1 - _PHENO_EPS)
+
+
+def _match_height(body, pheno: torch.Tensor, target_m: float) -> None:
+    """Set (1, 6) ``pheno``'s height parameter, in place, so the body stands ``target_m`` tall
+    (bisection; the nearer end of [0, 1] when the target lies beyond anny's range at that age)."""
+    lo, hi = 0.0, 1.0
+    with torch.no_grad():
+        for _ in range(14):
+            mid = (lo + hi) / 2
+            trial = pheno.clone()
+            trial[0, _HEIGHT] = mid
+            if float(body.height(trial)[0]) < target_m:
+                lo = mid
+            else:
+                hi = mid
+    pheno[0, _HEIGHT] = (lo + hi) / 2
 
 
 @functools.lru_cache(maxsize=8)
@@ -134,6 +145,14 @@ class AnnyShape:
 
     def start(self, body, prior: SubjectPrior | None, config: FitConfig) -> torch.Tensor:
         return initial_phenotype(body, prior, config)
+
+    def start_at(self, body, age_years: float, height_m: float, phenotype: dict[str, float] | None = None) -> torch.Tensor:
+        pheno = torch.full((1, len(PHENOTYPE_LABELS)), 0.5, dtype=body.dtype, device=body.device)
+        for name, value in (phenotype or {}).items():
+            pheno[0, PHENOTYPE_LABELS.index(name)] = float(value)
+        pheno[0, _AGE] = float(years_to_age_param(torch.tensor(float(age_years), dtype=torch.float64)))
+        _match_height(body, pheno, height_m)
+        return pheno.clamp(_PHENO_EPS, 1 - _PHENO_EPS)
 
     def to_free(self, shape: torch.Tensor) -> torch.Tensor:
         return _logit(shape)
@@ -189,6 +208,11 @@ class SMPLAShape:
         target = height_target(prior, config)
         if target is not None:
             shape[0, -1] = alpha_for_height(body, shape, target[0])
+        return shape
+
+    def start_at(self, body, age_years: float, height_m: float, phenotype: dict[str, float] | None = None) -> torch.Tensor:
+        shape = body.initial_shape(alpha=1.0)
+        shape[0, -1] = alpha_for_height(body, shape, height_m)
         return shape
 
     def to_free(self, shape: torch.Tensor) -> torch.Tensor:

@@ -21,7 +21,7 @@ from anonymizer.body.interface import BodyModel
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
 from anonymizer.core.pseudonym import roster_subject_pseudonym, subject_pseudonym
-from anonymizer.core.records import Camera, FitFrame, FitTrack, TrackedFrame, read_jsonl
+from anonymizer.core.records import Camera, FitFrame, FitTrack, Role, TrackedFrame, read_jsonl
 from anonymizer.fit.aionhmr import TrackFitResult, default_camera, fit_sequence
 from anonymizer.fit.body import build_body
 from anonymizer.fit.cues import CalibratedCamera, SubjectPrior
@@ -35,6 +35,10 @@ TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"
 ROLES_FILE = "roles.json"  # read by the release gate (anonymizer.package.gate.ROLES_FILE)
+# A roster adult without an age: anny's proportions stop changing at about 18 and the WHO height
+# reference at 19, so any adult age between serves; the SD lets the keypoints choose within.
+ADULT_PRIOR_YEARS = 35.0
+ADULT_PRIOR_SD_YEARS = 15.0
 
 
 class FitCues(BaseModel):
@@ -58,6 +62,9 @@ class FitCues(BaseModel):
             return None
         sex = {"f": "female", "m": "male"}.get(subject.sex or "")
         height = subject.height_cm / 100 if subject.height_cm is not None else None
+        if subject.age_months is None and height is None and subject.role == Role.ADULT:
+            # An adult of unknown age: adult proportions and the WHO adult height, loosely.
+            return SubjectPrior(age_months=ADULT_PRIOR_YEARS * 12, age_sd_years=ADULT_PRIOR_SD_YEARS, sex=sex)
         return SubjectPrior(age_months=subject.age_months, sex=sex, height_m=height)
 
     def label_for(self, track_id: int) -> str | None:
@@ -87,6 +94,15 @@ def make_fit_cues(
         return FitCues(calibration=calibration, roster=roster_data, overrides=overrides)
 
     return cues_for
+
+
+def load_estimator(config):
+    """The keypoint estimator ``config`` names (shipped or fine-tuned weights), or None."""
+    if config.estimator == "none":
+        return None
+    from anonymizer.estimate.model import KeypointEstimator
+
+    return KeypointEstimator.load(config.estimator_path)
 
 
 def _interpolate(frames: np.ndarray, known: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -172,7 +188,9 @@ def run(spec, folder: Path, progress) -> dict:
             per_track.setdefault(tracked.track_id, {})[frame.frame] = np.asarray(tracked.person.keypoints)
 
     body = build_body(config)
+    estimator = load_estimator(config)
     tracks: list[FitTrack] = []
+    adult_probability: dict[int, float] = {}
     part_files: list[Path] = []
     for track_id in sorted(per_track):
         observations = per_track[track_id]
@@ -189,8 +207,15 @@ def run(spec, folder: Path, progress) -> dict:
         keypoints = np.stack([usable[f] for f in known])
         part = folder / f".track-{track_id}.jsonl"
         count, last_piece = 0, None
+        estimate = estimator.estimate(keypoints) if estimator is not None else None
+        if estimate is not None:
+            adult_probability[track_id] = estimate.adult_probability
+            logger.info(
+                "track %d of clip %s: estimated %.2f +- %.2f m, %.1f +- %.1f years",
+                track_id, spec.clip_id, estimate.height_m, estimate.height_sd_m, estimate.age_years, estimate.age_sd_years,
+            )  # fmt: skip
         try:
-            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor)
+            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor, estimate=estimate)
 
             def tracked_pieces():
                 nonlocal last_piece
@@ -217,6 +242,8 @@ def run(spec, folder: Path, progress) -> dict:
                 pose_bones=list(body.pose_bones),
                 phenotype={k: float(v) for k, v in zip(body.shape_labels, last_piece.phenotype)},
                 age_years=last_piece.age_years,
+                age_sd_years=last_piece.age_sd_years,
+                adult_probability=adult_probability.get(track_id),
                 height_m=last_piece.height_m,
                 height_sd_m=last_piece.height_sd_m,
                 scale_cues=[c.value for c in last_piece.cues],
@@ -237,6 +264,7 @@ def run(spec, folder: Path, progress) -> dict:
             subject_id=fitted[track_id].subject_id if track_id in fitted else _subject_id(spec, cues, track_id),
             apparent_age_years=fitted[track_id].age_years if track_id in fitted else None,
             height_m=fitted[track_id].height_m if track_id in fitted else None,
+            adult_probability=adult_probability.get(track_id),
         )
         for track_id in sorted(per_track)
     ]

@@ -33,10 +33,10 @@ from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file, s
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
 from anonymizer.package.assemble import assemble_release
+from anonymizer.package.signing import release_signing_key
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
 from anonymizer.pipeline.lock import output_lock
 from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_code_version
-from anonymizer.package.signing import release_signing_key
 
 if TYPE_CHECKING:
     from anonymizer.fit.stage import FitCues

@@ -120,6 +120,7 @@ class TrackEvidence:
     subject_id: str
     apparent_age_years: float | None = None  # from the fitted body model
     height_m: float | None = None  # fitted standing height
+    adult_probability: float | None = None  # the keypoint estimator's P(16 or older)
 
 
 @dataclass(frozen=True)
@@ -260,7 +261,10 @@ def load_overrides(path: str | Path, clip_id: str | None = None) -> ClipOverride
 
 
 def propose_role(evidence: TrackEvidence, config: RolesConfig) -> Role:
-    """Child or adult from apparent age, else height; unassigned with neither."""
+    """Child or adult from the keypoint estimator's probability, else apparent age, else height;
+    unassigned with none of them."""
+    if evidence.adult_probability is not None:
+        return Role.ADULT if evidence.adult_probability >= 0.5 else Role.CHILD
     if evidence.apparent_age_years is not None:
         return Role.ADULT if evidence.apparent_age_years >= config.adult_min_age_years else Role.CHILD
     if evidence.height_m is not None:
@@ -278,6 +282,9 @@ def _fits(subject: RosterSubject, evidence: TrackEvidence, config: RolesConfig) 
         if abs(subject.height_cm / 100.0 - evidence.height_m) > config.roster_height_tolerance_m:
             return False
         checked = True
+    if not checked and subject.role == Role.ADULT and evidence.adult_probability is not None:
+        # A roster adult without age or height: the estimator's verdict is what there is.
+        return evidence.adult_probability >= 0.5
     return checked
 
 
@@ -339,8 +346,13 @@ def assign_roles(
         if track.track_id not in decided:
             role = propose_role(track, config)
             basis = RoleBasis.NONE if role == Role.UNASSIGNED else RoleBasis.PROPOSED
+            p = track.adult_probability
+            confidence = None if p is None or role == Role.UNASSIGNED else (p if role == Role.ADULT else 1.0 - p)
             decided[track.track_id] = RoleDecision(
-                TrackRole(track_id=track.track_id, subject_id=track.subject_id, role=role, basis=basis, confirmed=False, consented=False, apparent_age_years=track.apparent_age_years),
+                TrackRole(
+                    track_id=track.track_id, subject_id=track.subject_id, role=role, basis=basis, confirmed=False, consented=False,
+                    apparent_age_years=track.apparent_age_years, role_confidence=confidence,
+                ),  # fmt: skip
                 None,
             )
         out.append(decided[track.track_id])

@@ -1,0 +1,82 @@
+"""The estimator's model card, written from its sidecar: data, metrics, limits, licence."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+CARD_NAME = "MODEL_CARD.md"
+
+_GROUP_YEARS = {"infant": "0-1.5", "toddler": "1.5-4", "child": "4-13", "teen": "13-18", "adult": "18-80"}
+
+
+def render_card(meta: dict) -> str:
+    """Markdown model card of the weights ``meta`` (the sidecar JSON) describes."""
+    config = meta["train_config"]
+    rows = "\n".join(
+        f"| {group} ({_GROUP_YEARS.get(group, '?')} y) | {m['subjects']} | {m['height_abs_err_pct']:.1f} | {m['height_abs_err_pct_sd']:.1f} "
+        f"| {m['height_abs_err_pct_worst']:.1f} | {m['age_mae_years']:.1f} | {m['height_within_2sd']:.2f} |"
+        for group, m in sorted(meta["metrics_synthetic_val"].items(), key=lambda item: list(_GROUP_YEARS).index(item[0]))
+    )
+    calibration = ", ".join(f"{t} x{c:.2f}" for t, c in zip(meta["shape_targets"], meta["sd_calibration"]))
+    return f"""# AionHMR-b-kp: size and age from 2D keypoints
+
+A small network ({meta['hidden']} units wide, three encoder layers, shape and pose heads) that
+reads one person's 2D keypoints (COCO-17 and six foot points, with confidences; one frame or a
+window of four) and predicts anny's phenotype (age, standing height, gender, muscle, weight,
+proportions), each with a calibrated SD, plus a global orientation and body pose per frame to
+start the fit. Under 2 ms per person on one CPU core (`benchmarks/estimator.py`).
+
+- **Weights:** `aionhmr-b-kp.safetensors`, SHA-256 `{meta['weights_sha256']}`; the sidecar
+  `aionhmr-b-kp.json` holds the digest, target scaling and calibration. Loading refuses a file
+  that does not match them.
+- **Made by:** `python -m anonymizer.estimate.train --out anonymizer/estimate/data` (or
+  `anonymizer estimator train`), seeded (seed {config['seed']}), CPU only; training code digest
+  `{meta['training_code_sha256'][:16]}...`.
+
+## Training data
+
+Generated, none collected: {config['subjects']} anny subjects x {config['windows_per_subject']}
+windows of {config['frames']} frames. Ages 0-80 years (30 % under 2, 20 % 2-6), both sexes, heights
+drawn around the WHO growth references (z ~ N(0, 1.2), clipped at +-3 SD), muscle, weight and
+proportions varied. Postures real footage has: lying supine and prone, swaddled, held upright,
+crawling, sitting on the floor and on a chair, standing, walking, reaching, squatting, kneeling,
+jumping, chosen by age. Cameras of 40-90 degrees field of view, 1.5-7 m away, from 10 degrees below
+to straight above (lying subjects), with roll. Detector-like noise drawn anew every batch: jitter
+growing towards the limbs' ends, outliers, left/right swaps of limbs or of the whole body,
+occluded parts, truncation at the frame's edge, missing foot points, windows of 1-4 frames.
+
+## Metrics
+
+Held-out synthetic subjects ({config['val_subjects']}, another seed), with detector-like noise:
+
+| group | subjects | mean abs height error % | SD | worst | age MAE (years) | true height within +-2 SD |
+|---|---|---|---|---|---|---|
+{rows}
+
+SD calibration on the held-out set (factor on the network's own SD): {calibration}. The
+fit's own figures (the estimate as start and prior, real detections of rendered clips) are in
+`benchmarks/fit_accuracy.py`; real images and videos in `benchmarks/real_images.py`.
+
+## Limits
+
+- Trained on anny bodies only. Real people differ from anny's proportions, clothing hides
+  joints, and a real detector errs in its own ways: the real-footage check is small (a handful of
+  people), so treat the SD as a guide, and give a roster, a measured height or a calibrated camera
+  where one exists (each outranks the estimate).
+- Adult age is barely visible in proportions: adult ages come with a wide SD.
+- Keypoints alone cannot tell size from distance; the estimate reads proportions, which carry
+  age, and age carries height only within the population's spread.
+- The pose and orientation are coarse: a start for the fit, tried only where they fit better.
+
+## Licence
+
+Weights: Apache-2.0, like the code. Trained only on generated anny bodies (anny: Apache-2.0 code,
+CC0 assets); no image or person went into training. Weights fine-tuned on a steward's archive
+(`anonymizer estimator finetune`) are learnt from that archive's keypoints: keep them private.
+"""
+
+
+def write_card(meta: dict, folder: Path) -> Path:
+    path = folder / CARD_NAME
+    path.write_text(render_card(meta), encoding="utf-8")
+    return path
