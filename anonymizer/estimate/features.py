@@ -6,8 +6,8 @@ lying infant reads like a standing one (the turn itself is kept, as its cosine a
 orientation the estimator also predicts), and the lengths of the body's segments are given
 outright, since their ratios are what carry age (an infant's head is a quarter of its length, an
 adult's an eighth). Missing keypoints (below the confidence floor) are zeros with a zero
-confidence, and a segment with a missing end has length zero, so the network knows what it did
-not see.
+flag, and a segment with a missing end has length zero, so the network knows what it did not
+see.
 """
 
 from __future__ import annotations
@@ -41,8 +41,9 @@ def normalise(keypoints: torch.Tensor, min_confidence: float) -> torch.Tensor:
         min_confidence: points below it count as missing.
     Returns:
         (..., FEATURES): 23 (x, y) turned so hips-to-shoulders points up (image -y), centred on the
-        box around the usable points and divided by its larger side; 23 confidences (zero where
-        missing); the cosine and sine of the turn; the SEGMENTS' lengths in the same units. A frame
+        box around the usable points and divided by its larger side; 23 flags, 1 where the point is
+        usable (not the confidence itself: each detector has a scale of its own, and MediaPipe
+        says 1.0 of nearly every point); the cosine and sine of the turn; the SEGMENTS' lengths in the same units. A frame
         with fewer than two usable points is all zeros.
     """
     xy = keypoints[..., :2]
@@ -84,4 +85,4 @@ def normalise(keypoints: torch.Tensor, min_confidence: float) -> torch.Tensor:
     b = torch.tensor([s[1] for s in SEGMENTS])
     lengths = (norm[..., a, :] - norm[..., b, :]).norm(dim=-1) * keep[..., a] * keep[..., b]
     angle = torch.stack([cos, sin], -1) * usable[..., None].to(xy.dtype)
-    return torch.cat([norm.flatten(-2), conf.clamp(0, 1) * keep, angle, lengths], dim=-1)
+    return torch.cat([norm.flatten(-2), keep, angle, lengths], dim=-1)

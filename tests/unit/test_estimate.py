@@ -42,6 +42,10 @@ def test_features_are_free_of_position_and_scale():
     b = normalise(torch.as_tensor(moved), 0.3)
     assert a.shape == (FEATURES,)
     assert torch.allclose(a, b, atol=1e-9)
+    # Only whether a point is usable enters, not its confidence: detectors' scales differ.
+    rescored = points.copy()
+    rescored[:, 2] = 1.0
+    assert torch.equal(normalise(torch.as_tensor(rescored), 0.3), a)
     hidden = points.copy()
     hidden[3, 2] = 0.1  # below the floor: a zero point with zero confidence, the rest unchanged in kind
     c = normalise(torch.as_tensor(hidden), 0.3)
@@ -129,7 +133,7 @@ def test_shipped_weights_read_size_and_age_on_unseen_synthetic_subjects(body):
     12-15 % the rest, on 600 held-out subjects) with room for a smaller sample, and the calibrated
     SD covers the error."""
     estimator = KeypointEstimator.load()
-    data = generate(160, windows_per_subject=1, frames=4, seed=777, body=body)
+    data = generate(400, windows_per_subject=1, frames=4, seed=777, body=body)
     windows = Windows.synthetic(data)
     config = TrainConfig(**estimator.meta["train_config"])
     stats = {"mean": estimator._mean, "std": estimator._std}
