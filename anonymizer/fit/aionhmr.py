@@ -47,6 +47,11 @@ _L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP = 5, 6, 11, 12
 _STAGE1_POINTS = (0, 5, 6, 11, 12, 15, 16)  # nose, shoulders, hips, ankles
 _SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels
 _CALIBRATION_REL_SD = 0.01  # relative scale error a lab calibration leaves
+# How far a fit's size sits from the truth with a floor, beyond the calibration and the spread of
+# its frames: feet that do not rest flat (sitting, crawling, walking) and the body's own shape.
+# benchmarks/fit_accuracy.py with camera + floor: mean |height error| 1.2-2.2 %, worst 4.5 %,
+# while the spread and calibration alone claimed SDs the truth fell outside 12-75 % of the time.
+_FLOOR_MODEL_REL_SD = 0.02
 
 
 def default_camera(width: int, height: int, config: FitConfig) -> Camera:
@@ -538,14 +543,15 @@ def fit_track(
 
 def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor, height: float) -> float:
     """Height SD from the floor cue: the spread over frames of the scale that would put each
-    frame's observed sole exactly on the floor, plus the calibration's own error."""
+    frame's observed sole exactly on the floor, the calibration's own error, and the fit's
+    (``_FLOOR_MODEL_REL_SD``)."""
     ratios = _floor_depth_ratios(
         joints.double().cpu().numpy(), kp, camera, floor, lambda i: [k for k in _SOLE_POINTS if conf[i, k] > 0]
     )
     if len(ratios) < 2:
         return 0.05 * height
     spread = float(np.std(ratios)) / math.sqrt(len(ratios))
-    return height * math.hypot(spread, _CALIBRATION_REL_SD)
+    return height * math.sqrt(spread**2 + _CALIBRATION_REL_SD**2 + _FLOOR_MODEL_REL_SD**2)
 
 
 def fit_sequence(
