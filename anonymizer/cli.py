@@ -293,13 +293,7 @@ release_app = typer.Typer(help="Work with a released dataset.", no_args_is_help=
 app.add_typer(release_app, name="release")
 
 
-@release_app.command("verify")
-def release_verify(
-    release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)"),
-    public_key: Optional[str] = typer.Option(None, "--public-key", help=_PUBLIC_KEY_HELP),
-) -> None:
-    """Recheck the steward's signature and every checksum, schema and CRC of a release; non-zero exit on any problem."""
-    _verify(release, public_key)
+release_app.command("verify")(verify)  # `anonymizer release verify` is `anonymizer verify`
 
 
 estimator_app = typer.Typer(help="The keypoint estimator of size and age (AionHMR-b-kp).", no_args_is_help=True)

@@ -193,6 +193,15 @@ def _write_sidecar(path, meta):
     path.with_suffix(".json").write_text(json.dumps(meta))
 
 
+def _redigest(path):
+    """Record the file's new SHA-256 in its sidecar, as a careless edit of both would."""
+    import hashlib
+
+    meta = _sidecar(path)
+    meta["weights_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    _write_sidecar(path, meta)
+
+
 def test_loading_refuses_a_tampered_file(weights_copy):
     blob = bytearray(weights_copy.read_bytes())
     blob[-100] ^= 0x01
@@ -202,34 +211,24 @@ def test_loading_refuses_a_tampered_file(weights_copy):
 
 
 def test_loading_refuses_a_truncated_file_even_with_a_matching_digest(weights_copy):
-    import hashlib
-
     weights_copy.write_bytes(weights_copy.read_bytes()[:5000])
-    meta = _sidecar(weights_copy)
-    meta["weights_sha256"] = hashlib.sha256(weights_copy.read_bytes()).hexdigest()
-    _write_sidecar(weights_copy, meta)
+    _redigest(weights_copy)
     with pytest.raises(ModelFileError, match="not a valid safetensors"):
         KeypointEstimator.load(weights_copy)
 
 
 def test_loading_refuses_tensors_that_do_not_fit_the_network(weights_copy):
-    import hashlib
-
     from safetensors.torch import save_file
 
     from anonymizer.estimate.network import EstimatorNet
 
     save_file({k: v.contiguous() for k, v in EstimatorNet(16).state_dict().items()}, str(weights_copy))
-    meta = _sidecar(weights_copy)
-    meta["weights_sha256"] = hashlib.sha256(weights_copy.read_bytes()).hexdigest()
-    _write_sidecar(weights_copy, meta)
+    _redigest(weights_copy)
     with pytest.raises(ModelFileError, match="expected"):
         KeypointEstimator.load(weights_copy)
 
 
 def test_loading_refuses_nan_weights(weights_copy):
-    import hashlib
-
     from safetensors.torch import load_file, save_file
 
     tensors = load_file(str(weights_copy))
@@ -237,9 +236,7 @@ def test_loading_refuses_nan_weights(weights_copy):
     tensors[first] = tensors[first].clone()
     tensors[first].view(-1)[0] = float("nan")
     save_file(tensors, str(weights_copy))
-    meta = _sidecar(weights_copy)
-    meta["weights_sha256"] = hashlib.sha256(weights_copy.read_bytes()).hexdigest()
-    _write_sidecar(weights_copy, meta)
+    _redigest(weights_copy)
     with pytest.raises(ModelFileError, match="NaN"):
         KeypointEstimator.load(weights_copy)
 
