@@ -633,24 +633,23 @@ def choose_start(
 ) -> np.ndarray | None:
     """(K,) the shape a track's fit starts from when no scale cue fixes it, else None.
 
-    The estimator's start (or the fixed one without an estimator) and one start at each of
-    ``age_starts_years`` (the WHO median height of that age; with an estimate, those within 3 of
-    its SDs) are each fitted, briefly, on
+    The estimator's start and one start at each of ``age_starts_years`` (the WHO median height of
+    that age, those within 3 of the estimate's SDs) are each fitted, briefly, on
     ``age_start_frames`` frames spread over the track; the start whose fit costs least, by robust
     reprojection and priors (the estimate's included), wins. Proportions decide where the
     estimate is unsure: an infant's limbs and head do not fit an adult's shape at any size.
     """
-    if height_target(prior, config) is not None or floor is not None or not config.age_starts_years:
+    # Without an estimate the starts would be compared by reprojection alone, which cannot tell
+    # size from distance: on the suite it took infants to adult size (136 % against the fixed
+    # start's error), so the fixed start stands then.
+    if estimate is None or height_target(prior, config) is not None or floor is not None or not config.age_starts_years:
         return None
     space = shape_space(body)
-    if estimate is not None:
-        starts = [("estimate", space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype))]
-    else:
-        starts = [("default", space.start(body, prior, config))]
+    starts = [("estimate", space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype))]
     for years in config.age_starts_years:
         height = height_for_age(years * 12)[0]
         # A start more than 3 SD from the estimate's height would lose to its prior anyway.
-        if estimate is None or abs(math.log(height / estimate.height_m)) <= 3 * estimate.height_sd_m / estimate.height_m:
+        if abs(math.log(height / estimate.height_m)) <= 3 * estimate.height_sd_m / estimate.height_m:
             starts.append((f"{years:g} years", space.start_at(body, years, height)))
     total = len(keypoints)
     pick = np.unique(np.linspace(0, total - 1, min(config.age_start_frames, total)).round().astype(int))

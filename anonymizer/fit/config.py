@@ -93,8 +93,9 @@ class FitConfig(BaseModel):
     )
     age_starts_years: tuple[float, ...] = Field(
         (0.75, 2.5, 7.0, 30.0),
-        description="without a scale cue, also start the shape at these ages (at the WHO median height) and keep the start "
-        "that fits best by robust reprojection and priors; () for the estimator's start alone",
+        description="with an estimate and no scale cue, also start the shape at these ages (at the WHO median height, "
+        "within 3 of the estimate's SDs) and keep the start that fits best by robust reprojection and priors; () for the "
+        "estimator's start alone",
     )
     age_start_frames: int = Field(12, ge=1, description="frames, spread over the track, on which the age starts are compared")
     init_alpha: float = Field(1.0, description="smpl-a: kid-direction weight the shape starts from without a height cue (paper: 1)")

@@ -65,17 +65,19 @@ def test_keypoints_alone_put_infants_and_adults_at_their_size(body, estimator):
 def test_without_the_estimator_the_fit_stays_near_its_start(body):
     """What the issue saw: with the fixed start the infant comes out child-sized."""
     keypoints, camera, true_height = _subject_keypoints(body, 1.0, -1.5, "crawl", 11)
-    fit = next(iter(fit_sequence(body, camera, keypoints, FitConfig(estimator="none", age_starts_years=()))))
+    fit = next(iter(fit_sequence(body, camera, keypoints, FitConfig(estimator="none"))))
     assert fit.height_m > 1.3 * true_height
 
 
-def test_age_starts_only_without_a_scale_cue(body):
+def test_age_starts_only_with_an_estimate_and_without_a_scale_cue(body, estimator):
     keypoints, camera, _ = _subject_keypoints(body, 2.5, 0.0, "stand", 3, frames=3)
     config = FitConfig()
-    assert choose_start(body, camera, keypoints, config, prior=SubjectPrior(age_months=30)) is None
-    assert choose_start(body, camera, keypoints, config, floor=(np.array([0.0, -1.0, 0.0]), 1.0)) is None
-    assert choose_start(body, camera, keypoints, config.model_copy(update={"age_starts_years": ()})) is None
-    start = choose_start(body, camera, keypoints, config)
+    estimate = estimator.estimate(keypoints)
+    assert choose_start(body, camera, keypoints, config, prior=SubjectPrior(age_months=30), estimate=estimate) is None
+    assert choose_start(body, camera, keypoints, config, floor=(np.array([0.0, -1.0, 0.0]), 1.0), estimate=estimate) is None
+    assert choose_start(body, camera, keypoints, config.model_copy(update={"age_starts_years": ()}), estimate=estimate) is None
+    assert choose_start(body, camera, keypoints, config) is None, "reprojection alone cannot compare sizes"
+    start = choose_start(body, camera, keypoints, config, estimate=estimate)
     assert start is not None and start.shape == (len(body.shape_labels),)
 
 
