@@ -11,21 +11,12 @@ from anonymizer.track.bytetrack import OnlineTracker
 from anonymizer.track.clip import TrackFlag, track_clip, tracked_frames
 from anonymizer.track.config import TrackConfig
 from anonymizer.track.fragments import merge_fragments
-
-# A stick figure's 23 keypoints, relative to its box (0-1 across, 0-1 down).
-_SHAPE = np.array(
-    [[0.5, 0.08], [0.45, 0.06], [0.55, 0.06], [0.4, 0.08], [0.6, 0.08],
-     [0.3, 0.2], [0.7, 0.2], [0.2, 0.35], [0.8, 0.35], [0.15, 0.5], [0.85, 0.5],
-     [0.38, 0.52], [0.62, 0.52], [0.37, 0.75], [0.63, 0.75], [0.36, 0.95], [0.64, 0.95],
-     [0.33, 1.0], [0.67, 1.0], [0.3, 0.99], [0.7, 0.99], [0.38, 0.97], [0.62, 0.97]]
-)  # fmt: skip
-
+from track_scenes import stick_person
 
 def _person(cx, cy, height=200.0, score=0.9, confidence=0.9) -> Person2D:
     width = 0.45 * height
     x0, y0 = cx - width / 2, cy - height / 2
-    points = [(x0 + u * width, y0 + v * height, confidence) for u, v in _SHAPE]
-    return Person2D(box=(x0, y0, x0 + width, y0 + height), score=score, keypoints=points)
+    return stick_person((x0, y0, x0 + width, y0 + height), score, confidence)
 
 
 def _ids_by_truth(frames, truth_of):

@@ -14,20 +14,10 @@ from anonymizer.detect.similarity import box_cover, box_iou, face_distance
 from anonymizer.track.bytetrack import OnlineTracker, overlapping
 from anonymizer.track.clip import TrackFlag, track_clip
 from anonymizer.track.config import TrackConfig
-
-# A stick figure's 23 keypoints, relative to its box (0-1 across, 0-1 down); the first five are the face.
-_SHAPE = np.array(
-    [[0.5, 0.08], [0.45, 0.06], [0.55, 0.06], [0.4, 0.08], [0.6, 0.08],
-     [0.3, 0.2], [0.7, 0.2], [0.2, 0.35], [0.8, 0.35], [0.15, 0.5], [0.85, 0.5],
-     [0.38, 0.52], [0.62, 0.52], [0.37, 0.75], [0.63, 0.75], [0.36, 0.95], [0.64, 0.95],
-     [0.33, 1.0], [0.67, 1.0], [0.3, 0.99], [0.7, 0.99], [0.38, 0.97], [0.62, 0.97]]
-)  # fmt: skip
-
+from track_scenes import stick_person
 
 def _person(box, score=0.9) -> Person2D:
-    x0, y0, x1, y1 = box
-    points = [(x0 + u * (x1 - x0), y0 + v * (y1 - y0), 0.9) for u, v in _SHAPE]
-    return Person2D(box=tuple(map(float, box)), score=score, keypoints=points)
+    return stick_person(box, score)
 
 
 def _standing(cx, bottom, height) -> tuple[float, float, float, float]:
