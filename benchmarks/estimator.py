@@ -45,7 +45,7 @@ def main() -> None:
         timings[f"ms_per_person_{name}"] = round((time.perf_counter() - started) / args.repeats * 1000, 3)
     windows = Windows.synthetic(data)
     config = TrainConfig(**estimator.meta["train_config"])
-    prediction = predict(estimator.net, windows, {"mean": estimator._mean, "std": estimator._std}, config, seed=args.seed)
+    prediction = predict(estimator.net, windows, estimator.target_scaling, config, seed=args.seed)
     groups = group_metrics(prediction, windows.targets.numpy(), estimator.meta["sd_calibration"])
     print(f"{'group':<9} {'subjects':>8} {'|H| %':>6} {'SD':>5} {'worst':>6} {'age MAE y':>9} {'in 2SD':>6}")
     for name, _ in AGE_GROUPS:

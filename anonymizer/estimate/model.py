@@ -71,6 +71,11 @@ class KeypointEstimator:
         self._calibration = torch.tensor(meta["sd_calibration"], dtype=torch.float32)
         self.min_confidence = float(meta["min_confidence"])
 
+    @property
+    def target_scaling(self) -> dict[str, torch.Tensor]:
+        """The (6,) ``mean`` and ``std`` that standardise the shape targets, as training used them."""
+        return {"mean": self._mean, "std": self._std}
+
     @classmethod
     def load(cls, path: str | Path | None = None) -> "KeypointEstimator":
         """Load weights (default: the shipped ones) and their sidecar ``.json`` beside them.

@@ -27,7 +27,7 @@ from anonymizer.core.artifacts import StageStore
 from anonymizer.core.errors import InputError
 from anonymizer.core.records import FitFrame, FitTrack, TrackedFrame, read_jsonl
 from anonymizer.estimate.model import WINDOW, KeypointEstimator
-from anonymizer.estimate.train import TrainConfig, Windows, calibration, fit_network, predict, save, shape_targets, target_stats
+from anonymizer.estimate.train import TrainConfig, Windows, calibration, fit_network, predict, save, shape_targets
 
 logger = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def _merge(parts: list[ArchiveWindows]) -> ArchiveWindows:
 
 def _scores(estimator: KeypointEstimator, windows: Windows, config: TrainConfig) -> dict[str, float]:
     """Mean |height error| % and age-parameter MAE of ``estimator`` on held-back windows."""
-    stats = {"mean": estimator._mean, "std": estimator._std}
+    stats = estimator.target_scaling
     prediction = predict(estimator.net, windows, stats, config, seed=0)
     targets = windows.targets.numpy()
     true_h, pred_h = np.exp(targets[:, 1]), np.exp(prediction["mean"][:, 1])
@@ -165,7 +165,7 @@ def finetune(
     before = _scores(estimator, held_windows, config)
     torch.manual_seed(seed)
     net = estimator.net
-    stats = {"mean": estimator._mean, "std": estimator._std}
+    stats = estimator.target_scaling
     fit_network(net, train_windows, stats, config, epochs=epochs, learning_rate=learning_rate)
     tuned = KeypointEstimator(net, estimator.meta, estimator.path)
     after = _scores(tuned, held_windows, config)

@@ -136,7 +136,7 @@ def test_shipped_weights_read_size_and_age_on_unseen_synthetic_subjects(body):
     data = generate(400, windows_per_subject=1, frames=4, seed=777, body=body)
     windows = Windows.synthetic(data)
     config = TrainConfig(**estimator.meta["train_config"])
-    stats = {"mean": estimator._mean, "std": estimator._std}
+    stats = estimator.target_scaling
     prediction = predict(estimator.net, windows, stats, config, seed=4242)
     true_h = data.height_m
     pred_h = np.exp(prediction["mean"][:, 1])

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from anonymizer.core.records import Role
-from anonymizer.fit.aionhmr import choose_start, default_camera, fit_sequence
+from anonymizer.fit.aionhmr import choose_start, fit_sequence
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import SubjectPrior
 from anonymizer.track.config import RolesConfig
