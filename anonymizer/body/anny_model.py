@@ -103,15 +103,23 @@ def _build_anny(device: str, dtype: torch.dtype = torch.float64):
     except ImportError as exc:  # pragma: no cover - anny is a hard dependency
         raise ModelFileError("anny", f"the anny package cannot be imported ({exc})") from exc
     started = time.perf_counter()
-    logger.info(
+    from anny.paths import get_anny_cache_path
+
+    cache = get_anny_cache_path()
+    # Only an empty cache means a real build; every later process loads in about a second and
+    # says nothing (a notice per worker per run read as if each rebuilt the model).
+    building = not cache.is_dir() or not any(cache.iterdir())
+    logger.log(
+        logging.INFO if building else logging.DEBUG,
         "building the anny body model (the first time on a machine takes about a minute and "
-        "writes ~800 MB to anny's cache, $ANNY_CACHE_DIR; later builds take a second)"
+        "writes ~800 MB to anny's cache, $ANNY_CACHE_DIR; later builds take a second)" if building else "loading the anny body model from its cache",
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = anny.Anny(skinning_method="lbs").to(device)
         regressor = anny.KeypointsRegressor.coco(model)
-    logger.info("anny body model ready in %.1f s", time.perf_counter() - started)
+    seconds = time.perf_counter() - started
+    logger.log(logging.INFO if building else logging.DEBUG, "anny body model ready in %.1f s", seconds)
     return model, regressor
 
 
@@ -119,7 +127,7 @@ class AnnyBody:
     """Batched, differentiable anny forward on CPU or CUDA in float32 or float64.
 
     Implements :class:`anonymizer.body.interface.BodyModel` (``pose``, ``height``,
-    ``initial_shape``, ``camera_facing_orient``); ``forward`` gives the same as a dictionary.
+    ``initial_shape``, ``camera_facing_orient``); :meth:`pose` is the one way to pose it.
 
     Args:
         device: torch device string, ``"cpu"`` or ``"cuda"``.
@@ -284,39 +292,19 @@ class AnnyBody:
         *,
         vertices: bool = False,
     ) -> BodyOutput:
-        """:meth:`forward` in the :class:`~anonymizer.body.interface.BodyModel` form.
-
-        ``shape`` is the phenotype; the other arguments are :meth:`forward`'s. ``joints``
-        (B, J, 3) are the heads of anny's J bones, metres.
-        """
-        return self._evaluate(shape, global_orient, transl, body_pose, vertices)
-
-    def forward(
-        self,
-        phenotype: torch.Tensor,
-        global_orient: torch.Tensor,
-        transl: torch.Tensor,
-        body_pose: torch.Tensor,
-        *,
-        vertices: bool = False,
-    ) -> dict[str, torch.Tensor]:
-        """Pose the body.
+        """Pose the body (:meth:`~anonymizer.body.interface.BodyModel.pose`).
 
         Args:
-            phenotype: (1 or B, 6) in PHENOTYPE_LABELS order, each in [0, 1].
+            shape: (1 or B, 6) phenotype in PHENOTYPE_LABELS order, each in [0, 1].
             global_orient: (B, 3) axis-angle of the whole body about the origin.
             transl: (B, 3) metres.
             body_pose: (B, len(POSE_BONES), 3) axis-angle per posed bone (anny's local-ref frame).
             vertices: also skin and return the full mesh.
         Returns:
-            ``keypoints`` (B, 23, 3) and, with ``vertices``, ``vertices`` (B, V, 3), metres.
+            ``keypoints`` (B, 23, 3), ``joints`` (B, J, 3) the heads of anny's J bones and, with
+            ``vertices``, ``vertices`` (B, V, 3), metres.
         """
-        out = self._evaluate(phenotype, global_orient, transl, body_pose, vertices)
-        if out.vertices is None:
-            return {"keypoints": out.keypoints}
-        return {"vertices": out.vertices, "keypoints": out.keypoints}
-
-    __call__ = forward
+        return self._evaluate(shape, global_orient, transl, body_pose, vertices)
 
     def height(self, phenotype: torch.Tensor) -> torch.Tensor:
         """(P,) rest-pose standing height in metres (top of head to sole, along anny's z)."""

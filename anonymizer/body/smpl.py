@@ -563,24 +563,6 @@ class SMPLABody:
         keypoints = torch.cat([joints, points], dim=1)[:, index]
         return BodyOutput(keypoints=keypoints, joints=joints, vertices=points if vertices else None)
 
-    def forward(
-        self,
-        shape: torch.Tensor,
-        global_orient: torch.Tensor,
-        transl: torch.Tensor,
-        body_pose: torch.Tensor,
-        *,
-        vertices: bool = False,
-    ) -> dict[str, torch.Tensor]:
-        """:meth:`pose` as a dictionary, the form :class:`AnnyBody`'s callers read."""
-        out = self.pose(shape, global_orient, transl, body_pose, vertices=vertices)
-        result = {"keypoints": out.keypoints, "joints": out.joints}
-        if out.vertices is not None:
-            result["vertices"] = out.vertices
-        return result
-
-    __call__ = forward
-
     def height(self, shape: torch.Tensor) -> torch.Tensor:
         """(P,) rest-pose standing height in metres: the shaped T-pose mesh's extent along y."""
         y = self.rest_vertices(shape)[..., 1]

@@ -30,8 +30,8 @@ from typing import Any, Iterator
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from anonymizer.core.errors import VerificationError
 from anonymizer.core.hashing import sha256_bytes, sha256_file
+from anonymizer.core.sealing import sealed, write_text_sealed
 
 logger = logging.getLogger(__name__)
 
@@ -80,13 +80,11 @@ def list_files(folder: Path, exclude: tuple[str, ...] = (MANIFEST_NAME,)) -> lis
 
 
 def write_json_atomic(path: Path, payload: Any) -> None:
-    """Write JSON next to ``path`` and rename it into place, so readers never see half a file."""
-    tmp = path.with_name(path.name + ".tmp")
+    """Write JSON to ``path`` sealed (:mod:`anonymizer.core.sealing`), so readers never see half a file."""
     data = payload.model_dump_json(indent=2) if isinstance(payload, BaseModel) else json.dumps(
         payload, indent=2, sort_keys=True
     )
-    tmp.write_text(data + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_sealed(path, data + "\n")
 
 
 class StageStore:
@@ -205,28 +203,23 @@ class StageStore:
         attempt; a complete output of the same key is never touched.
         """
         final = self.path(stage, key)
-        incomplete = final.with_name(key + ".incomplete")
-        if incomplete.exists():
-            shutil.rmtree(incomplete)
         self.checked_path(stage, key).unlink(missing_ok=True)
-        incomplete.mkdir(parents=True)
-        writer = StageWriter(incomplete)
-        yield writer
-        manifest = StageManifest(
-            stage=stage,
-            key=key,
-            code_version=code_version,
-            unit=unit,
-            inputs=inputs,
-            config=config,
-            files=list_files(incomplete),
-            summary=writer.summary,
-        )
-        write_json_atomic(incomplete / MANIFEST_NAME, manifest)
-        if final.exists():
-            # A stale output of this key without a valid manifest: replace it.
-            shutil.rmtree(final)
-        os.replace(incomplete, final)
+        # An output already at ``final`` is a stale one of this key without a valid manifest:
+        # sealing replaces it.
+        with sealed(final, folder=True, keep_on_error=True) as incomplete:
+            writer = StageWriter(incomplete)
+            yield writer
+            manifest = StageManifest(
+                stage=stage,
+                key=key,
+                code_version=code_version,
+                unit=unit,
+                inputs=inputs,
+                config=config,
+                files=list_files(incomplete),
+                summary=writer.summary,
+            )
+            write_json_atomic(incomplete / MANIFEST_NAME, manifest)
         self._record_checked(stage, key, final, manifest)
         writer.manifest = manifest
 
@@ -298,9 +291,3 @@ def verify_folder(folder: Path, files: list[FileEntry]) -> list[str]:
         if rel != MANIFEST_NAME and rel not in listed:
             problems.append(f"{rel}: not listed in the manifest")
     return problems
-
-
-def require_valid(folder: Path, files: list[FileEntry]) -> None:
-    problems = verify_folder(folder, files)
-    if problems:
-        raise VerificationError(problems)

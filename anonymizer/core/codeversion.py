@@ -9,7 +9,7 @@ stale fits). Instead, a module's code version hashes:
   ``anonymizer`` module (``"anonymizer.x.y"`` or ``"anonymizer.x.y:obj"``) counts too, as that is
   how modules loaded by name are written. The walk, not a hand-kept list per stage, because a list
   goes stale exactly like the number did;
-- the data files of every package the walk reaches (``fit/data/*.csv``);
+- the data files of every package the walk reaches (``body/data/*.csv``);
 - the installed version of every third-party distribution those modules import (torch, anny,
   mediapipe ...), from :mod:`importlib.metadata`.
 

@@ -90,6 +90,8 @@ def format_validation_error(exc: "ValidationError") -> str:
     """Every issue of a validation error, each with its path, on one line."""
     parts = []
     for issue in exc.errors():
+        if issue["type"] == "default_factory_not_called":
+            continue  # a default computed from another field that failed: that field's issue says it
         where = ".".join(str(p) for p in issue["loc"]) or "(top level)"
         parts.append(f"{where}: {issue['msg']}")
     return "; ".join(parts)

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from anonymizer.core.errors import ConfigError, PrivacyError
+from anonymizer.core.sealing import sealed
 
 SECRET_ENV = "ANONYMIZER_SECRET"
 _MIN_SECRET_BYTES = 16
@@ -60,11 +61,6 @@ def roster_subject_pseudonym(secret: bytes, label: str) -> str:
     return "s" + _hmac_hex(secret, f"roster-subject:{label}")[:15]
 
 
-def keyed_digest(secret: bytes, text: str) -> str:
-    """A keyed digest of sensitive text, safe to use in a stage key (it reveals nothing)."""
-    return _hmac_hex(secret, "digest:" + text)
-
-
 def ensure_outside(private_dir: Path, out_dir: Path) -> None:
     """Refuse a private folder inside the output tree (or the output inside it)."""
     private = private_dir.resolve()
@@ -98,8 +94,6 @@ class PrivateMap:
             for entry in entries:
                 if entry not in known:
                     known.append(entry)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, self.path)
+        with sealed(self.path) as staging:
+            staging.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+            os.chmod(staging, 0o600)

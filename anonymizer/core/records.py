@@ -98,6 +98,12 @@ class FitFrame(_Frozen):
     joints3d: list[tuple[float, float, float]] = Field(description="keypoints in metres, camera frame")
     reprojection_error_px: float = Field(ge=0, description="confidence-weighted mean 2D error")
     observed: bool = Field(description="False where the frame had no usable detection and was interpolated")
+    joints_observed: list[bool] | None = Field(
+        default=None,
+        description="per keypoint (KEYPOINT_NAMES order): True where the fit used a detection of it (on the image, "
+        "confident, consistent over time and with the body); False where the priors and neighbouring frames placed it "
+        "(out of view, rejected, or the frame interpolated); None in fits made before it was recorded",
+    )
 
 
 class FitTrack(_Frozen):

@@ -25,7 +25,7 @@ Sex = Literal["female", "male"]
 
 @functools.lru_cache(maxsize=1)
 def _table() -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    text = resources.files("anonymizer.fit").joinpath("data/who_height_for_age.csv").read_text(encoding="utf-8")
+    text = resources.files("anonymizer.body").joinpath("data/who_height_for_age.csv").read_text(encoding="utf-8")
     rows = [r for r in csv.reader(line for line in text.splitlines() if not line.startswith("#"))][1:]
     out = {}
     for code, sex in (("M", "male"), ("F", "female")):
