@@ -6,7 +6,7 @@ A detector turns one RGB frame into the people it sees. Implementations:
   PoseLandmarker, several people per frame, from the models shipped in the mediapipe wheel.
 * :class:`~anonymizer.detect.onnx_topdown.OnnxTopDownDetector`: an ONNX person detector plus an
   ONNX top-down pose model (ViTPose, RTMPose), both from local files.
-* :class:`~anonymizer.keypoints.blazepose.BlazePoseDetector`: the legacy single-person graph.
+* :class:`~anonymizer.detect.blazepose.BlazePoseDetector`: the legacy single-person graph.
 * :class:`FakeDetector`: replays given detections (tests, and pipelines fed precomputed keypoints
   through :mod:`anonymizer.detect.importers`).
 

@@ -18,6 +18,14 @@ edge may be cut by it, so it is kept only when no other region sees that person 
 are recognised by OKS, and by a face where a kept person's face is. A follow crop shows only the
 followed person's surroundings and takes only a pose closer to theirs than to anyone else's, so
 that one person's face is never joined to another's legs (see :meth:`MediaPipePoseDetector._search`).
+
+Three more searches find people those passes miss. A dim frame is brightened for the detector
+(:func:`brightened`). Someone followed and lost is searched for where they were going, in a crop
+that may reach past the frame's edge (:func:`padded_crop`), for :data:`LOST_SEARCH_FRAMES`
+frames. Now and then, and whenever someone is lost, the person segmentation model of the wheel
+(:class:`PersonSegmenter`) runs on a grid of tiles, and each person-shaped blob nobody found
+covers gets a crop of its own, turned upright as well where the blob lies sideways: small people
+far away, and infants lying down.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import numpy as np
 
 from anonymizer.core.errors import ModelFileError
 from anonymizer.core.records import Person2D
+from anonymizer.core.sealing import sealed
 from anonymizer.detect.base import DetectorBase, check_frame
 from anonymizer.detect.config import MediaPipeConfig
 from anonymizer.detect.layouts import Layout, keypoint_box, map_keypoints, person_from_points
@@ -82,6 +91,49 @@ GHOST_MIN_COVER = 0.8
 SAME_FACE = 0.15
 # Landmarks at least this likely to be in frame (presence) span a person's box.
 BOX_MIN_PRESENCE = 0.5
+# A dim frame (its brightest 1 % of pixels below this share of white) is brightened, for the
+# detector only, until they reach it: BlazePose found nobody in anny renders at 15 % of their
+# light, and a newborn in an incubator is filmed in such light. The gain is capped so that the
+# sensor noise of a nearly black frame is not made into people.
+DIM_TARGET = 0.6
+DIM_MIN_GAIN = 1.25
+DIM_MAX_GAIN = 8.0
+# A person lost from the follow crops is searched for where they were going: a square around
+# their last box moved on by their last motion, this many frames (they may stand at the frame's
+# edge, cut by it, where the whole frame and tiles see only a sliver of them).
+LOST_SEARCH_FRAMES = 25
+# A lost person whose expected box overlaps someone found this much (IoU) is found again, or is
+# the same as one lost before; at most this many are searched for, the latest lost first (each
+# costs a run of the person detector a frame).
+LOST_FOUND_IOU = 0.3
+LOST_MAX = 2
+# A pose found where a lost person is expected is taken only at much their size and place: that
+# crop magnifies whatever is there, and BlazePose makes people of hands and paper. Someone lying
+# this much inside another person's box is not searched for (most such are those ghosts).
+LOST_MAX_GROWTH = 1.5
+LOST_MIN_IOU = 0.2
+LOST_INSIDE_COVER = 0.8
+# Person segmentation (the selfie segmentation model in the wheel) places crops on person-shaped
+# blobs no one found covers: small people far away and people lying down, whom BlazePose's person
+# detector, trained on upright people large in its 224 x 224 input, misses. A blob counts from
+# this many pixels and this probability; its crop is this many times its larger side, at least
+# this many pixels; at most this many crops a frame.
+SEGMENT_MIN_PROBABILITY = 0.5
+SEGMENT_MIN_PIXELS = 40
+SEGMENT_CROP_SCALE = 2.2
+SEGMENT_MIN_CROP = 64
+SEGMENT_MAX_CROPS = 4
+# The segmentation runs on this many tiles a side (more than the landmarker's: the model sees
+# 256 x 256, and a person a fifth of the frame high is a few pixels wide in a whole-frame view).
+SEGMENT_GRID = 3
+SEGMENT_OVERLAP = 0.25
+# The segmentation runs on the first frame, on the frame someone followed is lost, and every this
+# many frames (its 9 tiles cost about 45 ms of one core, about 2 ms a frame spread over 24; a person
+# it finds is followed from then on).
+SEGMENT_EVERY = 24
+# A blob this much inside a found person's box (grown by the share of its height) is that person.
+SEGMENT_EXPLAINED_COVER = 0.5
+SEGMENT_EXPLAINED_MARGIN = 0.1
 
 
 def cache_root() -> Path:
@@ -150,11 +202,9 @@ def ensure_pose_bundle(cache_dir: Path | None = None) -> Path:
         for entry, (relative, mean, std) in WHEEL_MODELS.items()
     }
     try:
-        folder.mkdir(parents=True, exist_ok=True)
         # Several workers may build at once: each writes its own file and renames it into place.
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        model_asset_bundle_utils.create_model_asset_bundle(models, str(tmp))
-        os.replace(tmp, path)
+        with sealed(path, unique=True) as staging:
+            model_asset_bundle_utils.create_model_asset_bundle(models, str(staging))
     except OSError as exc:
         raise ModelFileError(path, f"cannot write the PoseLandmarker bundle ({exc.strerror or exc})") from exc
     return path
@@ -166,13 +216,70 @@ class _Candidate:
     box: tuple[float, float, float, float]
     score: float
     on_tile_edge: bool  # reaches the inner edge of the crop it was found in
+    velocity: tuple[float, float] = (0.0, 0.0)  # box centre's motion since the previous frame, pixels
 
 
-def _like(box, previous) -> bool:
+@dataclass
+class _Lost:
+    person: _Candidate  # as last found
+    frames: int = 0  # since then
+
+
+def _grown(box, margin: float) -> tuple[float, float, float, float]:
+    grow = margin * max(box[3] - box[1], 1.0)
+    return (box[0] - grow, box[1] - grow, box[2] + grow, box[3] + grow)
+
+
+def _centre(box) -> np.ndarray:
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+
+
+class PersonSegmenter:
+    """Person probability per pixel, with the selfie segmentation model in the mediapipe wheel
+    (its general 256 x 256 model; the legacy graph, as nothing else loads it without a download).
+
+    Raises:
+        ModelFileError: the model is missing or MediaPipe cannot load it.
+    """
+
+    MODEL = "modules/selfie_segmentation/selfie_segmentation.tflite"
+
+    def __init__(self):
+        path = _wheel_dir() / self.MODEL
+        if not path.is_file():
+            raise ModelFileError(path, "person segmentation model missing from the mediapipe wheel")
+        from mediapipe.python.solutions import selfie_segmentation
+
+        try:
+            with native_stderr_to_log(logger):
+                self._graph = selfie_segmentation.SelfieSegmentation(model_selection=0)
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise ModelFileError(path, f"MediaPipe cannot load the person segmentation model ({exc})") from exc
+        self._started = False
+
+    def probability(self, image: np.ndarray) -> np.ndarray:
+        """(H, W) float32 0-1: how likely each pixel of ``image`` ((H, W, 3) uint8 RGB) shows a person."""
+        if image.shape[0] == 0 or image.shape[1] == 0:
+            # MediaPipe aborts the whole process on an empty image (a tile of a 1-pixel video).
+            return np.zeros(image.shape[:2], np.float32)
+        if self._started:
+            return self._graph.process(np.ascontiguousarray(image)).segmentation_mask
+        with native_stderr_to_log(logger):  # the graph starts, and logs natively, on the first image
+            mask = self._graph.process(np.ascontiguousarray(image)).segmentation_mask
+        self._started = True
+        return mask
+
+    def close(self) -> None:
+        if self._graph is not None:
+            self._graph.close()
+            self._graph = None
+
+
+def _like(box, previous, min_iou: float = FOLLOW_MIN_IOU, max_growth: float = FOLLOW_MAX_GROWTH) -> bool:
     """Whether ``box`` could be the person of ``previous`` one frame on."""
     growth = (box[3] - box[1]) / max(previous[3] - previous[1], 1.0)
     iou = box_iou(np.array([box]), np.array([previous]))[0, 0]
-    return bool(iou >= FOLLOW_MIN_IOU and 1 / FOLLOW_MAX_GROWTH <= growth <= FOLLOW_MAX_GROWTH)
+    return bool(iou >= min_iou and 1 / max_growth <= growth <= max_growth)
 
 
 def _keep_only(image: np.ndarray, box, origin: tuple[int, int], margin: float) -> np.ndarray:
@@ -184,6 +291,42 @@ def _keep_only(image: np.ndarray, box, origin: tuple[int, int], margin: float) -
     x1, y1 = max(int(np.ceil(box[2] + grow)) - ox, 0), max(int(np.ceil(box[3] + grow)) - oy, 0)
     out = np.full_like(image, MASK_VALUE)
     out[y0:y1, x0:x1] = image[y0:y1, x0:x1]
+    return out
+
+
+def brightened(frame_rgb: np.ndarray) -> np.ndarray:
+    """``frame_rgb`` with a gain that lifts its brightest 1 % of pixels to :data:`DIM_TARGET`, when
+    that is at least :data:`DIM_MIN_GAIN` (a dim frame); the frame itself otherwise."""
+    luma = frame_rgb[::4, ::4].mean(axis=2)  # every 16th pixel is plenty for a percentile
+    gain = min(DIM_TARGET * 255.0 / max(float(np.percentile(luma, 99)), 1.0), DIM_MAX_GAIN)
+    if gain < DIM_MIN_GAIN:
+        return frame_rgb
+    lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
+    return lut[frame_rgb]
+
+
+def square_region(box, padding: float, min_side: float = 0.0) -> tuple[int, int, int, int]:
+    """Square region (x0, y0, x1, y1 pixels) centred on a box, its larger side times ``padding``
+    (at least ``min_side``); it may reach beyond the frame, where :func:`padded_crop` fills it."""
+    side = max(max(box[2] - box[0], box[3] - box[1]) * padding, min_side)
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    return (int(round(cx - side / 2)), int(round(cy - side / 2)), int(round(cx + side / 2)), int(round(cy + side / 2)))
+
+
+def padded_crop(image: np.ndarray, region: tuple[int, int, int, int]) -> np.ndarray:
+    """``image[y0:y1, x0:x1]``, filled with :data:`MASK_VALUE` where the region leaves the image.
+
+    A person cut by the frame's edge is found in a crop that goes on past it: BlazePose found a
+    toddler standing at the edge of a real clip in such a crop, and not in any crop ending there.
+    """
+    height, width = image.shape[:2]
+    x0, y0, x1, y1 = region
+    if x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height:
+        return image[y0:y1, x0:x1]
+    out = np.full((y1 - y0, x1 - x0, 3), MASK_VALUE, image.dtype)
+    ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+    if ix0 < ix1 and iy0 < iy1:
+        out[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0] = image[iy0:iy1, ix0:ix1]
     return out
 
 
@@ -252,6 +395,7 @@ class MediaPipePoseDetector(DetectorBase):
         except (RuntimeError, ValueError, OSError) as exc:
             raise ModelFileError(self.bundle_path, f"MediaPipe cannot load the PoseLandmarker bundle ({exc})") from exc
         self._graph_started = False
+        self._segmenter = PersonSegmenter()
         self.reset()
         logger.debug("PoseLandmarker ready from %s", self.bundle_path)
 
@@ -271,6 +415,7 @@ class MediaPipePoseDetector(DetectorBase):
         self._previous: list[_Candidate] = []
         self._calls = 0
         self._searching = 0  # frames left of searching the whole frame and the tiles every frame
+        self._lost: list[_Lost] = []  # people followed and not found again, searched where they were going
 
     def detect(self, frame_rgb: np.ndarray) -> list[Person2D]:
         """Every person found in one frame (frames of a clip in order; see :class:`MediaPipeConfig`).
@@ -285,16 +430,23 @@ class MediaPipePoseDetector(DetectorBase):
         config = self.config
         kept: list[_Candidate] = []
         held: list[_Candidate] = []  # cut by a crop's edge: kept only if no other region saw them whole
-        work = np.array(frame_rgb, copy=True) if config.mask_found else frame_rgb
+        seen = brightened(frame_rgb)  # what every pass sees; people are painted out of ``work`` only
+        work = np.array(seen, copy=True) if config.mask_found else seen
         followed = sorted(self._previous, key=lambda c: -c.box[3]) if config.follow_previous else []
         for person in followed:  # nearest (lowest in the frame) first, so it is painted out first
             self._search(work, follow_region(person.box, width, height, config.follow_padding), kept, held, crop=True, follow=person)
         found_again = {id(self._closest_previous(c)) for c in kept + held} if followed else set()
-        if any(id(p) not in found_again for p in followed):
+        newly_lost = [p for p in followed if id(p) not in found_again]
+        if newly_lost:
             # Someone followed was not found again: occluded, often by whoever they cross. They
             # come out beside the person in front, too close and too small for the whole frame
             # pass to see them, so the tiles look too, every frame for a while.
             self._searching = SEARCH_AFTER_LOSS_FRAMES
+        remembered = self._remember_lost(newly_lost, width, height)
+        for missing in self._lost:
+            missing.frames += 1
+            expected = self._expected_box(missing, width, height)
+            self._search(work, square_region(expected, config.follow_padding), kept, held, crop=True, near=expected)
         lost = self._searching > 0
         self._searching = max(self._searching - 1, 0)
         # The tile pass is offset from the whole-frame pass so that their costs fall on different frames.
@@ -304,15 +456,95 @@ class MediaPipePoseDetector(DetectorBase):
         if tiles_due:
             for region in tile_regions(width, height, config.tile_grid, config.tile_overlap):
                 self._search_until_done(work, region, kept, held, crop=True)
+        segment_due = self._calls == 0 or self._calls % SEGMENT_EVERY == SEGMENT_EVERY // 2 + 1 or remembered
+        if config.tile_grid > 1 and segment_due:
+            # Part of the search for small people, so ``tile_grid = 1`` (the whole frame only) runs
+            # without it; on a light frame of the default schedule: no tiles, and no whole frame
+            # where someone is followed.
+            self._search_segments(seen, work, tile_regions(width, height, SEGMENT_GRID, SEGMENT_OVERLAP), kept, held)
         for candidate in sorted(held, key=lambda c: -c.score):
             if not self._duplicate(candidate, kept):
                 kept.append(candidate)
+        if self._previous:
+            for candidate in kept:
+                previous = self._closest_previous(candidate)
+                if _like(candidate.box, previous.box):
+                    candidate.velocity = tuple(map(float, _centre(candidate.box) - _centre(previous.box)))
+        self._lost = [lost for lost in self._lost if not self._found_again(lost, kept, width, height)]
         self._previous = list(kept)
         self._calls += 1
         return [
             Person2D(box=c.box, score=c.score, keypoints=[tuple(map(float, p)) for p in c.points])
             for c in kept
         ]
+
+    def _remember_lost(self, newly_lost: list[_Candidate], width: int, height: int) -> int:
+        """Add people just lost to those searched for, dropping those searched for long enough and
+        older entries of the same place; returns how many were added."""
+        remembered = [lost for lost in self._lost if lost.frames < LOST_SEARCH_FRAMES]
+        others = np.array([p.box for p in self._previous])
+        added = 0
+        for person in sorted(newly_lost, key=lambda p: p.score):
+            inside = box_cover(np.array([person.box]), others)[0]
+            inside[[q is person for q in self._previous]] = 0.0
+            if (inside >= LOST_INSIDE_COVER).any():
+                continue
+            added += 1
+            if remembered:
+                expected = np.array([self._expected_box(lost, width, height) for lost in remembered])
+                same = box_iou(np.array([person.box]), expected)[0] >= LOST_FOUND_IOU
+                remembered = [lost for lost, drop in zip(remembered, same) if not drop]
+            remembered.append(_Lost(person))
+        self._lost = remembered[-LOST_MAX:]
+        return added
+
+    @staticmethod
+    def _expected_box(lost: _Lost, width: int, height: int) -> tuple[float, float, float, float]:
+        """Where a lost person would be now, going on as they went, their centre kept in the frame."""
+        box = np.array(lost.person.box, dtype=np.float64)
+        shift = np.array(lost.person.velocity) * lost.frames
+        centre = np.clip(_centre(box) + shift, (0.0, 0.0), (float(width), float(height)))
+        moved = box + np.tile(centre - _centre(box), 2)
+        return tuple(map(float, moved))
+
+    def _found_again(self, lost: _Lost, kept: list[_Candidate], width: int, height: int) -> bool:
+        if not kept:
+            return False
+        expected = np.array([self._expected_box(lost, width, height)])
+        return bool((box_iou(expected, np.array([k.box for k in kept]))[0] >= LOST_FOUND_IOU).any())
+
+    def _search_segments(self, seen: np.ndarray, work: np.ndarray, regions, kept: list[_Candidate], held: list[_Candidate]) -> None:
+        """Search a square crop around each person-shaped blob that nobody found covers.
+
+        The segmentation runs on ``regions`` (tiles) of the frame as seen, people not painted
+        out, so that a small person is magnified; blobs come
+        from the frame-wide maximum, so one person cut by two tiles is one blob. A blob wider
+        than tall (someone lying) whose crop finds no one is searched again turned upright.
+        """
+        import cv2
+
+        height, width = seen.shape[:2]
+        probability = np.zeros((height, width), np.float32)
+        for x0, y0, x1, y1 in regions:
+            np.maximum(probability[y0:y1, x0:x1], self._segmenter.probability(seen[y0:y1, x0:x1]), out=probability[y0:y1, x0:x1])
+        count, _, stats, _ = cv2.connectedComponentsWithStats((probability >= SEGMENT_MIN_PROBABILITY).astype(np.uint8))
+        blobs = [(float(x), float(y), float(x + w), float(y + h)) for x, y, w, h, area in stats[1:count] if area >= SEGMENT_MIN_PIXELS]
+        blobs.sort(key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
+        searched = 0
+        for blob in blobs:
+            if searched == SEGMENT_MAX_CROPS:
+                break
+            found = kept + held
+            if found:
+                grown = np.array([_grown(c.box, SEGMENT_EXPLAINED_MARGIN) for c in found])
+                if (box_cover(np.array([blob]), grown)[0] >= SEGMENT_EXPLAINED_COVER).any():
+                    continue
+            searched += 1
+            region = square_region(blob, SEGMENT_CROP_SCALE, SEGMENT_MIN_CROP)
+            before = len(kept) + len(held)
+            self._search(work, region, kept, held, crop=True, covering=blob)
+            if len(kept) + len(held) == before and blob[2] - blob[0] > blob[3] - blob[1]:
+                self._search(work, region, kept, held, crop=True, upright=True, covering=blob)
 
     def _search_until_done(self, work: np.ndarray, region: tuple[int, int, int, int], kept: list[_Candidate], held: list[_Candidate], crop: bool) -> None:
         """:meth:`_search` one region again while it finds someone new (and paints them out).
@@ -335,6 +567,9 @@ class MediaPipePoseDetector(DetectorBase):
         held: list[_Candidate],
         crop: bool,
         follow: _Candidate | None = None,
+        upright: bool = False,
+        near: tuple[float, float, float, float] | None = None,
+        covering: tuple[float, float, float, float] | None = None,
     ) -> None:
         """Run the landmarker on one region of ``work``; keep new people and paint them out.
 
@@ -346,15 +581,27 @@ class MediaPipePoseDetector(DetectorBase):
         face, then joins the face and upper body of someone behind to the followed person's legs;
         hiding what lies beyond the box hides that face where it stands higher, and the pose test
         drops such a pose where it does not. The other passes find the neighbours.
+
+        The region may reach beyond the frame (filled grey, :func:`padded_crop`). With
+        ``upright``, the landmarker sees the crop turned a quarter clockwise, so that a body lying
+        along it stands. With ``near`` (where a lost person is expected), only a pose of much that
+        box's size and place is taken (:data:`LOST_MAX_GROWTH`, :data:`LOST_MIN_IOU`); with
+        ``covering`` (a person-shaped blob), only a pose whose box holds most of it.
         """
+        import cv2
+
         height, width = work.shape[:2]
         x0, y0, x1, y1 = region
         if x1 - x0 < 2 or y1 - y0 < 2:
             return
-        image = work[y0:y1, x0:x1]
+        image = padded_crop(work, region)
         if follow is not None:
             image = _keep_only(image, follow.box, (x0, y0), FOLLOW_KEEP_MARGIN)
+        if upright:
+            image = cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
         for landmarks in self._poses(image):
+            if upright:  # (u, v) of the turned crop is (1 - y, x) of the crop
+                landmarks = np.column_stack([landmarks[:, 1], 1.0 - landmarks[:, 0], landmarks[:, 2:]])
             xy = np.column_stack([landmarks[:, 0] * (x1 - x0) + x0, landmarks[:, 1] * (y1 - y0) + y0])
             # The box spans every landmark likely in frame, seen or occluded: visibility is often
             # low on a child's legs seen side on, and a box of the upper body alone would not
@@ -364,6 +611,10 @@ class MediaPipePoseDetector(DetectorBase):
             person = person_from_points(points, width, height, box=box, min_keypoint_confidence=self.min_keypoint_confidence)
             candidate = _Candidate(np.asarray(person.keypoints), person.box, person.score, False)
             if follow is not None and not (_like(person.box, follow.box) and self._closest_previous(candidate) is follow):
+                continue
+            if near is not None and not _like(person.box, near, LOST_MIN_IOU, LOST_MAX_GROWTH):
+                continue
+            if covering is not None and box_cover(np.array([covering]), np.array([_grown(person.box, SEGMENT_EXPLAINED_MARGIN)]))[0, 0] < SEGMENT_EXPLAINED_COVER:
                 continue
             if crop:
                 # Every landmark counts here, even those predicted beyond the crop: a person the
@@ -447,4 +698,8 @@ class MediaPipePoseDetector(DetectorBase):
         if landmarker is not None:
             landmarker.close()
             self._landmarker = None
+        segmenter = getattr(self, "_segmenter", None)
+        if segmenter is not None:
+            segmenter.close()
+            self._segmenter = None
         super().close()

@@ -3,17 +3,33 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 from anonymizer.core.errors import ConfigError
 from anonymizer.detect.base import PoseDetector
-from anonymizer.detect.config import DetectorKind
-
-if TYPE_CHECKING:
-    from anonymizer.keypoints.config import KeypointsConfig
+from anonymizer.detect.config import DetectorKind, MediaPipeConfig, OnnxTopDownConfig
 
 
-def _mediapipe_multipose(config: "KeypointsConfig") -> PoseDetector:
+class DetectorSettings(Protocol):
+    """What a factory reads. The keypoints stage's config
+    (:class:`~anonymizer.keypoints.config.KeypointsConfig`) is one; it is described here, not
+    imported, because that stage sits above the detectors it uses."""
+
+    @property
+    def detector(self) -> DetectorKind | str: ...
+    @property
+    def model_complexity(self) -> int: ...
+    @property
+    def min_detection_confidence(self) -> float: ...
+    @property
+    def min_keypoint_confidence(self) -> float: ...
+    @property
+    def mediapipe(self) -> MediaPipeConfig: ...
+    @property
+    def onnx(self) -> OnnxTopDownConfig | None: ...
+
+
+def _mediapipe_multipose(config: DetectorSettings) -> PoseDetector:
     from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
 
     return MediaPipePoseDetector(
@@ -23,13 +39,17 @@ def _mediapipe_multipose(config: "KeypointsConfig") -> PoseDetector:
     )
 
 
-def _mediapipe_blazepose(config: "KeypointsConfig") -> PoseDetector:
-    from anonymizer.keypoints.blazepose import BlazePoseDetector
+def _mediapipe_blazepose(config: DetectorSettings) -> PoseDetector:
+    from anonymizer.detect.blazepose import BlazePoseDetector
 
-    return BlazePoseDetector(config)
+    return BlazePoseDetector(
+        model_complexity=config.model_complexity,
+        min_detection_confidence=config.min_detection_confidence,
+        min_keypoint_confidence=config.min_keypoint_confidence,
+    )
 
 
-def _onnx_topdown(config: "KeypointsConfig") -> PoseDetector:
+def _onnx_topdown(config: DetectorSettings) -> PoseDetector:
     from anonymizer.detect.onnx_topdown import OnnxTopDownDetector
 
     if config.onnx is None:
@@ -41,14 +61,14 @@ def _onnx_topdown(config: "KeypointsConfig") -> PoseDetector:
     )
 
 
-DETECTORS: dict[DetectorKind, Callable[["KeypointsConfig"], PoseDetector]] = {
+DETECTORS: dict[DetectorKind, Callable[[DetectorSettings], PoseDetector]] = {
     DetectorKind.MEDIAPIPE_MULTIPOSE: _mediapipe_multipose,
     DetectorKind.MEDIAPIPE_BLAZEPOSE: _mediapipe_blazepose,
     DetectorKind.ONNX_TOPDOWN: _onnx_topdown,
 }
 
 
-def create_detector(config: "KeypointsConfig") -> PoseDetector:
+def create_detector(config: DetectorSettings) -> PoseDetector:
     """The detector ``config.detector`` names, ready to use (close it when done).
 
     Raises:

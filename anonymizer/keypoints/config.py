@@ -29,6 +29,13 @@ class KeypointsConfig(BaseModel):
     min_keypoint_confidence: float = Field(
         default=0.0, ge=0, le=1, description="keypoint confidences below this are set to 0"
     )
+    confirmed_child_detection_confidence: float = Field(
+        default=0.3,
+        ge=0,
+        le=1,
+        description="min_detection_confidence in a session the steward's roster confirms a child in: "
+        "a small, lying or dimly lit child scores low with the person detector (the tracker's body support still judges what it finds)",
+    )
     mediapipe: MediaPipeConfig = MediaPipeConfig()
     onnx: OnnxTopDownConfig | None = None
     precomputed: ImportConfig | None = None
@@ -38,6 +45,11 @@ class KeypointsConfig(BaseModel):
         if self.detector == DetectorKind.ONNX_TOPDOWN and self.onnx is None:
             raise ValueError("detector 'onnx-topdown' needs [keypoints.onnx] with detector_model and pose_model")
         return self
+
+    def for_confirmed_child(self) -> "KeypointsConfig":
+        """This config with the lower of ``min_detection_confidence`` and ``confirmed_child_detection_confidence``."""
+        lowered = min(self.min_detection_confidence, self.confirmed_child_detection_confidence)
+        return KeypointsConfig.model_validate({**self.model_dump(), "min_detection_confidence": lowered})
 
     @property
     def import_config(self) -> ImportConfig:

@@ -8,17 +8,31 @@ file beside the source (:mod:`anonymizer.detect.importers`) and no frame is deco
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 from anonymizer.core.errors import InputError
-from anonymizer.core.records import ClipInfo, FrameDetections, write_jsonl
+from anonymizer.core.records import ClipInfo, FrameDetections, read_jsonl, write_jsonl
+from anonymizer.core.stage import Stage, StageOutput, Unit
 from anonymizer.detect.config import DetectorKind, ImportConfig
 from anonymizer.detect.importers import read_keypoints
 from anonymizer.detect.registry import create_detector
 from anonymizer.ingest.source import iter_frames, probe_source
-from anonymizer.ingest.stage import load_clip
+from anonymizer.ingest.stage import IngestOutput, clip_frames
 
 DETECTIONS_FILE = "detections.jsonl"
+
+
+class KeypointsOutput(StageOutput):
+    """``detections.jsonl``: one :class:`FrameDetections` per frame of the clip."""
+
+    stage = "keypoints"
+
+    def detections(self) -> Iterator[FrameDetections]:
+        return read_jsonl(self.folder / DETECTIONS_FILE, FrameDetections)
+
+    @staticmethod
+    def write(folder: Path, records: Iterable[FrameDetections]) -> None:
+        write_jsonl(Path(folder) / DETECTIONS_FILE, records)
 
 
 def precomputed_path(source: Path, config: ImportConfig) -> Path:
@@ -43,8 +57,8 @@ def imported_detections(source: Path, config: ImportConfig, clip: ClipInfo) -> I
         yield FrameDetections(frame=index, persons=frames.get(index, []))
 
 
-def run(spec, folder: Path, progress) -> dict:
-    clip = load_clip(spec.input_dir("ingest"))
+def run(spec: Unit, folder: Path, progress) -> dict:
+    clip = spec.input(IngestOutput).clip()
     config = spec.config
     counts = {"frames": 0, "frames_with_person": 0, "persons": 0, "most_persons_in_a_frame": 0}
 
@@ -68,7 +82,11 @@ def run(spec, folder: Path, progress) -> dict:
         records = imported_detections(spec.source, config.import_config, clip)
     else:
         records = detected()
-    write_jsonl(folder / DETECTIONS_FILE, counted(records))
+    KeypointsOutput.write(folder, counted(records))
     if counts["frames"] != clip.n_frames:
         counts["frames_expected"] = clip.n_frames
     return counts
+
+
+# The detector decodes the source's frames itself (or reads the keypoint file beside it).
+STAGE = Stage(name="keypoints", output=KeypointsOutput, reads=(IngestOutput,), reads_source=True, progress_total=clip_frames)

@@ -35,13 +35,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Iterable
 
 import numpy as np
 
 from anonymizer.core.records import FrameDetections, Person2D
 from anonymizer.detect.similarity import box_cover, box_iou, face_distance, oks
 from anonymizer.track.config import TrackConfig
+from anonymizer.track.observation import MatchStage, Observation
+from anonymizer.track.support import body_cues
 
 logger = logging.getLogger(__name__)
 
@@ -61,27 +62,6 @@ class TrackState(str, Enum):
     CONFIRMED = "confirmed"
     LOST = "lost"
     ENDED = "ended"
-
-
-class MatchStage(str, Enum):
-    FIRST = "first"  # a high-score detection matched to a confirmed or lost track
-    LOW = "low"  # a low-score detection matched to a confirmed track
-    TENTATIVE = "tentative"  # matched to a tentative track
-    BIRTH = "birth"  # started a track
-
-
-@dataclass(frozen=True)
-class Observation:
-    """One detection assigned to a raw track (ids are renumbered after merging)."""
-
-    frame: int
-    index: int  # position of the detection in its frame's FrameDetections.persons
-    track: int
-    box: tuple[float, float, float, float]
-    score: float
-    confident_keypoints: int
-    stage: MatchStage
-    crowded: bool = False  # the track's predicted box overlapped another live track's
 
 
 def _xyah(box: np.ndarray) -> np.ndarray:
@@ -129,11 +109,17 @@ def _faces_apart(a: Person2D, b: Person2D) -> bool:
 def overlapping(persons: list[Person2D], config: TrackConfig) -> set[int]:
     """Indices of detections (at least ``min_score``) whose box overlaps another's by ``flag_overlap_iou``,
     or whose box, or the other's, lies within the other by :data:`OVERLAP_MIN_COVER`."""
+    return set(overlap_partners(persons, config))
+
+
+def overlap_partners(persons: list[Person2D], config: TrackConfig) -> dict[int, set[int]]:
+    """Each overlapping detection's index (as :func:`overlapping`) -> the indices it overlaps."""
     kept = [i for i, p in enumerate(persons) if p.score >= config.min_score]
     if len(kept) < 2:
-        return set()
+        return {}
     boxes = np.array([persons[i].box for i in kept], dtype=np.float64)
-    return {kept[i] for i in np.nonzero(_overlaps(boxes, config).any(1))[0]}
+    crowded = _overlaps(boxes, config)
+    return {kept[i]: {kept[j] for j in np.nonzero(crowded[i])[0]} for i in np.nonzero(crowded.any(1))[0]}
 
 
 def _overlaps(boxes: np.ndarray, config: TrackConfig) -> np.ndarray:
@@ -160,7 +146,7 @@ class OnlineTracker:
         self._ended: list[_Track] = []
         self._next_id = 0
         self._crowded: set[int] = set()  # detections of this frame overlapping another
-        self._crowded_tracks: set[int] = set()  # tracks whose predicted box overlaps another's
+        self._crowded_tracks: dict[int, tuple[int, ...]] = {}  # track -> the tracks its predicted box overlaps
 
     def update(self, frame: FrameDetections) -> list[int | None]:
         """Associate one frame's detections; return the raw track id of each (None: ignored)."""
@@ -176,10 +162,10 @@ class OnlineTracker:
         # half-hidden child. Lost tracks do not count: a hidden child's prediction drifts, and
         # would hold whoever it drifts over to a stale template.
         live = [t for t in self._tracks if t.state == TrackState.CONFIRMED]
-        self._crowded_tracks = set()
+        self._crowded_tracks = {}
         if len(live) >= 2:
-            near = _overlaps(np.stack([t.predicted_box() for t in live]), config).any(1)
-            self._crowded_tracks = {t.track_id for t, n in zip(live, near) if n}
+            near = _overlaps(np.stack([t.predicted_box() for t in live]), config)
+            self._crowded_tracks = {t.track_id: tuple(live[j].track_id for j in np.nonzero(row)[0]) for t, row in zip(live, near) if row.any()}
         high = [i for i, p in enumerate(persons) if p.score >= config.high_score]
         low = [i for i, p in enumerate(persons) if config.min_score <= p.score < config.high_score]
         assigned: dict[int, int] = {}
@@ -247,15 +233,22 @@ class OnlineTracker:
         shift = np.linalg.norm(centres_t - centres_d, axis=-1) / heights
         return np.where(shift <= config.max_shift, 1.0 - similarity, _BLOCKED)
 
-    def _observation(self, frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage, crowded: bool = False) -> Observation:
-        confident = int((np.asarray(person.keypoints)[:, 2] >= self.config.flag_keypoint_confidence).sum())
-        return Observation(frame, index, track_id, tuple(person.box), float(person.score), confident, stage, crowded)
+    def _observation(
+        self, frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage, crowded_with: tuple[int, ...] = ()
+    ) -> Observation:
+        points = np.asarray(person.keypoints, dtype=np.float64)
+        confident = int((points[:, 2] >= self.config.flag_keypoint_confidence).sum())
+        cues = body_cues(points, person.box, self.config.flag_keypoint_confidence)
+        return Observation(
+            frame, index, track_id, tuple(person.box), float(person.score), confident, stage, bool(crowded_with), crowded_with,
+            cues.supported, cues.face, cues.body, cues.orientation,
+        )
 
     def _apply(self, track: _Track, frame: int, index: int, person: Person2D, stage: MatchStage) -> None:
         box = np.asarray(person.box, dtype=np.float64)
         mean, covariance = self._kalman.update(track.mean, track.covariance, _xyah(box))
-        crowded = track.track_id in self._crowded_tracks
-        if crowded or index in self._crowded:
+        crowded_with = self._crowded_tracks.get(track.track_id, ())
+        if crowded_with or index in self._crowded:
             # Overlapping people: BlazePose may have joined one's upper body to the other's legs.
             # Move only a little towards the box and keep the velocity and keypoint template, so
             # the track comes out of a crossing the way it went in.
@@ -267,7 +260,7 @@ class OnlineTracker:
         track.mean, track.covariance = mean, covariance
         track.last_frame = frame
         track.hits += 1
-        track.observations.append(self._observation(frame, index, track.track_id, person, stage, crowded))
+        track.observations.append(self._observation(frame, index, track.track_id, person, stage, crowded_with))
         if track.state == TrackState.LOST:
             track.state = TrackState.CONFIRMED
         elif track.state == TrackState.TENTATIVE and track.hits >= self.config.birth_frames:
@@ -295,11 +288,3 @@ def _assign(cost: np.ndarray, max_cost: float) -> tuple[list[tuple[int, int]], l
 
     matches, unmatched_a, unmatched_b = linear_assignment(cost.astype(np.float64), thresh=max_cost)
     return [(int(a), int(b)) for a, b in matches], sorted(int(a) for a in unmatched_a), sorted(int(b) for b in unmatched_b)
-
-
-def associate_clip(frames: Iterable[FrameDetections], config: TrackConfig) -> list[_Track]:
-    """Run :class:`OnlineTracker` over a clip; every raw track with its observations, by id."""
-    tracker = OnlineTracker(config)
-    for frame in frames:
-        tracker.update(frame)
-    return tracker.finish()

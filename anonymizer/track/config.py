@@ -21,6 +21,24 @@ class RolesConfig(_Frozen):
     roster_height_tolerance_m: float = Field(0.12, ge=0, description="and whose height is this close to the measured one")
 
 
+class ConfirmedChildTracking(_Frozen):
+    """The tracker's thresholds in a session whose steward confirms a child in it
+    (:func:`anonymizer.track.roles.confirms_child`): a small, lying or dimly lit child scores
+    low, and a track of them is worth starting on less. Where the plain thresholds are lower
+    already, they stay."""
+
+    min_score: float = Field(0.1, ge=0, le=1, description="detections below are ignored")
+    high_score: float = Field(0.35, ge=0, le=1, description="detections from this score take part in the first association")
+    birth_score: float = Field(0.4, ge=0, le=1, description="an unmatched detection from this score starts a track")
+    flag_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="confidence a keypoint needs to count (body support, flags)")
+
+    @model_validator(mode="after")
+    def _ordered_thresholds(self) -> "ConfirmedChildTracking":
+        if not self.min_score <= self.high_score:
+            raise ValueError("min_score must not exceed high_score")
+        return self
+
+
 class TrackConfig(_Frozen):
     """ByteTrack-style association on boxes and keypoints with a Kalman motion model.
 
@@ -53,9 +71,17 @@ class TrackConfig(_Frozen):
     flag_keypoint_confidence: float = Field(0.5, ge=0, le=1, description="confidence a keypoint needs to count")
     flag_overlap_iou: float = Field(0.4, gt=0, le=1, description="an observation overlapping another person this much is flagged")
     roles: RolesConfig = RolesConfig()
+    confirmed_child: ConfirmedChildTracking = Field(
+        default_factory=ConfirmedChildTracking, description="lower thresholds for a session the steward's roster confirms a child in"
+    )
 
     @model_validator(mode="after")
     def _ordered_thresholds(self) -> "TrackConfig":
         if not self.min_score <= self.high_score:
             raise ValueError("min_score must not exceed high_score")
         return self
+
+    def for_confirmed_child(self) -> "TrackConfig":
+        """This config with the lower of its own and ``confirmed_child``'s thresholds."""
+        lowered = {name: min(getattr(self, name), value) for name, value in self.confirmed_child.model_dump().items()}
+        return TrackConfig.model_validate({**self.model_dump(), **lowered})

@@ -4,7 +4,8 @@ An occlusion longer than the tracker's gap, or a detection it could not match, s
 into fragments. Fragment B (starting at frame ``b0``) continues fragment A (ending at ``a1 < b0``)
 when the gap is at most ``merge_max_gap_frames``, B's first box centre lies within
 ``merge_max_distance`` box heights of where A was heading (A's last observations extrapolated
-at constant velocity), and the two box heights differ by at most ``merge_max_size_ratio``.
+at constant velocity) or of where A was lost (A stopped while unseen), and the two box heights
+differ by at most ``merge_max_size_ratio``.
 Pairs are merged cheapest first; a fragment continues at most one other and is continued by at
 most one, and fragments overlapping in time never merge.
 """
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from anonymizer.track.bytetrack import Observation
+from anonymizer.track.observation import Observation
 from anonymizer.track.config import TrackConfig
 
 # Observations at the end of a fragment that its velocity is fitted on.
@@ -71,10 +72,14 @@ def merge_cost(a: _Ends, b: _Ends, config: TrackConfig) -> float | None:
     ratio = max(a.end_height, b.start_height) / min(a.end_height, b.start_height)
     if ratio > config.merge_max_size_ratio:
         return None
-    # Meet in the middle: A carried forward and B carried back over half the gap each.
+    # Meet in the middle: A carried forward and B carried back over half the gap each. Or A
+    # stopped where it was lost: a child who walks behind someone often stops there, and the
+    # speed it had, carried over a long gap, would put it far beyond.
     forward = a.end_centre + a.velocity * gap / 2
     backward = b.start_centre - b.start_velocity * gap / 2
-    distance = float(np.linalg.norm(forward - backward)) / ((a.end_height + b.start_height) / 2)
+    moving = float(np.linalg.norm(forward - backward))
+    stopped = float(np.linalg.norm(a.end_centre - b.start_centre))
+    distance = min(moving, stopped) / ((a.end_height + b.start_height) / 2)
     if distance > config.merge_max_distance:
         return None
     return distance + 0.1 * (ratio - 1.0)

@@ -27,6 +27,15 @@ looking at the tracks; :func:`override_template` drafts one)::
     [[track]]
     id = 2
     role = "adult"              # or a role alone (an unlisted adult, a robot, a poster: "other")
+    [[track]]
+    id = 3
+    same_as = 0                 # the tracker split one person in two: track 3 is merged into 0
+    [[track]]
+    id = 4
+    drop = true                 # a false track (a reflection, a poster): not fitted, never released
+
+Each entry gives exactly one of ``subject``, ``role``, ``same_as`` and ``drop``. ``anonymizer
+review`` writes these files from the steward's overlay preview.
 
 How a track gets its role, first rule that applies:
 
@@ -98,6 +107,12 @@ class TrackOverride(_Frozen):
     id: int = Field(ge=0)
     subject: str | None = Field(None, min_length=1)
     role: Literal[Role.CHILD, Role.ADULT, Role.OTHER] | None = None
+    same_as: int | None = Field(None, ge=0, description="the same person as this track (a tracker split): merged into it before the fit")
+    drop: bool = Field(False, description="a false track: not fitted, never released")
+
+    @property
+    def choices(self) -> int:
+        return sum((self.subject is not None, self.role is not None, self.same_as is not None, self.drop))
 
 
 class ClipOverrides(_Frozen):
@@ -110,6 +125,13 @@ class ClipOverrides(_Frozen):
     @property
     def file(self) -> Path | None:
         return self._file
+
+    def merged(self) -> dict[int, int]:
+        """Track id -> the track it is merged into."""
+        return {t.id: t.same_as for t in self.track if t.same_as is not None}
+
+    def dropped(self) -> set[int]:
+        return {t.id for t in self.track if t.drop}
 
 
 @dataclass(frozen=True)
@@ -251,9 +273,12 @@ def load_overrides(path: str | Path, clip_id: str | None = None) -> ClipOverride
         problems.append(f"clip: names {overrides.clip!r}, the file is for {clip_id!r}")
     ids = [t.id for t in overrides.track]
     problems.extend(f"track {i} is named more than once" for i in sorted({i for i in ids if ids.count(i) > 1}))
+    merged, dropped = overrides.merged(), overrides.dropped()
     for index, entry in enumerate(overrides.track):
-        if (entry.subject is None) == (entry.role is None):
-            problems.append(f"track[{index}]: give exactly one of subject and role")
+        if entry.choices != 1:
+            problems.append(f"track[{index}]: give exactly one of subject and role (or same_as, or drop = true, alone)")
+        elif entry.same_as is not None and (entry.same_as == entry.id or entry.same_as in merged or entry.same_as in dropped):
+            problems.append(f"track {entry.id}: same_as must name another track that is neither merged nor dropped")
     if problems:
         raise InputError(path, "; ".join(problems))
     overrides._file = path
@@ -305,12 +330,20 @@ def assign_roles(
     by_track = {e.track_id: e for e in evidence}
     decided: dict[int, RoleDecision] = {}
     problems = []
+    merged = overrides.merged() if overrides else {}
     for entry in overrides.track if overrides else []:
+        if entry.same_as is not None:
+            # A merged track is part of its target now (merge_tracks); only the target is a track.
+            if entry.same_as not in by_track:
+                problems.append(f"track {entry.id}: same_as names track {entry.same_as}, not a track of this clip (tracks: {sorted(set(by_track) | set(merged))})")
+            continue
         if entry.id not in by_track:
             problems.append(f"track {entry.id} is not a track of this clip (tracks: {sorted(by_track)})")
             continue
         track = by_track[entry.id]
-        if entry.subject is not None:
+        if entry.drop:
+            role, consented, label = Role.OTHER, False, None
+        elif entry.subject is not None:
             subject = roster.get(entry.subject) if roster else None
             if subject is None:
                 problems.append(f"track {entry.id}: subject {entry.subject!r} is not in the roster")
@@ -359,14 +392,37 @@ def assign_roles(
     return out
 
 
+def merge_tracks(per_track: dict[int, dict[int, Any]], overrides: ClipOverrides | None, *, overrides_file: Path | None = None) -> dict[int, dict[int, Any]]:
+    """``per_track`` (track id -> {frame: observation}) with every ``same_as`` track merged into
+    its target; the input is left as it is.
+
+    Raises:
+        InputError: a merged track or its target is not in the clip, or both hold the same
+            frame (one person is not in two places at once).
+    """
+    merged = overrides.merged() if overrides else {}
+    if not merged:
+        return per_track
+    out = {t: dict(frames) for t, frames in per_track.items() if t not in merged}
+    problems = []
+    for source, target in sorted(merged.items()):
+        if source not in per_track or target not in per_track:
+            missing = source if source not in per_track else target
+            problems.append(f"track {source}: same_as {target}: track {missing} is not a track of this clip (tracks: {sorted(per_track)})")
+            continue
+        shared = sorted(set(per_track[source]) & set(out[target]))
+        if shared:
+            problems.append(f"tracks {source} and {target} both appear in frame {shared[0]} ({len(shared)} frame(s)): they cannot be one person")
+            continue
+        out[target].update(per_track[source])
+    if problems:
+        raise InputError((overrides.file if overrides else None) or overrides_file or "override file", "; ".join(problems))
+    return {t: dict(sorted(frames.items())) for t, frames in sorted(out.items())}
+
+
 def releasable(role: TrackRole) -> bool:
     """Only a confirmed, consented child is released."""
     return role.role == Role.CHILD and role.confirmed and role.consented
-
-
-def needs_steward(roles: Sequence[TrackRole]) -> list[TrackRole]:
-    """Tracks a steward must look at: unconfirmed or unassigned (for the audit report)."""
-    return [r for r in roles if not r.confirmed or r.role == Role.UNASSIGNED]
 
 
 def override_template(clip_id: str, roles: Sequence[TrackRole]) -> str:
@@ -393,3 +449,19 @@ def load_clip_overrides(overrides_dir: Path | None, clip_id: str) -> ClipOverrid
         return None
     path = overrides_path(Path(overrides_dir), clip_id)
     return load_overrides(path, clip_id) if path.is_file() else None
+
+
+def confirms_child(roster: Roster | None, overrides: ClipOverrides | None) -> bool:
+    """Whether the steward confirms a child in this clip's session: its override file names a
+    track as a roster subject whose role is child, or gives a track the role child. The
+    detector and tracker then search with lower thresholds there
+    (:meth:`~anonymizer.keypoints.config.KeypointsConfig.for_confirmed_child`,
+    :meth:`~anonymizer.track.config.TrackConfig.for_confirmed_child`); a roster alone lists a
+    study's children, not who is in which session, so it confirms nobody."""
+    for entry in overrides.track if overrides is not None else []:
+        if entry.role == Role.CHILD:
+            return True
+        subject = roster.get(entry.subject) if (roster is not None and entry.subject is not None) else None
+        if subject is not None and subject.role == Role.CHILD:
+            return True
+    return False

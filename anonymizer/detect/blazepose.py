@@ -29,7 +29,6 @@ from anonymizer.detect.layouts import (  # noqa: F401 - the table and padding ar
     person_from_points,
 )
 from anonymizer.detect.native_output import native_stderr_to_log
-from anonymizer.keypoints.config import KeypointsConfig
 
 logger = logging.getLogger(__name__)
 
@@ -70,8 +69,11 @@ class BlazePoseDetector(DetectorBase):
         ModelFileError: mediapipe cannot be imported or its bundled models are missing.
     """
 
-    def __init__(self, config: KeypointsConfig | None = None):
-        self.config = config or KeypointsConfig()
+    def __init__(self, *, model_complexity: int = 1, min_detection_confidence: float = 0.5, min_keypoint_confidence: float = 0.0):
+        # Plain settings, as the other detectors take them: the keypoints stage's config sits a layer above.
+        self.model_complexity = model_complexity
+        self.min_detection_confidence = min_detection_confidence
+        self.min_keypoint_confidence = min_keypoint_confidence
         try:
             import mediapipe
             from mediapipe.python.solutions import pose as mp_pose
@@ -86,14 +88,14 @@ class BlazePoseDetector(DetectorBase):
             with native_stderr_to_log(logger):
                 self._pose = mp_pose.Pose(
                     static_image_mode=True,
-                    model_complexity=self.config.model_complexity,
+                    model_complexity=self.model_complexity,
                     enable_segmentation=False,
-                    min_detection_confidence=self.config.min_detection_confidence,
+                    min_detection_confidence=self.min_detection_confidence,
                 )
         except (RuntimeError, ValueError, OSError) as exc:
             raise ModelFileError(modules / _MODEL_FILES[1], f"MediaPipe cannot load BlazePose ({exc})") from exc
         self._started = False
-        logger.debug("BlazePose ready (model complexity %d)", self.config.model_complexity)
+        logger.debug("BlazePose ready (model complexity %d)", self.model_complexity)
 
     def detect(self, frame_rgb: np.ndarray) -> list[Person2D]:
         """Persons in one frame: an empty list or one :class:`Person2D`.
@@ -116,7 +118,7 @@ class BlazePoseDetector(DetectorBase):
         if result.pose_landmarks is None:
             return []
         landmarks = np.array([(lm.x, lm.y, lm.visibility) for lm in result.pose_landmarks.landmark])
-        return [landmarks_to_person(landmarks, width, height, self.config.min_keypoint_confidence)]
+        return [landmarks_to_person(landmarks, width, height, self.min_keypoint_confidence)]
 
     def close(self) -> None:
         if self._pose is not None:
