@@ -13,6 +13,7 @@ import math
 import torch
 
 from anonymizer.core.records import NUM_KEYPOINTS
+from anonymizer.estimate.detector_map import DetectorMap, DetectorResiduals, body_frame, from_body, to_body
 
 IMAGE_WIDTH = 640.0
 IMAGE_HEIGHT = 480.0
@@ -55,7 +56,22 @@ def project(keypoints3d: torch.Tensor, focal: torch.Tensor) -> torch.Tensor:
     return keypoints3d[..., :2] / z * focal[:, None, None, None] + centre
 
 
-def corrupt(keypoints3d: torch.Tensor, focal: torch.Tensor, generator: torch.Generator, strength: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+# Share of windows whose points move to where the detector marks them (the rest keep anny's own,
+# as a detector of another definition would roughly give).
+MAPPED_SHARE = 0.85
+# Share of the mapped windows that take a real frame's residual (the rest: drawn noise).
+RESIDUAL_SHARE = 0.6
+
+
+def corrupt(
+    keypoints3d: torch.Tensor,
+    focal: torch.Tensor,
+    generator: torch.Generator,
+    strength: float = 1.0,
+    detector_map: DetectorMap | None = None,
+    residuals: DetectorResiduals | None = None,
+    posture: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Detector-like 2D keypoints of clean camera-frame points, and which frames a window has.
 
     Args:
@@ -63,6 +79,11 @@ def corrupt(keypoints3d: torch.Tensor, focal: torch.Tensor, generator: torch.Gen
         focal: (N,) pixels.
         generator: the random stream (seeded by the caller: training is reproducible).
         strength: scales every corruption's probability and size (0: clean projection).
+        detector_map: where the detector puts anny's keypoints (:mod:`.detector_map`), applied
+            to MAPPED_SHARE of the windows before the noise.
+        residuals: the detector's own errors on rendered subjects; RESIDUAL_SHARE of the mapped
+            windows take one real frame's (drawn in the window's ``posture``, (N,) indices) in
+            place of the drawn jitter, outliers, swaps and confidences.
     Returns:
         ((N, T, 23, 3) x px, y px, confidence; (N, T) bool frame mask, at least the first frame).
     """
@@ -76,25 +97,41 @@ def corrupt(keypoints3d: torch.Tensor, focal: torch.Tensor, generator: torch.Gen
         return torch.randn(*shape, generator=generator, dtype=dtype)
 
     uv = project(keypoints3d, focal)
+    real = torch.zeros(n, dtype=torch.bool)
+    if detector_map is not None:
+        mapped = uniform(n) < MAPPED_SHARE
+        moved = detector_map.apply(uv)
+        if residuals is not None:
+            real = mapped & (uniform(n) < RESIDUAL_SHARE * strength)
+            offsets, real_confidence = residuals.draw(posture, generator)
+            frame = body_frame(moved)
+            observed = from_body(to_body(moved, frame) + offsets[:, None].to(dtype), frame)
+            moved = torch.where(real[:, None, None, None], observed, moved)
+        uv = torch.where(mapped[:, None, None, None], moved, uv)
     lo, hi = uv.amin(2), uv.amax(2)  # (N, T, 2)
     size = (hi - lo).amax(-1).clamp(min=1.0)  # (N, T) px
     # Jitter: a level per window, correlated over its frames (half fixed, half per frame).
     level = (0.004 + 0.03 * uniform(n, 1, 1, 1) ** 1.5) * strength
+    # A real frame's residual brings its own error; only the frame-to-frame wobble is added.
+    level = torch.where(real[:, None, None, None], torch.full_like(level, 0.003 * strength), level)
     sigma = level * size[..., None, None] * _JITTER.to(dtype)[None, None, :, None]
     uv = uv + sigma * (0.6 * normal(n, 1, NUM_KEYPOINTS, 2) + 0.8 * normal(n, t, NUM_KEYPOINTS, 2))
     confidence = (0.95 - 4.0 * level[..., 0] - 0.1 * uniform(n, t, NUM_KEYPOINTS)).clamp(0.35, 1.0)
     # Outliers: a point snaps to something else (another person, the background).
-    outlier = uniform(n, t, NUM_KEYPOINTS) < 0.03 * strength
+    outlier = (uniform(n, t, NUM_KEYPOINTS) < 0.03 * strength) & ~real[:, None, None]
     angle = 2 * math.pi * uniform(n, t, NUM_KEYPOINTS)
     reach = (0.1 + 0.3 * uniform(n, t, NUM_KEYPOINTS)) * size[..., None]
     jump = torch.stack([torch.cos(angle), torch.sin(angle)], -1) * reach[..., None]
     uv = torch.where(outlier[..., None], uv + jump, uv)
     confidence = torch.where(outlier, 0.3 + 0.6 * uniform(n, t, NUM_KEYPOINTS), confidence)
+    if residuals is not None:
+        confidence = torch.where(real[:, None, None], real_confidence[:, None].to(dtype).expand(n, t, NUM_KEYPOINTS), confidence)
     points = torch.cat([uv, confidence[..., None]], -1)
-    # Left/right confusions: one limb, or the whole body mirrored.
-    points = _swap(points, uniform(n, t) < 0.03 * strength, _ARM_PAIRS)
-    points = _swap(points, uniform(n, t) < 0.03 * strength, _LEG_PAIRS)
-    points = _swap(points, uniform(n, t) < 0.02 * strength, _PAIRS)
+    # Left/right confusions: one limb, or the whole body mirrored (a real residual has its own).
+    drawn = ~real[:, None]
+    points = _swap(points, (uniform(n, t) < 0.03 * strength) & drawn, _ARM_PAIRS)
+    points = _swap(points, (uniform(n, t) < 0.03 * strength) & drawn, _LEG_PAIRS)
+    points = _swap(points, (uniform(n, t) < 0.02 * strength) & drawn, _PAIRS)
     conf = points[..., 2].clone()
     # Occlusion: a part hidden in the whole window or in some of its frames.
     occluded = uniform(n) < 0.3 * strength

@@ -4,9 +4,47 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from anonymizer.estimate.augment import MAPPED_SHARE, RESIDUAL_SHARE
+from anonymizer.estimate.model import WINDOW_CORRELATION
+from anonymizer.estimate.synthetic import AGE_MIXTURE
+
 CARD_NAME = "MODEL_CARD.md"
 
 _GROUP_YEARS = {"infant": "0-1.5", "toddler": "1.5-4", "child": "4-13", "teen": "13-18", "adult": "18-80"}
+
+
+def _detector_section(meta: dict) -> str:
+    """What the detector map did, or that there was none."""
+    m = meta.get("detector_map")
+    if not m:
+        return "\nKeypoints at anny's own joints: no detector map (its points are not any detector's).\n"
+    return f"""
+**The real detector in the loop.** A detector does not mark anny's joints (BlazePose's ears sit on
+the head's surface, inside anny's COCO ears, and an infant's head then reads narrower, hence
+older). {m['frames']} frames of other synthetic subjects were rendered (skin, hair, clothes, a wall or
+a mat behind, random light and exposure) and run through {m['detector']}; it found the person in
+{m['frames_found']}. A linear map from anny's points to the detector's, in the body's own upright frame,
+fitted on those pairs (robust, left/right symmetric), moves the points of {MAPPED_SHARE:.0%} of the training
+windows to where the detector marks them before the noise: held-out offset {m['held_out_rms_identity_mean']:.4f}
+body sizes with anny's points, {m['held_out_rms_mapped_mean']:.4f} mapped (`detector-map-mediapipe.json`, made
+by `anonymizer estimator train --redetect 1500`). What the map leaves is the detector's own error,
+which is not independent jitter (a lying infant's arms go wrong together, confidences fall in
+patterns): {_residual_share(meta)} of the mapped windows take one real frame's residuals (all points and
+confidences, from a subject in the same posture; {meta.get('detector_residual_frames') or 0} frames,
+`detector-residuals-mediapipe.npz`) in place of the drawn noise. Other detectors have other
+definitions: fine-tune (`anonymizer estimator finetune`) on fits made with them.
+"""
+
+
+def _age_mixture() -> str:
+    """The training ages as the card states them: '28 % under 2, 18 % 2-6, ...'."""
+    total = sum(w for w, _, _ in AGE_MIXTURE)
+    parts = [f"{w / total:.0%} {'under ' + format(hi, 'g') if lo == 0 else format(lo, 'g') + '-' + format(hi, 'g')}" for w, lo, hi in AGE_MIXTURE]
+    return ", ".join(parts).replace("%", " %")
+
+
+def _residual_share(meta: dict) -> str:
+    return f"{RESIDUAL_SHARE:.0%}" if meta.get("detector_residual_frames") else "none"
 
 
 def render_card(meta: dict) -> str:
@@ -36,7 +74,7 @@ start the fit. Under 2 ms per person on one CPU core (`benchmarks/estimator.py`)
 ## Training data
 
 Generated, none collected: {config['subjects']} anny subjects x {config['windows_per_subject']}
-windows of {config['frames']} frames. Ages 0-80 years (30 % under 2, 20 % 2-6), both sexes, heights
+windows of {config['frames']} frames. Ages 0-80 years ({_age_mixture()}), both sexes, heights
 drawn around the WHO growth references (z ~ N(0, 1.2), clipped at +-3 SD), muscle, weight and
 proportions varied. Postures real footage has: lying supine and prone, swaddled, held upright,
 crawling, sitting on the floor and on a chair, standing, walking, reaching, squatting, kneeling,
@@ -44,7 +82,7 @@ jumping, chosen by age. Cameras of 40-90 degrees field of view, 1.5-7 m away, fr
 to straight above (lying subjects), with roll. Detector-like noise drawn anew every batch: jitter
 growing towards the limbs' ends, outliers, left/right swaps of limbs or of the whole body,
 occluded parts, truncation at the frame's edge, missing foot points, windows of 1-4 frames.
-
+{_detector_section(meta)}
 ## Metrics
 
 Held-out synthetic subjects ({config['val_subjects']}, another seed), with detector-like noise:
@@ -53,8 +91,13 @@ Held-out synthetic subjects ({config['val_subjects']}, another seed), with detec
 |---|---|---|---|---|---|---|
 {rows}
 
-SD calibration on the held-out set (factor on the network's own SD): {calibration}. The
-fit's own figures (the estimate as start and prior, real detections of rendered clips) are in
+SD calibration on the held-out set (factor on the network's own SD): {calibration}.
+These are one window's readings. A track's windows are pooled as evidence: each window's reading
+is the training population's prior times what it showed, and the track's reading multiplies what
+they showed, counting W windows as W / (1 + (W - 1) x {WINDOW_CORRELATION:g}) independent ones, so a long track
+reads nearer its truth than any one window (the prior's pull towards childhood, which every
+window of an adult has, is not kept W times) with an SD that still covers it
+(`benchmarks/estimator.py` measures 40-frame tracks). The fit's own figures (the estimate as start and prior, real detections of rendered clips) are in
 `benchmarks/fit_accuracy.py`; real images and videos in `benchmarks/real_images.py`.
 
 ## Limits
@@ -64,6 +107,12 @@ fit's own figures (the estimate as start and prior, real detections of rendered 
   people), so treat the SD as a guide, and give a roster, a measured height or a calibrated camera
   where one exists (each outranks the estimate).
 - Adult age is barely visible in proportions: adult ages come with a wide SD.
+- Adult size is the weak point with MediaPipe's keypoints: about 18 % mean height error from one
+  frame of rendered subjects, and the two real adults checked (`benchmarks/real_images.py`) read
+  child-sized. The weights before the detector map read adults better, but only on anny's own
+  keypoints, which no detector gives.
+- Trained for MediaPipe's keypoint definition: on a detector that marks joints as anny does, adults
+  read about a quarter short. Fine-tune (`anonymizer estimator finetune`) on fits made with it.
 - Keypoints alone cannot tell size from distance; the estimate reads proportions, which carry
   age, and age carries height only within the population's spread.
 - The pose and orientation are coarse: a start for the fit, tried only where they fit better.

@@ -27,6 +27,12 @@ from anonymizer.estimate.network import SHAPE_TARGETS, EstimatorNet, orient6d_to
 
 FORMAT_VERSION = 1
 WINDOW = 4  # frames per window, as trained
+# How alike the errors of one person's windows are (the same body, camera and detector): W
+# windows count as W / (1 + (W - 1) * this), at most 1.7 independent readings. Measured on 40-frame
+# synthetic tracks through the detector map and real residuals (two seeds of 160): 0.25 cut
+# adults' height error from 16 to 11 % but its 2 SD covered only 88-89 % of the subjects; 0.6 cuts
+# it to 13-13.5 % and covers 93-96 % (the windows averaged: 97-98 %); children's error unchanged.
+WINDOW_CORRELATION = 0.6
 # Where a proposed role turns adult (RolesConfig.adult_min_age_years' default): proportions stop
 # changing in the mid-teens, so 16 is also where the estimator can still tell.
 ADULT_YEARS = 16.0
@@ -96,10 +102,23 @@ class KeypointEstimator:
         """Estimate from (T, 23, 3) keypoints (x px, y px, confidence) of one person's frames.
 
         Frames are read in windows of four consecutive frames; the shape of each window is one
-        reading, and the readings are pooled as a mixture: the mean of their means, and a variance
-        that is their mean variance plus their spread (windows of one track share a body, so their
-        errors are not independent and are not averaged away).
+        reading, and the readings are pooled by :func:`pool_windows`: the evidence of each
+        window adds up, as far as windows of one person are independent readings.
         """
+        out = self.readings(keypoints)
+        t = len(keypoints)
+        # Pooled in the standardised units the network was trained in, where the training
+        # population is N(0, 1) per target; the calibration widens each window's reading first.
+        mean, variance = pool_windows(out["shape_mean"], out["shape_variance"])
+        orient = orient6d_to_rotmat(out["orient6d"]).reshape(-1, 3, 3)[: t]
+        pose = out["body_pose"].reshape(-1, 16, 3)[: t]
+        return self.to_estimate(mean, variance, orient, pose)
+
+    @torch.inference_mode()
+    def readings(self, keypoints: np.ndarray) -> dict[str, torch.Tensor]:
+        """The network's output on (T, 23, 3) keypoints in windows of WINDOW frames (the last
+        one padded): per window ``shape_mean`` and calibrated ``shape_variance`` (W, 6),
+        standardised, and per frame of the windows ``orient6d`` and ``body_pose``."""
         points = torch.as_tensor(np.asarray(keypoints, dtype=np.float32))
         if points.ndim != 3 or points.shape[1:] != (23, 3):
             raise ValueError(f"keypoints must be (T, 23, 3), not {tuple(points.shape)}")
@@ -107,17 +126,59 @@ class KeypointEstimator:
         n_windows = math.ceil(t / WINDOW)
         index = torch.arange(n_windows * WINDOW).clamp(max=t - 1).reshape(n_windows, WINDOW)
         mask = (torch.arange(n_windows * WINDOW) < t).reshape(n_windows, WINDOW)
-        features = normalise(points[index], self.min_confidence)
-        out = self.net(features, mask)
-        means = out["shape_mean"] * self._std + self._mean  # (W, 6)
-        variances = torch.exp(out["shape_logvar"]) * self._std**2
-        weights = mask.any(1).float()[:, None]
-        mean = (means * weights).sum(0) / weights.sum()
-        variance = ((variances + (means - mean) ** 2) * weights).sum(0) / weights.sum()
-        sd = variance.sqrt() * self._calibration
-        orient = orient6d_to_rotmat(out["orient6d"]).reshape(-1, 3, 3)[: t]
-        pose = out["body_pose"].reshape(-1, 16, 3)[: t]
-        return _to_estimate(mean, sd, orient, pose)
+        out = self.net(normalise(points[index], self.min_confidence), mask)
+        out["shape_variance"] = torch.exp(out.pop("shape_logvar")) * self._calibration**2
+        return out
+
+    def to_estimate(self, mean: torch.Tensor, variance: torch.Tensor, orient: torch.Tensor, pose: torch.Tensor) -> SizeAgeEstimate:
+        """The estimate of a standardised (6,) shape reading and its variance, (T, 3, 3)
+        orientations and (T, 16, 3) poses."""
+        return _to_estimate(mean * self._std + self._mean, variance.sqrt() * self._std, orient, pose)
+
+
+def mix_windows(means: torch.Tensor, variances: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(W, K) window readings pooled as a mixture: the mean of the means, and the mean variance
+    plus the means' spread. No evidence adds up: many windows read as uncertain as one."""
+    mean = means.mean(0)
+    return mean, variances.mean(0) + ((means - mean) ** 2).mean(0)
+
+
+def pool_windows(means: torch.Tensor, variances: torch.Tensor, correlation: float = WINDOW_CORRELATION) -> tuple[torch.Tensor, torch.Tensor]:
+    """One reading of a person's shape from the readings of its windows.
+
+    Each window's reading is a posterior: the training population's prior, N(0, 1) per target in
+    standardised units, times what the window showed. Multiplying the windows' posteriors and
+    dividing the prior out all but once adds their evidence up, so a long track of an adult,
+    each window of which the prior pulls towards childhood, reads more adult than any one window
+    (the mean of the windows' means would keep each one's pull). Windows of one person are not
+    independent (one body, one camera, a detector that errs alike on them), so ``W`` windows
+    count as ``W / (1 + (W - 1) * correlation)``: at most ``1 / correlation``. Where the windows
+    carry no evidence beyond the prior (a posterior wider than the population, as the age of a
+    truncated body can be), the readings are pooled as a mixture instead: the mean of the means
+    and their mean variance plus their spread. Pooled, the spread of the windows' means beyond
+    what their own variances explain widens the result, so windows that disagree do not give a
+    confident answer.
+
+    Args:
+        means: (W, K) the windows' means, standardised.
+        variances: (W, K) their (calibrated) variances, standardised.
+        correlation: the windows' error correlation.
+    Returns:
+        ((K,) mean, (K,) variance), standardised. One window gives back its own reading.
+    """
+    w = means.shape[0]
+    precision = 1.0 / variances
+    mean_precision = precision.mean(0)
+    effective = w / (1.0 + (w - 1) * correlation)
+    pooled_precision = effective * (mean_precision - 1.0) + 1.0
+    pooled_mean = effective * (precision * means).mean(0) / pooled_precision
+    mixture_mean, mixture_variance = mix_windows(means, variances)
+    spread = mixture_variance - variances.mean(0)
+    evidence = mean_precision > 1.0
+    mean = torch.where(evidence, pooled_mean, mixture_mean)
+    excess = (spread - variances.mean(0)).clamp(min=0.0)
+    variance = torch.where(evidence, 1.0 / pooled_precision.clamp(min=1.0) + excess, mixture_variance)
+    return mean, variance
 
 
 def _rotvecs(rotmat: torch.Tensor) -> np.ndarray:

@@ -289,7 +289,7 @@ def sample_subjects(n: int, rng: np.random.Generator, body) -> tuple[np.ndarray,
     anny's height is linear in its height parameter at a fixed rest of the phenotype, so two
     rest models (parameter 0 and 1) give the parameter of any target height exactly.
     """
-    from anonymizer.fit.growth import height_for_age
+    from anonymizer.body.growth import height_for_age
 
     weights = np.array([w for w, _, _ in AGE_MIXTURE])
     band = rng.choice(len(AGE_MIXTURE), size=n, p=weights / weights.sum())

@@ -28,6 +28,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from anonymizer.estimate.augment import corrupt
+from anonymizer.estimate.detector_map import DetectorMap, DetectorResiduals, load_shipped_map, load_shipped_residuals
 from anonymizer.estimate.features import normalise
 from anonymizer.estimate.network import SHAPE_TARGETS, EstimatorNet, rotmat_to_orient6d
 from anonymizer.estimate.synthetic import SyntheticSet, generate
@@ -37,7 +38,7 @@ logger = logging.getLogger(__name__)
 WEIGHTS_NAME = "aionhmr-b-kp"
 FORMAT_VERSION = 1
 # The sources whose code decides the weights: a change to any of them calls for retraining.
-TRAINING_SOURCES = ("augment.py", "features.py", "network.py", "synthetic.py", "train.py")
+TRAINING_SOURCES = ("augment.py", "detector_map.py", "features.py", "network.py", "synthetic.py", "train.py", "data/detector-map-mediapipe.json", "data/detector-residuals-mediapipe.npz")
 # Age groups the metrics are reported in, by upper age in years.
 AGE_GROUPS = (("infant", 1.5), ("toddler", 4.0), ("child", 13.0), ("teen", 18.0), ("adult", 200.0))
 
@@ -59,6 +60,8 @@ class TrainConfig(BaseModel):
     min_confidence: float = Field(0.3, ge=0, le=1, description="the fit's keypoint confidence floor")
     weight_orient: float = 0.5
     weight_pose: float = 0.1
+    detector_map: bool = Field(True, description="move anny's keypoints to where the default detector marks them (the shipped map)")
+    detector_residuals: bool = Field(True, description="give mapped windows the default detector's own errors on rendered subjects")
 
 
 def training_code_digest() -> str:
@@ -82,7 +85,10 @@ def shape_targets(phenotype: np.ndarray, height_m: np.ndarray) -> np.ndarray:
 class Windows:
     """Training windows: inputs (clean 3D to corrupt, or observed 2D as they are) and targets."""
 
-    def __init__(self, targets: np.ndarray, orient: np.ndarray, pose: np.ndarray, *, keypoints3d=None, focal=None, keypoints2d=None, mask=None):
+    def __init__(
+        self, targets: np.ndarray, orient: np.ndarray, pose: np.ndarray, *, keypoints3d=None, focal=None, keypoints2d=None, mask=None, detector_map: DetectorMap | None = None,
+        residuals: DetectorResiduals | None = None, posture=None,
+    ):  # fmt: skip
         self.targets = torch.as_tensor(targets)
         self.orient6d = rotmat_to_orient6d(_rotmats(torch.as_tensor(orient)))
         self.pose = torch.as_tensor(pose)
@@ -90,10 +96,16 @@ class Windows:
         self.focal = None if focal is None else torch.as_tensor(focal)
         self.keypoints2d = None if keypoints2d is None else torch.as_tensor(keypoints2d)
         self.mask = None if mask is None else torch.as_tensor(mask)
+        self.detector_map = detector_map
+        self.residuals = residuals
+        self.posture = None if posture is None else torch.as_tensor(np.asarray(posture, dtype=np.int64))
 
     @classmethod
-    def synthetic(cls, data: SyntheticSet) -> "Windows":
-        return cls(shape_targets(data.phenotype, data.height_m), data.global_orient, data.body_pose, keypoints3d=data.keypoints3d, focal=data.focal)
+    def synthetic(cls, data: SyntheticSet, detector_map: DetectorMap | None = None, residuals: DetectorResiduals | None = None) -> "Windows":
+        targets = shape_targets(data.phenotype, data.height_m)
+        return cls(
+            targets, data.global_orient, data.body_pose, keypoints3d=data.keypoints3d, focal=data.focal, detector_map=detector_map, residuals=residuals, posture=data.posture
+        )
 
     def __len__(self) -> int:
         return len(self.targets)
@@ -101,7 +113,8 @@ class Windows:
     def inputs(self, index: torch.Tensor, generator: torch.Generator, min_confidence: float) -> tuple[torch.Tensor, torch.Tensor]:
         """(features (B, T, F), mask (B, T)) of the windows at ``index``."""
         if self.keypoints3d is not None:
-            points, mask = corrupt(self.keypoints3d[index], self.focal[index], generator)
+            posture = None if self.posture is None else self.posture[index]
+            points, mask = corrupt(self.keypoints3d[index], self.focal[index], generator, detector_map=self.detector_map, residuals=self.residuals, posture=posture)
         else:
             points, mask = self.keypoints2d[index], self.mask[index]
         return normalise(points, min_confidence), mask
@@ -241,9 +254,16 @@ def _generated(config: TrainConfig, cache: Path | None, split: str, make: Callab
     return result
 
 
-def train(config: TrainConfig, progress: Callable[[str, int, int], None] | None = None, cache: Path | None = None) -> tuple[EstimatorNet, dict]:
+def train(
+    config: TrainConfig,
+    progress: Callable[[str, int, int], None] | None = None,
+    cache: Path | None = None,
+    detector_map: DetectorMap | None = None,
+    residuals: DetectorResiduals | None = None,
+) -> tuple[EstimatorNet, dict]:
     """Generate (or read from ``cache``), train, calibrate and measure; returns the network and
-    its metadata."""
+    its metadata. ``detector_map`` and ``residuals`` replace the shipped ones (with
+    ``config.detector_map`` and ``config.detector_residuals``)."""
     torch.manual_seed(config.seed)
     started = time.perf_counter()
     report = progress or (lambda stage, done, total: None)
@@ -257,8 +277,16 @@ def train(config: TrainConfig, progress: Callable[[str, int, int], None] | None 
         config.subjects, windows_per_subject=config.windows_per_subject, frames=config.frames, seed=config.seed, progress=generated))
     val_set = _generated(config, cache, "val", lambda: generate(
         config.val_subjects, windows_per_subject=1, frames=config.frames, seed=config.seed + 10_000, progress=generated))
-    windows = Windows.synthetic(train_set)
-    val = Windows.synthetic(val_set)
+    if not config.detector_map:
+        detector_map = None
+    elif detector_map is None:
+        detector_map = load_shipped_map()
+    if detector_map is None or not config.detector_residuals:
+        residuals = None
+    elif residuals is None:
+        residuals = load_shipped_residuals()
+    windows = Windows.synthetic(train_set, detector_map, residuals)
+    val = Windows.synthetic(val_set, detector_map, residuals)
     stats = target_stats(windows.targets.numpy())
     net = EstimatorNet(config.hidden)
     fit_network(net, windows, stats, config, epochs=config.epochs, learning_rate=config.learning_rate,
@@ -276,6 +304,8 @@ def train(config: TrainConfig, progress: Callable[[str, int, int], None] | None 
         "min_confidence": config.min_confidence,
         "train_config": config.model_dump(mode="json"),
         "training_code_sha256": training_code_digest(),
+        "detector_map": None if detector_map is None else {k: detector_map.meta.get(k) for k in ("detector", "frames", "frames_found", "held_out_rms_identity_mean", "held_out_rms_mapped_mean")},
+        "detector_residual_frames": None if residuals is None else len(residuals.posture),
         "metrics_synthetic_val": group_metrics(prediction, val.targets.numpy(), calib),
         "train_seconds": round(time.perf_counter() - started, 1),
     }
@@ -306,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one avoids spinning on a shared machine)")
     parser.add_argument("--cache", type=Path, default=None, help="keep the generated synthetic data here and reuse it")
+    parser.add_argument("--detector-map", type=Path, default=None, help="the detector map to train with (default: the shipped one)")
+    parser.add_argument("--detector-residuals", type=Path, default=None, help="the detector residuals to train with (default: the shipped ones)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     torch.set_num_threads(args.threads)
@@ -319,7 +351,9 @@ def main(argv: list[str] | None = None) -> int:
             logger.info("%s: %d/%d", stage, done, total)
             last["stage"], last["t"] = stage, now
 
-    net, meta = train(config, progress, cache=args.cache)
+    detector_map = DetectorMap.load(args.detector_map) if args.detector_map else None
+    residuals = DetectorResiduals.load(args.detector_residuals) if args.detector_residuals else None
+    net, meta = train(config, progress, cache=args.cache, detector_map=detector_map, residuals=residuals)
     path = save(net, meta, args.out)
     from anonymizer.estimate.card import write_card
 

@@ -9,8 +9,10 @@ scale. The shape starts at a child: SMPL-A's alpha at 1, as the paper
 initialises it, or anny at ``init_age_years``. Keypoints alone leave size and distance traded
 off against each other; the scale cues of :mod:`anonymizer.fit.cues` fix that.
 
-The optimiser is the same for every body model; what depends on the model's shape parameters
-is in :mod:`anonymizer.fit.shape`, and the pose prior is pluggable (:mod:`anonymizer.fit.priors`).
+The cost is a sum of named terms (data, smoothness, floor, pose, shape and size priors), each a
+method of :class:`~anonymizer.fit.problem.FitProblem`; this module runs the stages over it. The
+optimiser is the same for every body model; what depends on the model's shape parameters is in
+:mod:`anonymizer.fit.shape`, and the pose prior is pluggable (:mod:`anonymizer.fit.priors`).
 
 Long tracks are fitted in windows (:func:`fit_sequence`): the shape first, on frames spread over
 the whole track, then the poses window by window, each warm-started from the last and blended
@@ -21,21 +23,23 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Iterator
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 import torch
 
+from anonymizer.body.growth import height_for_age
 from anonymizer.body.interface import BodyModel
 from anonymizer.body.kernels import rotmat_to_rotvec, rotvec_to_rotmat
 from anonymizer.core.records import Camera
 from anonymizer.fit.body import build_pose_prior
 from anonymizer.fit.config import FitConfig
-from anonymizer.fit.cues import ScaleCue, SubjectPrior, combine_sd
-from anonymizer.fit.losses import bisquare, geman_mcclure, project, smoothness, weighted_error_px
+from anonymizer.fit.cues import Floor, ScaleCue, SubjectPrior, combine_sd
+from anonymizer.fit.losses import weighted_error_px
 from anonymizer.fit.priors import PosePrior, neutral_pose, start_pose
-from anonymizer.fit.growth import height_for_age
+from anonymizer.fit.problem import SOLE_POINTS, FitProblem, FitState, SizePrior
+from anonymizer.fit.screening import ScreenedKeypoints, residual_weights, screen_keypoints
 from anonymizer.fit.shape import ShapeSpace, height_target, initial_phenotype, shape_space
 
 if TYPE_CHECKING:
@@ -45,7 +49,6 @@ logger = logging.getLogger(__name__)
 
 _L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP = 5, 6, 11, 12
 _STAGE1_POINTS = (0, 5, 6, 11, 12, 15, 16)  # nose, shoulders, hips, ankles
-_SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels
 _CALIBRATION_REL_SD = 0.01  # relative scale error a lab calibration leaves
 # How far a fit's size sits from the truth with a floor, beyond the calibration and the spread of
 # its frames: feet that do not rest flat (sitting, crawling, walking) and the body's own shape.
@@ -78,24 +81,23 @@ class TrackFitResult:
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # (T,) indices into the input
     age_sd_years: float | None = None  # one-SD uncertainty of age_years, where something measured it
     objective: float = math.nan  # the final stage-2 cost per frame (data, smoothness, priors)
+    # (T, 23) bool: the fit used a detection of the point (on the image, confident, consistent
+    # in time and with the body); elsewhere the point is the priors' and its neighbours' guess.
+    joints_observed: np.ndarray | None = None
 
 
-def _smooth_term(joints: torch.Tensor, config: FitConfig) -> torch.Tensor:
-    if config.smooth_term == "acceleration":
-        return smoothness(joints, 2)
-    if config.smooth_term == "relative_velocity":
-        # The body may translate freely (a walker covers ground); turning and bending still cost.
-        return smoothness(joints - joints.mean(1, keepdim=True), 1)
-    return smoothness(joints, 1)
+def _screen(keypoints: np.ndarray, camera: Camera, config: FitConfig) -> ScreenedKeypoints:
+    """A track's consecutive keypoints screened for detector errors (:mod:`anonymizer.fit.screening`)."""
+    screened = screen_keypoints(
+        np.asarray(keypoints), camera.width, camera.height, min_confidence=config.min_keypoint_confidence,
+        temporal_scale=config.temporal_outlier_scale, swap_gain=config.swap_min_gain,
+    )  # fmt: skip
+    if any(screened.swapped.values()):
+        logger.debug("left and right exchanged back in %s frames", screened.swapped)
+    return screened
 
 
-def _robust(residual_sq: torch.Tensor, config: FitConfig) -> torch.Tensor:
-    if config.robust_loss == "bisquare":
-        return bisquare(residual_sq, config.robust_sigma_px, config.bisquare_c)
-    return geman_mcclure(residual_sq, config.robust_sigma_px)
-
-
-__all__ = ["TrackFitResult", "choose_start", "default_camera", "fit_sequence", "fit_track", "floor_point", "floor_terms", "initial_phenotype"]
+__all__ = ["TrackFitResult", "choose_start", "default_camera", "fit_sequence", "fit_track", "floor_point", "initial_phenotype"]
 
 
 def _facing_orientation(body: BodyModel, space: ShapeSpace, pheno: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
@@ -148,12 +150,12 @@ def _rest_points(body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor) -> 
     with torch.no_grad():
         zeros = torch.zeros(orient.shape[0], 3, dtype=body.dtype)
         pose = torch.zeros(orient.shape[0], len(body.pose_bones), 3, dtype=body.dtype)
-        return body(pheno, orient, zeros, pose)["keypoints"]
+        return body.pose(pheno, orient, zeros, pose).keypoints
 
 
 def _initial_translation(
     body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera,
-    floor: tuple[np.ndarray, float] | None,
+    floor: Floor | None,
 ) -> torch.Tensor:
     """(T, 3) start translations.
 
@@ -164,7 +166,7 @@ def _initial_translation(
     out = torch.zeros(kp.shape[0], 3, dtype=body.dtype)
     for i in range(kp.shape[0]):
         c = conf[i]
-        sole = [k for k in _SOLE_POINTS + (15, 16) if c[k] > 0]
+        sole = [k for k in SOLE_POINTS + (15, 16) if c[k] > 0]
         if floor is not None and sole:
             foot = floor_point(kp[i, sole].mean(0).double().cpu().numpy(), camera, floor)
             if foot is not None:
@@ -205,13 +207,12 @@ def _misfit(uv: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor) -> torch.Ten
 
 
 def _try_start_poses(
-    body: BodyModel, pheno: torch.Tensor, orient: torch.Tensor, transl: torch.Tensor, pose: torch.Tensor,
-    orient0: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, stage1_conf: torch.Tensor, camera: Camera, config: FitConfig,
+    problem: FitProblem, state: FitState, orient0: torch.Tensor, observed: _Observed,
     estimated: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> None:
     """Restart stage 1 from the other start poses on the frames the neutral pose explains badly;
-    keep, per frame, whichever start fits all keypoints best (``orient``, ``transl`` and ``pose``
-    are updated in place).
+    keep, per frame, whichever start fits all keypoints best (``state``'s orientation,
+    translation and pose are updated in place).
 
     From the neutral pose, L-BFGS meets a seated or crawling child's legs by tilting the whole
     body, a local minimum that stage 2 does not leave. Only frames whose misfit is above
@@ -222,9 +223,12 @@ def _try_start_poses(
     each frame, tried as one more start: it has seen lying, kneeling and squatting bodies that
     the fixed start poses do not cover.
     """
+    body, config = problem.body, problem.config
+    kp, conf, stage1_conf = observed.uv, observed.weight, observed.stage1_weight
+    orient, transl, pose = state.orient, state.transl, state.pose
+    pheno = problem.space.to_shape(state.shape_free.detach())
     with torch.no_grad():
-        joints = body(pheno, orient, transl, pose)["keypoints"]
-        best = _misfit(project(joints, camera.fx, camera.fy, camera.cx, camera.cy), kp, conf)
+        best = _misfit(problem.project(body.pose(pheno, orient, transl, pose).keypoints), kp, conf)
     rows = torch.nonzero(best > config.start_pose_misfit).flatten()
     if len(rows) == 0:
         return
@@ -236,13 +240,12 @@ def _try_start_poses(
         trial_transl = transl.detach()[rows].clone().requires_grad_(True)
 
         def closure():
-            uv = project(body(pheno, trial_orient, trial_transl, trial_pose)["keypoints"], camera.fx, camera.fy, camera.cx, camera.cy)
-            residual_sq = ((uv - kp[rows]) ** 2).sum(-1)
-            return config.weight_data * (stage1_conf[rows] * _robust(residual_sq, config)).sum() / len(rows)
+            uv = problem.project(body.pose(pheno, trial_orient, trial_transl, trial_pose).keypoints)
+            return problem.data(uv, kp[rows], stage1_conf[rows]) / len(rows)
 
         _lbfgs([trial_orient, trial_transl], closure, config.stage1_iterations, config)
         with torch.no_grad():
-            uv = project(body(pheno, trial_orient, trial_transl, trial_pose)["keypoints"], camera.fx, camera.fy, camera.cx, camera.cy)
+            uv = problem.project(body.pose(pheno, trial_orient, trial_transl, trial_pose).keypoints)
             misfit = _misfit(uv, kp[rows], conf[rows])
             better = misfit < best[rows]
             logger.debug("start pose %s: misfit %s -> %s", name, best[rows].tolist(), misfit.tolist())
@@ -286,38 +289,42 @@ def _sole_offsets(body: BodyModel, shape: torch.Tensor) -> torch.Tensor:
     body of (1, K) ``shape`` stands in the rest pose, metres."""
     with torch.no_grad():
         n_bones = len(body.pose_bones)
-        rest = body(shape, body.camera_facing_orient(1).to(body.dtype), torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, n_bones, 3, dtype=body.dtype), vertices=True)
-        lowest = rest["vertices"][0, :, 1].max()  # y points down in the camera frame
-        return (lowest - rest["keypoints"][0, list(_SOLE_POINTS), 1]).clamp(min=0.0).detach()
+        rest = body.pose(shape, body.camera_facing_orient(1).to(body.dtype), torch.zeros(1, 3, dtype=body.dtype), torch.zeros(1, n_bones, 3, dtype=body.dtype), vertices=True)
+        assert rest.vertices is not None
+        lowest = rest.vertices[0, :, 1].max()  # y points down in the camera frame
+        return (lowest - rest.keypoints[0, list(SOLE_POINTS), 1]).clamp(min=0.0).detach()
 
 
-def floor_point(pixel: np.ndarray, camera: Camera, floor) -> np.ndarray | None:
+def floor_point(pixel: np.ndarray, camera: Camera, floor: Floor) -> np.ndarray | None:
     """(3,) camera-frame point where the ray through ``pixel`` (x, y) meets the floor, or None
-    when the ray does not go down to it. ``floor`` is (n, d): height above it = n . x + d."""
-    n = np.asarray(floor[0], dtype=np.float64)
+    when the ray does not go down to it."""
+    n = np.asarray(floor.normal, dtype=np.float64)
     ray = np.array([(float(pixel[0]) - camera.cx) / camera.fx, (float(pixel[1]) - camera.cy) / camera.fy, 1.0])
     denom = float(n @ ray)
     if denom >= -1e-6:  # n points up: a ray reaching the floor goes against it
         return None
-    return ray * (-float(floor[1]) / denom)
+    return ray * (-float(floor.offset) / denom)
 
 
-def _floor_scale(body: BodyModel, orient, transl, pose, shape, kp, conf, camera: Camera, floor) -> float | None:
+def _floor_scale(problem: FitProblem, state: FitState, observed: _Observed) -> float | None:
     """How much farther (>1) or nearer the body's lowest sole point is than the floor under its
     pixel: the median over frames of (depth where that pixel's ray meets the floor) / (fitted
     depth of that point). None when no frame shows a sole point over the floor."""
+    assert problem.floor is not None
+    kp, conf = observed.uv, observed.weight
     with torch.no_grad():
-        joints = body(shape, orient, transl, pose)["keypoints"].double().cpu().numpy()
+        shape = problem.space.to_shape(state.shape_free.detach())
+        joints = problem.body.pose(shape, state.orient.detach(), state.transl.detach(), state.pose.detach()).keypoints.double().cpu().numpy()
 
     def lowest_foot_point(i: int) -> list[int]:
-        visible = [k for k in _SOLE_POINTS + (15, 16) if conf[i, k] > 0]
+        visible = [k for k in SOLE_POINTS + (15, 16) if conf[i, k] > 0]
         return [max(visible, key=lambda k: float(kp[i, k, 1]))] if visible else []  # lowest in the image
 
-    ratios = _floor_depth_ratios(joints, kp, camera, floor, lowest_foot_point)
+    ratios = _floor_depth_ratios(joints, kp, problem.camera, problem.floor, lowest_foot_point)
     return float(np.median(ratios)) if ratios else None
 
 
-def _floor_depth_ratios(joints: np.ndarray, kp: torch.Tensor, camera: Camera, floor, points_of_frame) -> list[float]:
+def _floor_depth_ratios(joints: np.ndarray, kp: torch.Tensor, camera: Camera, floor: Floor, points_of_frame) -> list[float]:
     """Per frame, (depth where the ray through the mean pixel of ``points_of_frame(i)`` meets the
     floor) / (fitted depth of those points' mean); frames with no points, or whose ray misses
     the floor, are left out. ``joints``: (T, 23, 3) fitted keypoints, metres."""
@@ -334,22 +341,110 @@ def _floor_depth_ratios(joints: np.ndarray, kp: torch.Tensor, camera: Camera, fl
     return ratios
 
 
-def floor_terms(heights: torch.Tensor, sole_offsets: torch.Tensor, config: FitConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The floor's contact and penetration costs (unweighted, summed over frames) of (T, 23)
-    keypoint heights above the floor in metres, given each sole point's height at rest.
+@dataclass(frozen=True)
+class _Observed:
+    """A track's keypoints as the fit sees them (screened) and as they were detected, on the body's device."""
 
-    Contact: each sole point's height above where it would touch the floor; the lowest of them,
-    softly, is on it. A softmin-weighted mean rather than a soft minimum, which lies below every
-    value (by 0.01 ln 6 m with both feet flat) and so lifts the feet. Penetration: keypoints lie
-    inside the body, so none may go below the floor, per centimetre squared; a margin above the
-    floor (half a sole point's rest height, once used) also caught a walker's toes rolling off
-    the floor and tilted the legs away from it.
-    """
-    clearance = heights[:, list(_SOLE_POINTS)] - sole_offsets
-    lowest_sole = (torch.softmax(-clearance / 0.01, dim=-1) * clearance).sum(-1)
-    contact = geman_mcclure((lowest_sole / config.floor_contact_scale_m) ** 2, 1.0)
-    below = torch.relu(-heights) / 0.01
-    return contact.sum(), (below ** 2).sum()
+    uv: torch.Tensor  # (T, 23, 2) screened pixels: swaps undone
+    weight: torch.Tensor  # (T, 23) data weights: 0 for off-image, faint, temporally inconsistent points
+    stage1_weight: torch.Tensor  # (T, 23) ``weight`` on the torso, head and ankles only (stage 1)
+    detected_uv: torch.Tensor  # (T, 23, 2) the detections, which the reported error is against
+    detected_weight: torch.Tensor  # (T, 23)
+    size_px: torch.Tensor  # (T,) the person's 2D size
+
+    @property
+    def batch(self) -> int:
+        return int(self.uv.shape[0])
+
+
+def _observe(body: BodyModel, camera: Camera, keypoints: np.ndarray, config: FitConfig, screened: ScreenedKeypoints | None) -> _Observed:
+    dtype, device = body.dtype, body.device
+    kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=device)
+    if screened is None:
+        screened = _screen(keypoints, camera, config)
+    # The fit sees the screened points: swaps undone, off-image, faint and temporally
+    # inconsistent points without weight. The reported error stays against the detections.
+    conf = torch.as_tensor(screened.weight, dtype=dtype, device=device)
+    stage1_conf = torch.zeros_like(conf)
+    stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
+    return _Observed(
+        uv=torch.as_tensor(screened.uv, dtype=dtype, device=device),
+        weight=conf,
+        stage1_weight=stage1_conf,
+        detected_uv=kp_all[..., :2],
+        detected_weight=kp_all[..., 2] * ((kp_all[..., 2] >= config.min_keypoint_confidence) & torch.as_tensor(screened.in_frame, device=device)),
+        size_px=torch.as_tensor(screened.size_px, dtype=dtype, device=device),
+    )
+
+
+@dataclass(frozen=True)
+class _SizeSources:
+    """What sets a track's size: a roster's height target, else the estimate (as start and, without
+    a floor, as a prior as wide as its own uncertainty)."""
+
+    target: tuple[float, float, ScaleCue] | None  # (height m, SD m, cue) from the roster
+    estimated_shape: bool  # the estimate stands in for a roster: it sets the start
+    estimate_prior: bool  # ... and, where no floor fixes the size, a height and age prior
+
+    @classmethod
+    def of(cls, prior: SubjectPrior | None, floor: Floor | None, estimate: "SizeAgeEstimate | None", config: FitConfig) -> "_SizeSources":
+        target = height_target(prior, config)
+        estimated = estimate is not None and target is None
+        return cls(target, estimated, estimated and floor is None)
+
+    def priors(self, prior: SubjectPrior | None, estimate: "SizeAgeEstimate | None", config: FitConfig) -> tuple[SizePrior, ...]:
+        """The size priors, in the order the fit has always added them."""
+        out = []
+        if prior is not None and prior.age_months is not None:
+            out.append(SizePrior("age", prior.age_months / 12, prior.age_sd_years or config.age_prior_sd_years, config.weight_age_prior))
+        if self.target is not None:
+            out.append(SizePrior("height", self.target[0], self.target[1], config.weight_height_prior))
+        if self.estimate_prior:
+            assert estimate is not None
+            out.append(SizePrior("height", estimate.height_m, estimate.height_sd_m, config.weight_height_prior))
+            out.append(SizePrior("age", estimate.age_years, max(estimate.age_sd_years, 0.05), config.weight_age_prior))
+        return tuple(out)
+
+
+def _start_shape(
+    body: BodyModel, space: ShapeSpace, config: FitConfig, sizes: _SizeSources, *, prior: SubjectPrior | None,
+    phenotype: np.ndarray | None, start_shape: np.ndarray | None, estimate: "SizeAgeEstimate | None",
+) -> torch.Tensor:
+    """(1, K) the shape the fit starts from (and keeps, given ``phenotype``)."""
+    if phenotype is not None:
+        return torch.as_tensor(phenotype[None], dtype=body.dtype)
+    if start_shape is not None:
+        return torch.as_tensor(np.asarray(start_shape)[None], dtype=body.dtype, device=body.device)
+    if sizes.estimated_shape:
+        assert estimate is not None
+        return space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype)
+    return space.start(body, prior, config)
+
+
+def _initial_state(
+    body: BodyModel, space: ShapeSpace, camera: Camera, floor: Floor | None, observed: _Observed, start: torch.Tensor,
+    fit_shape: bool, init: dict[str, np.ndarray] | None,
+) -> tuple[FitState, torch.Tensor]:
+    """(the free parameters at their start, (T, 3) the start orientations the restarts reuse)."""
+    dtype = body.dtype
+    # The free shape parameters L-BFGS moves (anny: logits of its phenotype; SMPL-A: betas, alpha).
+    shape_free = space.to_free(start).clone().requires_grad_(fit_shape)
+    orient0 = _facing_orientation(body, space, start, observed.uv, observed.weight)
+    transl0 = _initial_translation(body, start, orient0, observed.uv, observed.weight, camera, floor)
+    pose0 = neutral_pose(body.pose_bones, dtype, body.device).expand(observed.batch, -1, -1).clone()
+    if init is not None:
+        mask = torch.as_tensor(init["mask"], dtype=torch.bool)
+        orient0[mask] = torch.as_tensor(init["global_orient"], dtype=dtype)[mask]
+        transl0[mask] = torch.as_tensor(init["transl"], dtype=dtype)[mask]
+        pose0[mask] = torch.as_tensor(init["body_pose"], dtype=dtype)[mask]
+    state = FitState(
+        orient=orient0.clone().requires_grad_(True),
+        transl=transl0.clone().requires_grad_(True),
+        pose=pose0.clone().requires_grad_(True),
+        shape_free=shape_free,
+        log_focal=torch.zeros(1, dtype=dtype, requires_grad=True),
+    )
+    return state, orient0
 
 
 def fit_track(
@@ -359,12 +454,14 @@ def fit_track(
     config: FitConfig,
     *,
     prior: SubjectPrior | None = None,
-    floor: tuple[np.ndarray, float] | None = None,
+    floor: Floor | tuple[np.ndarray, float] | None = None,
     phenotype: np.ndarray | None = None,
     init: dict[str, np.ndarray] | None = None,
     pose_prior: PosePrior | None = None,
     estimate: "SizeAgeEstimate | None" = None,
     start_shape: np.ndarray | None = None,
+    screened: ScreenedKeypoints | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> TrackFitResult:
     """Fit one track (or one window of it).
 
@@ -374,7 +471,8 @@ def fit_track(
         keypoints: (T, 23, 3) observed (x px, y px, confidence) per frame, in time order.
         config: fit settings.
         prior: the roster's age, sex and height of this subject, if known.
-        floor: (n, d) of the floor in the camera frame (height above it = n . x + d), if known.
+        floor: the floor in the camera frame (a :class:`~anonymizer.fit.problem.Floor` or its
+            ``(n, d)``: height above it = n . x + d), if known.
         phenotype: (K,) shape parameters to keep fixed (windows after the shape fit); else
             the shape is fitted.
         init: start values ``global_orient`` (T, 3), ``transl`` (T, 3), ``body_pose`` (T, NB, 3),
@@ -385,143 +483,142 @@ def fit_track(
             its own SD (which is then the height's reported SD); its per-frame orientation and
             pose are one more start for frames the neutral pose fits badly.
         start_shape: (K,) shape to start from instead (one of :func:`fit_sequence`'s age starts).
+        screened: these frames' keypoints as :func:`~anonymizer.fit.screening.screen_keypoints`
+            saw them over the whole track; else they are screened here, which judges them against
+            their neighbours in this array, so it must hold consecutive frames.
+        progress: called after each L-BFGS stage with the share of this fit's planned L-BFGS
+            steps done (0 to 1, rising; 1 after the last stage), for a progress bar only.
     """
-    dtype = body.dtype
-    kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=body.device)
-    kp = kp_all[..., :2]
-    conf = kp_all[..., 2] * (kp_all[..., 2] >= config.min_keypoint_confidence)
-    batch = kp.shape[0]
-    fit_shape = phenotype is None
+    floor = Floor(*floor) if floor is not None else None
+    observed = _observe(body, camera, keypoints, config, screened)
     space = shape_space(body)
     pose_prior = pose_prior if pose_prior is not None else build_pose_prior(config, body)
-
-    target = height_target(prior, config)
-    # The estimate stands in for a roster: it sets the start and, where the floor does not fix
-    # the size, a prior as wide as its own uncertainty.
-    estimated_shape = estimate is not None and target is None
-    use_estimate_prior = estimated_shape and floor is None
-    if not fit_shape:
-        start_pheno = torch.as_tensor(phenotype[None], dtype=dtype)
-    elif start_shape is not None:
-        start_pheno = torch.as_tensor(np.asarray(start_shape)[None], dtype=dtype, device=body.device)
-    elif estimated_shape:
-        start_pheno = space.start_at(body, estimate.age_years, estimate.height_m, estimate.phenotype)
-    else:
-        start_pheno = space.start(body, prior, config)
-    # The free shape parameters L-BFGS moves (anny: logits of its phenotype; SMPL-A: betas, alpha).
-    pheno_logit = space.to_free(start_pheno).clone().requires_grad_(fit_shape)
-    start_logit = pheno_logit.detach().clone()
-
-    orient0 = _facing_orientation(body, space, start_pheno, kp, conf)
-    transl0 = _initial_translation(body, start_pheno, orient0, kp, conf, camera, floor)
-    pose0 = neutral_pose(body.pose_bones, dtype, body.device).expand(batch, -1, -1).clone()
-    if init is not None:
-        mask = torch.as_tensor(init["mask"], dtype=torch.bool)
-        orient0[mask] = torch.as_tensor(init["global_orient"], dtype=dtype)[mask]
-        transl0[mask] = torch.as_tensor(init["transl"], dtype=dtype)[mask]
-        pose0[mask] = torch.as_tensor(init["body_pose"], dtype=dtype)[mask]
-    orient = orient0.clone().requires_grad_(True)
-    transl = transl0.clone().requires_grad_(True)
-    pose = pose0.clone().requires_grad_(True)
-    log_focal = torch.zeros(1, dtype=dtype, requires_grad=True)
-
-    stage1_conf = torch.zeros_like(conf)
-    stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
-    cues: list[ScaleCue] = []
-    if target is not None:
-        cues.append(target[2])
-    if floor is not None:
-        cues.append(ScaleCue.CAMERA_FLOOR)
-        floor_n = torch.as_tensor(floor[0], dtype=dtype)
-        floor_d = float(floor[1])
-        sole_offsets = _sole_offsets(body, start_pheno)
-
-    def loss_fn(weights: torch.Tensor, stage2: bool, with_floor: bool) -> torch.Tensor:
-        # Stage 1 moves no shape: a detached one lets the body model reuse its rest model.
-        pheno = space.to_shape(pheno_logit if stage2 else pheno_logit.detach())
-        joints = body(pheno, orient, transl, pose)["keypoints"]
-        scale = torch.exp(log_focal) if (stage2 and config.optimise_camera_scale and floor is None) else 1.0
-        uv = project(joints, camera.fx * scale, camera.fy * scale, camera.cx, camera.cy)
-        residual_sq = ((uv - kp) ** 2).sum(-1)
-        w_smooth = config.weight_smooth_stage2 if (stage2 and config.weight_smooth_stage2 is not None) else config.weight_smooth
-        total = config.weight_data * (weights * _robust(residual_sq, config)).sum() + w_smooth * _smooth_term(joints, config)
-        if with_floor:
-            contact, below = floor_terms(joints @ floor_n + floor_d, sole_offsets, config)
-            total = total + config.weight_floor_contact * contact + config.weight_floor_penetration * below
-        if stage2:
-            for term in pose_prior.terms(pose):
-                total = total + term
-            if fit_shape:
-                total = total + config.weight_shape * batch * ((pheno_logit - start_logit) ** 2).sum() / 10
-                years = space.age_years(pheno) if (prior is not None and prior.age_months is not None) else None
-                if years is not None:
-                    age_sd = prior.age_sd_years or config.age_prior_sd_years
-                    total = total + batch * config.weight_age_prior * ((years - prior.age_months / 12) / age_sd) ** 2
-                if target is not None:
-                    height = body.height(pheno)[0]
-                    total = total + batch * config.weight_height_prior * ((height - target[0]) / target[1]) ** 2
-                if use_estimate_prior:
-                    height = body.height(pheno)[0]
-                    total = total + batch * config.weight_height_prior * ((height - estimate.height_m) / estimate.height_sd_m) ** 2
-                    years = space.age_years(pheno)
-                    if years is not None:
-                        total = total + batch * config.weight_age_prior * ((years - estimate.age_years) / max(estimate.age_sd_years, 0.05)) ** 2
-        return total / batch
-
-    _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, False), config.stage1_iterations, config)
+    sizes = _SizeSources.of(prior, floor, estimate, config)
+    fit_shape = phenotype is None
+    start = _start_shape(body, space, config, sizes, prior=prior, phenotype=phenotype, start_shape=start_shape, estimate=estimate)
+    state, orient0 = _initial_state(body, space, camera, floor, observed, start, fit_shape, init)
+    problem = FitProblem(
+        body=body, space=space, camera=camera, floor=floor, observed=observed.uv, config=config, pose_prior=pose_prior,
+        fit_shape=fit_shape, start_free=state.shape_free.detach().clone(),
+        sole_offsets=_sole_offsets(body, start) if floor is not None else None, size_priors=sizes.priors(prior, estimate, config),
+    )  # fmt: skip
     estimated_pose = None
-    if estimate is not None and body.name == "anny" and estimate.body_pose.shape[0] == batch:
+    if estimate is not None and body.name == "anny" and estimate.body_pose.shape[0] == observed.batch:
         estimated_pose = (
-            torch.as_tensor(estimate.global_orient, dtype=dtype, device=body.device),
-            torch.as_tensor(estimate.body_pose, dtype=dtype, device=body.device),
+            torch.as_tensor(estimate.global_orient, dtype=body.dtype, device=body.device),
+            torch.as_tensor(estimate.body_pose, dtype=body.dtype, device=body.device),
         )
+    roster_size = prior is not None and (prior.age_months is not None or prior.height_m is not None)
+    problem, weights = _optimise(problem, state, observed, orient0, estimated_pose, rescale_to_floor=fit_shape and not roster_size, progress=progress)
+    return _result(problem, state, observed, weights, sizes, prior, estimate)
+
+
+def _optimise(
+    problem: FitProblem, state: FitState, observed: _Observed, orient0: torch.Tensor,
+    estimated_pose: tuple[torch.Tensor, torch.Tensor] | None, *, rescale_to_floor: bool, progress: Callable[[float], None] | None,
+) -> tuple[FitProblem, torch.Tensor]:
+    """The L-BFGS stages on ``state`` (in place): stage 1 (orientation, translation), its
+    restarts, the floor, stage 2 (everything) and its reweighting rounds.
+
+    Returns the problem as it ends (the floor may restart the shape, and with it the shape
+    prior's centre and the soles' rest heights) and the data weights of the last round.
+    """
+    config, floor = problem.config, problem.floor
+    orient, transl = state.orient, state.transl
+    # Progress by L-BFGS steps planned, the fit's cost: a window of hundreds of frames takes
+    # minutes, and its stages are the only points in it where one can be reported.
+    restarts = len(config.start_poses) + (estimated_pose is not None)
+    floor_steps = max(1, config.stage1_iterations // 2) if floor is not None else 0
+    rounds = config.reweight_rounds if config.stage2_iterations > 0 else 0
+    planned = config.stage1_iterations * (1 + restarts) + floor_steps + config.stage2_iterations + rounds * config.reweight_iterations
+    steps_done = 0
+
+    def advance(steps: int) -> None:
+        nonlocal steps_done
+        steps_done += steps
+        if progress is not None:
+            progress(min(1.0, steps_done / planned) if planned else 1.0)
+
+    stage1 = problem
+    _lbfgs([orient, transl], lambda: stage1.cost(state, observed.stage1_weight, False, False), config.stage1_iterations, config)
+    advance(config.stage1_iterations)
     if config.start_poses or estimated_pose is not None:
-        _try_start_poses(body, space.to_shape(pheno_logit.detach()), orient, transl, pose, orient0, kp, conf, stage1_conf, camera, config, estimated_pose)
+        _try_start_poses(problem, state, orient0, observed, estimated_pose)
+    # Counted when no frame needed a restart too: the plan, not the time, sets the share.
+    advance(config.stage1_iterations * restarts)
     if floor is not None:
-        if fit_shape and (prior is None or (prior.age_months is None and prior.height_m is None)):
-            # No roster: the floor says how far the feet are, hence how much larger or smaller
-            # the body must be than the start shape. Restart the shape at that size (anny: its
-            # age-stature curve; SMPL-A: alpha), scaling the translations so the image stays.
-            with torch.no_grad():
-                current = space.to_shape(pheno_logit.detach())
-            factor = _floor_scale(body, orient.detach(), transl.detach(), pose.detach(), current, kp, conf, camera, floor)
-            if factor is not None:
-                with torch.no_grad():
-                    pheno_logit.copy_(space.to_free(space.resized(body, space.to_shape(pheno_logit), factor)))
-                    start_logit.copy_(pheno_logit)
-                    transl.mul_(factor)
-                sole_offsets = _sole_offsets(body, space.to_shape(pheno_logit.detach()))
+        if rescale_to_floor:
+            problem = _rescale_to_floor(problem, state, observed)
         # The floor enters once the 2D layout has set the orientation: pulling the feet down
         # onto it from a wrong start orientation would lock that orientation in.
-        _lbfgs([orient, transl], lambda: loss_fn(stage1_conf, False, True), max(1, config.stage1_iterations // 2), config)
-    params = [orient, transl, pose] + ([pheno_logit] if fit_shape else [])
-    if config.optimise_camera_scale and floor is None:
-        params.append(log_focal)
-    _lbfgs(params, lambda: loss_fn(conf, True, floor is not None), config.stage2_iterations, config)
+        on_floor = problem
+        _lbfgs([orient, transl], lambda: on_floor.cost(state, observed.stage1_weight, False, True), max(1, config.stage1_iterations // 2), config)
+        advance(floor_steps)
+    final = problem
+    params = [orient, transl, state.pose] + ([state.shape_free] if final.fit_shape else [])
+    if final.scales_camera:
+        params.append(state.log_focal)
+    _lbfgs(params, lambda: final.cost(state, observed.weight, True, floor is not None), config.stage2_iterations, config)
+    advance(config.stage2_iterations)
+    weights = observed.weight
+    for _ in range(rounds):
+        # Iteratively reweighted: a point the fitted body cannot reach (a wrist on the person
+        # beside, a limb the temporal test could not judge) loses its pull on the next round.
+        with torch.no_grad():
+            uv = final.project(final.keypoints(state)[1], final.focal_scale(state, True))
+            weights = observed.weight * residual_weights(uv, observed.uv, observed.size_px, config.reweight_scale)
+        round_weights = weights
+        _lbfgs(params, lambda: final.cost(state, round_weights, True, floor is not None), config.reweight_iterations, config)
+        advance(config.reweight_iterations)
+    return final, weights
 
+
+def _rescale_to_floor(problem: FitProblem, state: FitState, observed: _Observed) -> FitProblem:
+    """No roster: the floor says how far the feet are, hence how much larger or smaller the body
+    must be than the start shape. Restart the shape at that size (anny: its age-stature curve;
+    SMPL-A: alpha), scaling the translations so the image stays, and centre the shape prior there."""
+    body, space = problem.body, problem.space
+    factor = _floor_scale(problem, state, observed)
+    if factor is None:
+        return problem
     with torch.no_grad():
-        objective = float(loss_fn(conf, True, floor is not None))
-        pheno = space.to_shape(pheno_logit)
-        joints = body(pheno, orient, transl, pose)["keypoints"]
-        focal_scale = float(torch.exp(log_focal)) if (config.optimise_camera_scale and floor is None) else 1.0
-        error = weighted_error_px(project(joints, camera.fx * focal_scale, camera.fy * focal_scale, camera.cx, camera.cy), kp, conf)
+        state.shape_free.copy_(space.to_free(space.resized(body, space.to_shape(state.shape_free), factor)))
+        start_free = state.shape_free.detach().clone()
+        state.transl.mul_(factor)
+    return replace(problem, start_free=start_free, sole_offsets=_sole_offsets(body, space.to_shape(state.shape_free.detach())))
+
+
+def _result(
+    problem: FitProblem, state: FitState, observed: _Observed, weights: torch.Tensor, sizes: _SizeSources,
+    prior: SubjectPrior | None, estimate: "SizeAgeEstimate | None",
+) -> TrackFitResult:
+    """The fitted track, with its height's SD from every cue that fixed it."""
+    body, space, config, floor, camera = problem.body, problem.space, problem.config, problem.floor, problem.camera
+    with torch.no_grad():
+        objective = float(problem.cost(state, weights, True, floor is not None))
+        pheno, joints = problem.keypoints(state)
+        focal_scale = float(problem.focal_scale(state, True))
+        error = weighted_error_px(problem.project(joints, focal_scale), observed.detected_uv, observed.detected_weight)
         height = float(body.height(pheno)[0])
         years = space.age_years(pheno.double())
         age_years = float(years) if years is not None else None
+    cues: list[ScaleCue] = []
     sds = []
-    if target is not None:
-        sds.append(target[1])
+    if sizes.target is not None:
+        cues.append(sizes.target[2])
+        sds.append(sizes.target[1])
     if floor is not None:
-        sds.append(_floor_height_sd(joints, kp, conf, camera, floor, height))
+        cues.append(ScaleCue.CAMERA_FLOOR)
+        sds.append(_floor_height_sd(joints, observed.uv, observed.weight, camera, floor, height))
     if not cues:
         cues.append(ScaleCue.KEYPOINTS)
         # Reprojection cannot tell size from distance: the estimate's own SD, or the fixed one.
-        sds.append(estimate.height_sd_m if use_estimate_prior else config.keypoints_only_height_rel_sd * height)
+        sds.append(estimate.height_sd_m if (sizes.estimate_prior and estimate is not None) else config.keypoints_only_height_rel_sd * height)
     age_sd = None
     if age_years is not None:
         if prior is not None and prior.age_months is not None:
             age_sd = prior.age_sd_years or config.age_prior_sd_years
-        elif estimated_shape:
+        elif sizes.estimated_shape and estimate is not None:
             age_sd = estimate.age_sd_years
     return TrackFitResult(
         phenotype=pheno[0].detach().double().cpu().numpy(),
@@ -529,24 +626,25 @@ def fit_track(
         height_sd_m=combine_sd(*sds),
         cues=cues,
         age_years=age_years,
-        global_orient=orient.detach().double().cpu().numpy(),
-        transl=transl.detach().double().cpu().numpy(),
-        body_pose=pose.detach().double().cpu().numpy(),
+        global_orient=state.orient.detach().double().cpu().numpy(),
+        transl=state.transl.detach().double().cpu().numpy(),
+        body_pose=state.pose.detach().double().cpu().numpy(),
         joints3d=joints.double().cpu().numpy(),
         error_px=error.double().cpu().numpy(),
         focal_scale=focal_scale,
-        frames=np.arange(batch),
+        frames=np.arange(observed.batch),
         age_sd_years=age_sd,
         objective=objective,
+        joints_observed=(weights > 0).cpu().numpy(),
     )
 
 
-def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor, height: float) -> float:
+def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor: Floor, height: float) -> float:
     """Height SD from the floor cue: the spread over frames of the scale that would put each
     frame's observed sole exactly on the floor, the calibration's own error, and the fit's
     (``_FLOOR_MODEL_REL_SD``)."""
     ratios = _floor_depth_ratios(
-        joints.double().cpu().numpy(), kp, camera, floor, lambda i: [k for k in _SOLE_POINTS if conf[i, k] > 0]
+        joints.double().cpu().numpy(), kp, camera, floor, lambda i: [k for k in SOLE_POINTS if conf[i, k] > 0]
     )
     if len(ratios) < 2:
         return 0.05 * height
@@ -561,8 +659,9 @@ def fit_sequence(
     config: FitConfig,
     *,
     prior: SubjectPrior | None = None,
-    floor: tuple[np.ndarray, float] | None = None,
+    floor: Floor | tuple[np.ndarray, float] | None = None,
     estimate: "SizeAgeEstimate | None" = None,
+    progress: Callable[[int], None] | None = None,
 ) -> Iterator[TrackFitResult]:
     """Fit a whole track, in windows when it is longer than ``window_frames``.
 
@@ -571,19 +670,39 @@ def fit_sequence(
     fitted first, on ``shape_frames`` frames spread over the track, and kept for every window.
     Without a scale cue the shape starts where :func:`choose_start` says. ``estimate`` is the
     keypoint estimator's reading of the whole track (its per-frame arrays index ``keypoints``).
+    ``progress`` is called with frames newly done: during a window, its share of them as its
+    L-BFGS stages finish; the counts sum to ``len(keypoints)`` once the last piece is yielded.
     """
     total = len(keypoints)
     window = config.window_frames
+    reported = 0
+
+    def report(done: int) -> None:
+        """Frames ``[0, done)`` of the track are done (never counted twice, never past ``total``)."""
+        nonlocal reported
+        done = min(done, total)
+        if progress is not None and done > reported:
+            progress(done - reported)
+        reported = max(reported, done)
+
     pose_prior = build_pose_prior(config, body)
-    start = choose_start(body, camera, keypoints, config, prior=prior, floor=floor, estimate=estimate, pose_prior=pose_prior)
+    # Screened once over the whole track: the shape's and the age starts' frames are spread over
+    # it, and a window's first frames have their neighbours in the window before.
+    screened = _screen(keypoints, camera, config)
+    start = choose_start(body, camera, keypoints, config, prior=prior, floor=floor, estimate=estimate, pose_prior=pose_prior, screened=screened)
     if window == 0 or total <= window:
-        yield fit_track(body, camera, keypoints, config, prior=prior, floor=floor, pose_prior=pose_prior, estimate=estimate, start_shape=start)
+        whole = fit_track(
+            body, camera, keypoints, config, prior=prior, floor=floor, pose_prior=pose_prior, estimate=estimate, start_shape=start, screened=screened,
+            progress=lambda share: report(int(share * total)),
+        )  # fmt: skip
+        report(total)
+        yield whole
         return
     overlap = min(config.window_overlap, window // 2)
     pick = np.unique(np.linspace(0, total - 1, min(config.shape_frames, total)).round().astype(int))
     shape = fit_track(
         body, camera, keypoints[pick], config, prior=prior, floor=floor, pose_prior=pose_prior,
-        estimate=estimate.take(pick) if estimate is not None else None, start_shape=start,
+        estimate=estimate.take(pick) if estimate is not None else None, start_shape=start, screened=screened.take(pick),
     )  # fmt: skip
     phenotype = shape.phenotype
     step = window - overlap
@@ -602,17 +721,20 @@ def fit_sequence(
                 "transl": _pad(pending.transl, length),
                 "body_pose": _pad(pending.body_pose, length),
             }
+        last = stop >= total
+        # This window makes final the frames up to its own last `overlap` (all, when it is the last).
+        keep = stop - start if last else stop - start - overlap
         piece = fit_track(
             body, camera, chunk, config, prior=prior, floor=floor, phenotype=phenotype, init=init, pose_prior=pose_prior,
-            estimate=estimate.take(slice(start, stop)) if estimate is not None else None,
+            estimate=estimate.take(slice(start, stop)) if estimate is not None else None, screened=screened.take(slice(start, stop)),
+            progress=lambda share, start=start, keep=keep: report(start + int(share * keep)),
         )  # fmt: skip
         piece = _shift(piece, start)
         piece.height_m, piece.height_sd_m, piece.cues, piece.age_years = shape.height_m, shape.height_sd_m, shape.cues, shape.age_years
         piece.age_sd_years = shape.age_sd_years
         if pending is not None:
             piece = _blend(pending, piece)
-        last = stop >= total
-        keep = len(piece.frames) if last else len(piece.frames) - overlap
+        report(start + keep)
         yield _take(piece, slice(0, keep))
         if last:
             return
@@ -627,9 +749,10 @@ def choose_start(
     config: FitConfig,
     *,
     prior: SubjectPrior | None = None,
-    floor: tuple[np.ndarray, float] | None = None,
+    floor: Floor | tuple[np.ndarray, float] | None = None,
     estimate: "SizeAgeEstimate | None" = None,
     pose_prior: PosePrior | None = None,
+    screened: ScreenedKeypoints | None = None,
 ) -> np.ndarray | None:
     """(K,) the shape a track's fit starts from when no scale cue fixes it, else None.
 
@@ -638,6 +761,8 @@ def choose_start(
     ``age_start_frames`` frames spread over the track; the start whose fit costs least, by robust
     reprojection and priors (the estimate's included), wins. Proportions decide where the
     estimate is unsure: an infant's limbs and head do not fit an adult's shape at any size.
+    ``screened`` is the whole track's screening (:func:`fit_sequence` passes it); else it is
+    done here.
     """
     # Without an estimate the starts would be compared by reprojection alone, which cannot tell
     # size from distance: on the suite it took infants to adult size (136 % against the fixed
@@ -654,15 +779,18 @@ def choose_start(
     total = len(keypoints)
     pick = np.unique(np.linspace(0, total - 1, min(config.age_start_frames, total)).round().astype(int))
     sub = estimate.take(pick) if estimate is not None else None
+    screened = (screened if screened is not None else _screen(keypoints, camera, config)).take(pick)
     # A comparison, not the fit: fewer iterations, and the estimate's pose the only restart.
+    # No reweighting either: each start would weigh the keypoints its own way, and the costs
+    # compare only on the same weights.
     trial_config = config.model_copy(
-        update={"stage1_iterations": min(config.stage1_iterations, 15), "stage2_iterations": min(config.stage2_iterations, 25), "start_poses": ()}
+        update={"stage1_iterations": min(config.stage1_iterations, 15), "stage2_iterations": min(config.stage2_iterations, 25), "start_poses": (), "reweight_rounds": 0}
     )
     costs = []
     for name, shape in starts:
         trial = fit_track(
             body, camera, keypoints[pick], trial_config, prior=prior, pose_prior=pose_prior, estimate=sub,
-            start_shape=shape[0].detach().cpu().numpy(),
+            start_shape=shape[0].detach().cpu().numpy(), screened=screened,
         )  # fmt: skip
         costs.append(trial.objective)
         logger.debug("shape start %s: cost %.4g, height %.2f m", name, trial.objective, trial.height_m)
@@ -688,6 +816,7 @@ def _take(piece: TrackFitResult, index: slice) -> TrackFitResult:
         age_years=piece.age_years, global_orient=piece.global_orient[index], transl=piece.transl[index],
         body_pose=piece.body_pose[index], joints3d=piece.joints3d[index], error_px=piece.error_px[index],
         focal_scale=piece.focal_scale, frames=piece.frames[index], age_sd_years=piece.age_sd_years, objective=piece.objective,
+        joints_observed=piece.joints_observed[index] if piece.joints_observed is not None else None,
     )
 
 
@@ -704,4 +833,9 @@ def _blend(previous: TrackFitResult, current: TrackFitResult) -> TrackFitResult:
         merged = getattr(out, name).copy()
         merged[:n] = mixed
         setattr(out, name, merged)
+    if previous.joints_observed is not None and out.joints_observed is not None:
+        # A blended frame leans on both fits: a point either of them used was observed.
+        observed = out.joints_observed.copy()
+        observed[:n] |= previous.joints_observed
+        out.joints_observed = observed
     return out

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from anonymizer.body.interface import BodyModel, load_body_model
+from anonymizer.body.interface import BodyModel
+from anonymizer.body.registry import load_body_model
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.priors import L2LimitsPrior, PosePrior, VPoserPrior
 
@@ -36,7 +37,8 @@ def build_pose_prior(config: FitConfig, body: BodyModel) -> PosePrior:
 
         assert config.vposer_path is not None  # FitConfig's validator requires it
         vposer = load_vposer(config.vposer_path, device=str(body.device), dtype=body.dtype)
-        return VPoserPrior(vposer, body.pose_bones, config.pose_weight, config.weight_joint_limits)
+        return VPoserPrior(vposer, body.pose_bones, weight_pose=config.weight_pose, weight_limits=config.weight_joint_limits)
     return L2LimitsPrior(
-        body.pose_bones, config.pose_weight, config.weight_joint_limits, config.pose_prior_modes, config.pose_prior_scale_rad
-    )
+        body.pose_bones, weight_pose=config.weight_pose, weight_limits=config.weight_joint_limits,
+        modes=config.pose_prior_modes, scale_rad=config.pose_prior_scale_rad,
+    )  # fmt: skip

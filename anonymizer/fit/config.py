@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from anonymizer.core.errors import ConfigError, ModelFileError
 from anonymizer.core.hashing import sha256_file
+
+
+PosePriorName = Literal["l2_limits", "vposer"]
+
+# The pose prior's weight where a config gives none (weight_pose's default, so a dump and a stage
+# key hold the weight the fit uses, not a None that means it): vposer's is the paper's weight on VPoser's
+# latent; the L2 prior on rotations needs a stronger one to settle what 2D keypoints leave open
+# in depth, which its nearest-centre mixture makes safe for seated, crawling and arms-raised
+# poses, and its robust scale for poses between them (benchmarks/fit_accuracy.py).
+POSE_WEIGHT_DEFAULTS: dict[str, float] = {"l2_limits": 0.5, "vposer": 0.04}
+# Fields whose default follows another field's value.
+_FOLLOWING_DEFAULTS = ("weight_pose", "weight_smooth_stage2")
 
 
 class FitConfig(BaseModel):
@@ -34,7 +46,7 @@ class FitConfig(BaseModel):
     )
     model_path: Path | None = Field(None, exclude=True, description="smpl-a: SMPL-format .pkl or .npz (user-supplied)")
     kid_template_path: Path | None = Field(None, exclude=True, description="smpl-a: AGORA kid template .npy (user-supplied)")
-    pose_prior: Literal["l2_limits", "vposer"] = Field(
+    pose_prior: PosePriorName = Field(
         "l2_limits", description="l2_limits: free L2 + joint limits; vposer: VPoser encoder mean (smpl-a only) + joint limits"
     )
     vposer_path: Path | None = Field(None, exclude=True, description="vposer: VPoser v2 checkpoint (.ckpt or state-dict .pt)")
@@ -53,11 +65,12 @@ class FitConfig(BaseModel):
     robust_sigma_px: float = Field(100.0, gt=0, description="robust-loss scale in pixels")
     bisquare_c: float = Field(4.6851, gt=0, description="Tukey bisquare tuning constant, in units of the scale")
     weight_data: float = Field(0.001, ge=0)
-    weight_pose: float | None = Field(
-        None,
+    weight_pose: float = Field(
+        default_factory=lambda fields: POSE_WEIGHT_DEFAULTS[fields["pose_prior"]],
         ge=0,
         description="pose prior: L2 on per-bone rotations towards the nearest centre (l2_limits) or squared VPoser latent "
-        "mean (vposer); default 0.5 for l2_limits, the paper's 0.04 for vposer (see pose_weight)",
+        "mean (vposer); not given: the pose prior's own weight, "
+        + ", ".join(f"{weight:g} for {prior}" for prior, weight in POSE_WEIGHT_DEFAULTS.items()),
     )
     pose_prior_modes: tuple[Literal["seated", "all_fours", "arms_raised"], ...] = Field(
         ("seated", "all_fours", "arms_raised"),
@@ -78,7 +91,9 @@ class FitConfig(BaseModel):
         description="smoothness penalises joint displacement between frames (velocity, the paper's), the same about "
         "the joints' centroid so the body may travel (relative_velocity), or the change of displacement (acceleration)",
     )
-    weight_smooth_stage2: float | None = Field(None, ge=0, description="stage 2's smoothness weight when it differs")
+    weight_smooth_stage2: float = Field(
+        default_factory=lambda fields: fields["weight_smooth"], ge=0, description="stage 2's smoothness weight; not given: weight_smooth"
+    )
     optimise_camera_scale: bool = Field(False, description="stage 2 also scales the focal length (the paper's camera scale)")
     init_age_years: float = Field(
         6.0, ge=0, le=90, description="anny: age the phenotype starts from without a roster or estimator (a child)"
@@ -107,6 +122,20 @@ class FitConfig(BaseModel):
     )
     min_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below count as missing")
     min_visible_keypoints: int = Field(6, ge=1, description="frames with fewer usable keypoints are interpolated")
+    # Screening the detector's errors (anonymizer.fit.screening).
+    temporal_outlier_scale: float = Field(
+        0.25, ge=0, description="a keypoint this far (fraction of the person's 2D size) from where its neighbours in time "
+        "put it gets no weight, less further in (Tukey); 0: no temporal test"
+    )
+    swap_min_gain: float = Field(
+        0.05, ge=0, description="a frame's left and right are exchanged back when, exchanged, they lie at most half as far "
+        "and this much nearer (fraction of the size, per point) to their temporal reference; 0: never"
+    )
+    reweight_rounds: int = Field(2, ge=0, description="rounds of stage 2 refitted with keypoints the body cannot explain down-weighted")
+    reweight_iterations: int = Field(20, ge=1, description="L-BFGS steps of each reweighting round")
+    reweight_scale: float = Field(
+        0.2, gt=0, description="a keypoint this far (fraction of the person's 2D size) from the fitted body's projection gets no weight"
+    )
     # Scale cues (used only when the run provides them).
     weight_age_prior: float = Field(1.0, ge=0, description="roster age prior, per (SD of age)^2")
     age_prior_sd_years: float = Field(0.5, gt=0)
@@ -122,6 +151,14 @@ class FitConfig(BaseModel):
     window_frames: int = Field(600, ge=0, description="fit poses in windows of this many frames (0: whole track at once)")
     window_overlap: int = Field(16, ge=0, description="frames shared by consecutive windows, blended")
     shape_frames: int = Field(48, ge=1, description="frames, spread over the track, that fit the shared shape")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _null_is_not_given(cls, data: Any) -> Any:
+        # Configs (and dumps of them) from before these defaults were resolved wrote them as null.
+        if isinstance(data, dict) and any(data.get(name, 0) is None for name in _FOLLOWING_DEFAULTS):
+            return {k: v for k, v in data.items() if not (k in _FOLLOWING_DEFAULTS and v is None)}
+        return data
 
     @model_validator(mode="after")
     def _files_match_models(self) -> "FitConfig":
@@ -147,16 +184,6 @@ class FitConfig(BaseModel):
             if path is not None and not Path(path).is_file():
                 raise ModelFileError(path, f"({name}) does not exist" if not Path(path).exists() else f"({name}) is not a file")
         return self
-
-    @property
-    def pose_weight(self) -> float:
-        """``weight_pose``, or its default for the prior: 0.04 is the paper's weight on VPoser's
-        latent; the L2 prior on rotations needs a stronger one (0.5) to settle what 2D keypoints
-        leave open in depth, which its nearest-centre mixture makes safe for seated, crawling and
-        arms-raised poses, and its robust scale for poses between them (benchmarks/fit_accuracy.py)."""
-        if self.weight_pose is not None:
-            return self.weight_pose
-        return 0.04 if self.pose_prior == "vposer" else 0.5
 
     @computed_field(description="SHA-256 of each user-supplied model file, by field name (what stage keys see of them)")
     @property

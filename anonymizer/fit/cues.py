@@ -19,9 +19,10 @@ import math
 import tomllib
 from enum import Enum
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
+import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from anonymizer.core.errors import ConfigError, format_validation_error
@@ -33,6 +34,20 @@ class ScaleCue(str, Enum):
     ROSTER_AGE = "roster_age"
     MEASURED_HEIGHT = "measured_height"
     CAMERA_FLOOR = "camera_floor"
+
+
+class Floor(NamedTuple):
+    """The floor in the camera frame: a point ``x`` lies ``normal . x + offset`` metres above it.
+
+    A named tuple, so a plain ``(n, d)`` pair converts with ``Floor(*pair)``.
+    """
+
+    normal: np.ndarray  # (3,) unit, pointing up
+    offset: float
+
+    def heights(self, points: torch.Tensor) -> torch.Tensor:
+        """(...) heights in metres above the floor of (..., 3) camera-frame points."""
+        return points @ torch.as_tensor(self.normal, dtype=points.dtype, device=points.device) + float(self.offset)
 
 
 class SubjectPrior(BaseModel):
@@ -80,8 +95,8 @@ class CalibratedCamera(BaseModel):
     def camera(self, width: int, height: int) -> Camera:
         return Camera(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, width=width, height=height)
 
-    def floor_in_camera(self) -> tuple[np.ndarray, float]:
-        """(n, d) of the floor in the camera frame: a point's height above it is n . x + d."""
+    def floor_in_camera(self) -> Floor:
+        """The floor in the camera frame: a point's height above it is n . x + d."""
         r = np.asarray(self.rotation, dtype=np.float64)
         t = np.asarray(self.translation, dtype=np.float64)
         n_w = np.asarray(self.floor_normal, dtype=np.float64)
@@ -89,7 +104,7 @@ class CalibratedCamera(BaseModel):
         n_w, offset = n_w / scale, self.floor_offset / scale
         n_c = r @ n_w
         # x_w = R^T (x_c - t): n_w . x_w - offset = n_c . x_c - n_c . t - offset
-        return n_c, float(-(n_c @ t) - offset)
+        return Floor(n_c, float(-(n_c @ t) - offset))
 
 
 def load_calibration(path: str | Path) -> CalibratedCamera:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 
@@ -18,19 +20,21 @@ def geman_mcclure(residual_sq: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def reprojection_loss(
-    projected: torch.Tensor, observed: torch.Tensor, confidence: torch.Tensor, sigma: float
+    projected: torch.Tensor, observed: torch.Tensor, confidence: torch.Tensor, penalty: Callable[[torch.Tensor], torch.Tensor]
 ) -> torch.Tensor:
-    """Confidence-weighted robust 2D loss summed over keypoints, per frame.
+    """Confidence-weighted robust 2D loss, summed over frames and keypoints.
 
     Args:
         projected: (B, K, 2) pixels.
         observed: (B, K, 2) pixels.
         confidence: (B, K) weights in [0, 1] (0 for missing keypoints).
+        penalty: robust penalty of (B, K) squared residuals in px^2 (:func:`geman_mcclure`,
+            :func:`bisquare` at the fit's scale).
     Returns:
-        (B,) loss in px^2.
+        scalar loss in px^2.
     """
     residual_sq = ((projected - observed) ** 2).sum(-1)
-    return (confidence * geman_mcclure(residual_sq, sigma)).sum(-1)
+    return (confidence * penalty(residual_sq)).sum()
 
 
 def smoothness(joints: torch.Tensor, order: int = 1) -> torch.Tensor:
@@ -51,7 +55,7 @@ def weighted_error_px(projected: torch.Tensor, observed: torch.Tensor, confidenc
     return torch.where(total > 0, (confidence * dist).sum(-1) / total.clamp(min=1e-9), torch.zeros_like(total))
 
 
-def bisquare(residual_sq: torch.Tensor, sigma: float, c: float = 4.6851) -> torch.Tensor:
+def bisquare(residual_sq: torch.Tensor, sigma: float, c: float) -> torch.Tensor:
     """Tukey's bisquare of squared residuals (px^2) at scale ``sigma`` and tuning constant ``c``.
 
     rho(u) = (c^2 / 6) (1 - (1 - (u/c)^2)^3) for |u| <= c, c^2 / 6 beyond, with u = r / sigma;

@@ -132,7 +132,10 @@ class PosePrior(Protocol):
 
     The fit adds the terms to its loss one after another (their sum is the prior); keeping them
     apart keeps the default fit's arithmetic exactly what it was before priors were pluggable.
+    ``term_names`` names each, in order, for :meth:`FitProblem.terms <anonymizer.fit.problem.FitProblem.terms>`.
     """
+
+    term_names: tuple[str, ...]
 
     def terms(self, body_pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Weighted scalar terms, each summed over frames."""
@@ -154,6 +157,8 @@ class L2LimitsPrior:
     to the keypoints instead of being pulled to the nearest posture. With ``modes=()`` and
     ``scale_rad=0`` it is the plain L2 towards the neutral pose.
     """
+
+    term_names = ("pose_prior", "joint_limits")
 
     def __init__(
         self, bones: Sequence[str], weight_pose: float, weight_limits: float, modes: Sequence[str] = (), scale_rad: float = 0.0
@@ -193,6 +198,8 @@ class VPoserPrior:
     the pose, which suits L-BFGS. SMPL's two hand joints (after the 21 VPoser covers) move no
     keypoint; they keep a plain L2 term so they stay at rest.
     """
+
+    term_names = ("pose_prior", "hand_pose", "joint_limits")
 
     def __init__(self, vposer: "VPoser", bones: Sequence[str], weight_pose: float, weight_limits: float):
         self.vposer = vposer

@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from anonymizer.body.anny_model import PHENOTYPE_LABELS, age_param_to_years, years_to_age_param
+from anonymizer.body.growth import height_for_age
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import ScaleCue, SubjectPrior
-from anonymizer.fit.growth import height_for_age
 
 _PHENO_EPS = 1e-3
 _AGE = PHENOTYPE_LABELS.index("age")

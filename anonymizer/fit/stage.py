@@ -11,7 +11,7 @@ import heapq
 import json
 import logging
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 import torch
@@ -21,24 +21,60 @@ from anonymizer.body.interface import BodyModel
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import StageError
 from anonymizer.core.pseudonym import roster_subject_pseudonym, subject_pseudonym
-from anonymizer.core.records import Camera, FitFrame, FitTrack, Role, TrackedFrame, read_jsonl
+from anonymizer.core.records import Camera, FitFrame, FitTrack, Role, TrackRole, read_jsonl, write_jsonl
+from anonymizer.core.stage import Opener, Stage, StageOutput, Unit
 from anonymizer.fit.aionhmr import TrackFitResult, default_camera, fit_sequence
 from anonymizer.fit.body import build_body
-from anonymizer.fit.cues import CalibratedCamera, SubjectPrior
-from anonymizer.ingest.stage import load_clip
-from anonymizer.track.roles import ClipOverrides, Roster, TrackEvidence, assign_roles
-from anonymizer.track.stage import TRACKS_FILE
+from anonymizer.fit.cues import CalibratedCamera, Floor, SubjectPrior
+from anonymizer.ingest.stage import IngestOutput
+from anonymizer.track.roles import ClipOverrides, Roster, TrackEvidence, assign_roles, merge_tracks
+from anonymizer.track.stage import TrackOutput
 
 logger = logging.getLogger(__name__)
 
 TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"
+FLOOR_FILE = "floor.json"  # the calibrated floor in the camera frame; the package states a world frame from it
 ROLES_FILE = "roles.json"  # read by the release gate (anonymizer.package.gate.ROLES_FILE)
 # A roster adult without an age: anny's proportions stop changing at about 18 and the WHO height
 # reference at 19, so any adult age between serves; the SD lets the keypoints choose within.
 ADULT_PRIOR_YEARS = 35.0
 ADULT_PRIOR_SD_YEARS = 15.0
+
+
+
+class FitOutput(StageOutput):
+    """``camera.json``, ``tracks.json`` (every fitted :class:`FitTrack`), ``frames.jsonl`` (their
+    :class:`FitFrame` records by frame, then track) and ``roles.json`` (a role for every track)."""
+
+    stage = "fit"
+
+    def camera(self) -> Camera:
+        return Camera.model_validate_json((self.folder / CAMERA_FILE).read_text(encoding="utf-8"))
+
+    def tracks(self) -> list[FitTrack]:
+        return [FitTrack.model_validate(t) for t in json.loads((self.folder / TRACKS_JSON).read_text(encoding="utf-8"))["tracks"]]
+
+    def frames(self) -> Iterator[FitFrame]:
+        return read_jsonl(self.folder / FRAMES_FILE, FitFrame)
+
+    @staticmethod
+    def write_camera(folder: Path, camera: Camera) -> None:
+        write_json_atomic(Path(folder) / CAMERA_FILE, camera)
+
+    @staticmethod
+    def write_tracks(folder: Path, tracks: list[FitTrack]) -> None:
+        write_json_atomic(Path(folder) / TRACKS_JSON, {"tracks": [t.model_dump(mode="json") for t in tracks]})
+
+    @staticmethod
+    def write_frames(folder: Path, records: Iterable[FitFrame]) -> None:
+        """Records sorted by frame, then track, as the fit merges them."""
+        write_jsonl(Path(folder) / FRAMES_FILE, records)
+
+    @staticmethod
+    def write_roles(folder: Path, roles: Iterable[TrackRole]) -> None:
+        write_json_atomic(Path(folder) / ROLES_FILE, {"roles": [r.model_dump(mode="json") for r in roles]})
 
 
 class FitCues(BaseModel):
@@ -75,25 +111,40 @@ class FitCues(BaseModel):
         return None
 
 
-def make_fit_cues(
-    camera: Path | None = None, roster: Path | None = None, overrides_dir: Path | None = None
-) -> Callable[[str], FitCues | None]:
+class StewardCues:
     """The per-clip cues of a run from the steward's files: a camera calibration for every
-    clip, the roster, and each clip's ``<overrides_dir>/<clip_id>.toml`` when present. Files are
-    read here, once; only their content travels with the work."""
-    from anonymizer.fit.cues import load_calibration
-    from anonymizer.track.roles import load_clip_overrides, load_roster
+    clip, the roster, and each clip's ``<overrides_dir>/<clip_id>.toml`` when present.
 
-    calibration = load_calibration(camera) if camera is not None else None
-    roster_data = load_roster(roster) if roster is not None else None
+    Called with a clip id. The calibration and roster are read here, once, and only their
+    content travels with the work. The cues come from those files alone, never from what a
+    stage made, so the runner may ask for them before any stage ran
+    (``known_before_stages``): the detector and tracker search harder in a session where the
+    steward confirms a child. A steward's own cue function may read the tracker's output, so
+    the runner asks it at the fit only.
+    """
 
-    def cues_for(clip_id: str) -> FitCues | None:
-        overrides = load_clip_overrides(overrides_dir, clip_id)
-        if calibration is None and roster_data is None and overrides is None:
+    known_before_stages = True
+
+    def __init__(self, camera: Path | None = None, roster: Path | None = None, overrides_dir: Path | None = None):
+        from anonymizer.fit.cues import load_calibration
+        from anonymizer.track.roles import load_roster
+
+        self.calibration = load_calibration(camera) if camera is not None else None
+        self.roster = load_roster(roster) if roster is not None else None
+        self.overrides_dir = overrides_dir
+
+    def __call__(self, clip_id: str) -> FitCues | None:
+        from anonymizer.track.roles import load_clip_overrides
+
+        overrides = load_clip_overrides(self.overrides_dir, clip_id)
+        if self.calibration is None and self.roster is None and overrides is None:
             return None
-        return FitCues(calibration=calibration, roster=roster_data, overrides=overrides)
+        return FitCues(calibration=self.calibration, roster=self.roster, overrides=overrides)
 
-    return cues_for
+
+def make_fit_cues(camera: Path | None = None, roster: Path | None = None, overrides_dir: Path | None = None) -> StewardCues:
+    """The cues of a run from the steward's files (:class:`StewardCues`)."""
+    return StewardCues(camera, roster, overrides_dir)
 
 
 def load_estimator(config):
@@ -123,6 +174,8 @@ def _records(body: BodyModel, track_id: int, known: np.ndarray, pieces: Iterator
     for piece in pieces:
         frames = known[piece.frames]
         values = {"global_orient": piece.global_orient, "transl": piece.transl, "body_pose": piece.body_pose, "error": piece.error_px, "joints": piece.joints3d}
+        if piece.joints_observed is not None:
+            values["joints_observed"] = piece.joints_observed
         if previous is not None:
             frames = np.concatenate([previous["frame"], frames])
             values = {k: np.concatenate([previous[k], v]) for k, v in values.items()}
@@ -138,12 +191,12 @@ def _records(body: BodyModel, track_id: int, known: np.ndarray, pieces: Iterator
         if missing.any():
             with torch.no_grad():
                 pheno = torch.as_tensor(piece.phenotype[None], dtype=body.dtype)
-                posed = body(
+                posed = body.pose(
                     pheno,
                     torch.as_tensor(filled["global_orient"][missing], dtype=body.dtype),
                     torch.as_tensor(filled["transl"][missing], dtype=body.dtype),
                     torch.as_tensor(filled["body_pose"][missing], dtype=body.dtype),
-                )["keypoints"]
+                ).keypoints
             joints[missing] = posed.double().cpu().numpy()
         for i, f in enumerate(span):
             yield FitFrame(
@@ -155,6 +208,9 @@ def _records(body: BodyModel, track_id: int, known: np.ndarray, pieces: Iterator
                 joints3d=[tuple(p) for p in joints[i]],
                 reprojection_error_px=float(filled["error"][i]),
                 observed=bool(observed[i]),
+                # An interpolated frame saw none of its points.
+                joints_observed=(values["joints_observed"][lookup[int(f)]].tolist() if observed[i] else [False] * joints.shape[1])
+                if "joints_observed" in values else None,
             )
         previous = {"frame": frames[-1:], **{k: v[-1:] for k, v in values.items()}}
 
@@ -168,24 +224,32 @@ def _subject_id(spec, cues: FitCues, track_id: int) -> str:
     return subject_pseudonym(spec.secret, spec.clip_id, track_id)
 
 
-def run(spec, folder: Path, progress) -> dict:
+def run(spec: Unit, folder: Path, progress) -> dict:
     config = spec.config
-    clip = load_clip(spec.input_dir("ingest"))
-    cues: FitCues = spec.extras.get("fit_cues") or FitCues()
+    clip = spec.input(IngestOutput).clip()
+    cues = spec.cues if isinstance(spec.cues, FitCues) else FitCues()
     if cues.calibration is not None:
         camera = cues.calibration.camera(clip.width, clip.height)
         floor = cues.calibration.floor_in_camera()
     else:
         camera = default_camera(clip.width, clip.height, config)
         floor = None
-    write_json_atomic(folder / CAMERA_FILE, camera)
+    FitOutput.write_camera(folder, camera)
+    if floor is not None:
+        save_floor(folder, floor)
     # A still image (or a clip shorter than a track's minimum) is fitted frame by frame.
     min_frames = min(spec.pipeline.track.min_track_frames, clip.n_frames)
 
     per_track: dict[int, dict[int, np.ndarray]] = {}
-    for frame in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame):
+    for frame in spec.input(TrackOutput).frames():
         for tracked in frame.persons:
             per_track.setdefault(tracked.track_id, {})[frame.frame] = np.asarray(tracked.person.keypoints)
+    overrides_file = Path(f"override file of clip {spec.clip_id}")
+    tracked = len(per_track)
+    per_track = merge_tracks(per_track, cues.overrides, overrides_file=overrides_file)
+    dropped = cues.overrides.dropped() if cues.overrides else set()
+    # Why each unfitted track was left out, for the run's per-input line.
+    left_out = {"steward_merged": tracked - len(per_track), "steward_dropped": 0, "too_short": 0, "too_few_keypoints": 0}
 
     body = build_body(config)
     estimator = load_estimator(config)
@@ -194,7 +258,14 @@ def run(spec, folder: Path, progress) -> dict:
     part_files: list[Path] = []
     for track_id in sorted(per_track):
         observations = per_track[track_id]
+        # Progress counts every tracked person-frame, fitted or not, so the bar ends at its total.
+        if track_id in dropped:
+            left_out["steward_dropped"] += 1
+            progress(len(observations))
+            continue
         if len(observations) < min_frames:
+            left_out["too_short"] += 1
+            progress(len(observations))
             continue
         usable = {
             f: kp for f, kp in sorted(observations.items())
@@ -202,7 +273,10 @@ def run(spec, folder: Path, progress) -> dict:
         }
         if len(usable) < min_frames:
             logger.info("track %d of clip %s has too few usable frames; not fitted", track_id, spec.clip_id)
+            left_out["too_few_keypoints"] += 1
+            progress(len(observations))
             continue
+        progress(len(observations) - len(usable))
         known = np.array(sorted(usable))
         keypoints = np.stack([usable[f] for f in known])
         part = folder / f".track-{track_id}.jsonl"
@@ -215,13 +289,15 @@ def run(spec, folder: Path, progress) -> dict:
                 track_id, spec.clip_id, estimate.height_m, estimate.height_sd_m, estimate.age_years, estimate.age_sd_years,
             )  # fmt: skip
         try:
-            pieces = fit_sequence(body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor, estimate=estimate)
+            # The fit counts its own frames as its L-BFGS stages finish, so a long window moves the bar.
+            pieces = fit_sequence(
+                body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor, estimate=estimate, progress=progress,
+            )  # fmt: skip
 
             def tracked_pieces():
                 nonlocal last_piece
                 for piece in pieces:
                     last_piece = piece
-                    progress(len(piece.frames))
                     yield piece
 
             with open(part, "w", encoding="utf-8") as handle:
@@ -255,7 +331,7 @@ def run(spec, folder: Path, progress) -> dict:
             )
         )
     _merge_by_frame(part_files, folder / FRAMES_FILE)
-    write_json_atomic(folder / TRACKS_JSON, {"tracks": [t.model_dump(mode="json") for t in tracks]})
+    FitOutput.write_tracks(folder, tracks)
     # Every track of the clip ends in a role, fitted or not; the labels stay in memory.
     fitted = {t.track_id: t for t in tracks}
     evidence = [
@@ -268,10 +344,11 @@ def run(spec, folder: Path, progress) -> dict:
         )
         for track_id in sorted(per_track)
     ]
-    decisions = assign_roles(evidence, spec.pipeline.track.roles, cues.roster, cues.overrides, overrides_file=Path(f"override file of clip {spec.clip_id}"))
-    write_json_atomic(folder / ROLES_FILE, {"roles": [d.role.model_dump(mode="json") for d in decisions]})
+    decisions = assign_roles(evidence, spec.pipeline.track.roles, cues.roster, cues.overrides, overrides_file=overrides_file)
+    FitOutput.write_roles(folder, [d.role for d in decisions])
     return {
         "tracks": len(tracks),
+        "tracks_left_out": {reason: n for reason, n in left_out.items() if n},
         "mean_reprojection_error_px": float(np.mean([t.mean_reprojection_error_px for t in tracks])) if tracks else None,
     }
 
@@ -291,8 +368,34 @@ def _merge_by_frame(parts: list[Path], target: Path) -> None:
         p.unlink()
 
 
+def save_floor(folder: Path, floor: Floor) -> None:
+    """Keep the calibrated floor beside the fit: the package stage states a world frame from it."""
+    write_json_atomic(folder / FLOOR_FILE, {"normal": np.asarray(floor.normal, dtype=np.float64).tolist(), "offset": float(floor.offset)})
+
+
+def load_floor(folder: Path) -> Floor | None:
+    """The calibrated floor of a fit output (camera frame), or None when the clip had no
+    calibrated camera."""
+    path = folder / FLOOR_FILE
+    if not path.exists():
+        return None
+    payload = json.loads(path.read_text(encoding="utf-8"))
+    return Floor(np.asarray(payload["normal"], dtype=np.float64), float(payload["offset"]))
+
+
 def load_fit(folder: Path):
     """(camera, tracks, frame-record iterator) of a fit output."""
-    camera = Camera.model_validate_json((folder / CAMERA_FILE).read_text(encoding="utf-8"))
-    tracks = [FitTrack.model_validate(t) for t in json.loads((folder / TRACKS_JSON).read_text(encoding="utf-8"))["tracks"]]
-    return camera, tracks, read_jsonl(folder / FRAMES_FILE, FitFrame)
+    output = FitOutput(folder)
+    return output.camera(), output.tracks(), output.frames()
+
+
+def _person_frames(inputs: Opener) -> int:
+    return inputs(TrackOutput).person_frames()
+
+
+# Progress counts every tracked person in every frame; the secret keys the subject pseudonyms,
+# and the cues (calibration, roster, overrides) are what the run knows of the clip beyond pixels.
+STAGE = Stage(
+    name="fit", output=FitOutput, reads=(IngestOutput, TrackOutput), needs_secret=True, takes_cues=True,
+    progress_unit="person-frames", progress_total=_person_frames,
+)
