@@ -29,7 +29,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from anonymizer.audit.adapters.base import AdapterError, JpegFrame, encode_jpeg
+from anonymizer.audit.adapters.base import AdapterError, JpegFrame, encode_jpeg, is_stand_in
 from anonymizer.audit.records import ActionPreservation, ActionScores, CallFailure, Interval, Scenario
 
 logger = logging.getLogger(__name__)
@@ -228,6 +228,7 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
     return ActionPreservation(
         describer=f"{describer.name}/{describer.model}",
         judge=f"{judge.name}/{judge.model}",
+        stand_ins=[f"{a.name}/{a.model}" for a in (describer, judge) if is_stand_in(a)],
         clips=len(clips),
         overall=overall_scores,
         per_action={a: _scores(v, config.bootstrap_samples, rng) for a, v in sorted(per_action.items())},

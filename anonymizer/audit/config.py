@@ -8,7 +8,10 @@ groups of :mod:`anonymizer.audit.adapters.registry`.
 from __future__ import annotations
 
 from enum import Enum
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+# The mitigation is applied by the shapes stage, which owns its config; the audit measures it.
+from anonymizer.shapes.config import Mitigation, ReidConfig  # noqa: F401 - [audit.reid], and the audit's view of it
 
 DESCRIBER_PROMPT = (
     "Provide a detailed description of the actions of the human, initial position and the sequence of the "
@@ -90,34 +93,29 @@ class PixelLeakConfig(_Frozen):
     )
 
 
-class Mitigation(str, Enum):
-    NONE = "none"
-    AGE_BAND = "age_band"  # snap shape to its age band's template, round height
-    K_ANONYMOUS = "k_anonymous"  # replace shape by the centroid of a cluster of at least k subjects
+class SwitchableGate(str, Enum):
+    """Gates of the report (and so of the release) a pipeline may switch off, with a reason."""
 
-
-class ReidConfig(_Frozen):
-    """The shape generalisation the release applies against re-identification.
-
-    Not only measured: the run computes every track's released shape from it once, after the
-    fit (:mod:`anonymizer.audit.mitigation`), and the mesh video, every shard, the released
-    height and joints, the card and the manifest hold that shape. The audit's linkage attack
-    "after mitigation" runs on those very shapes. ``none`` releases the fitted shapes.
-    """
-
-    mitigation: Mitigation = Mitigation.AGE_BAND
-    k: int = Field(3, ge=2, description="cluster size of k-anonymous clustering")
-    age_bands_years: tuple[float, ...] = Field(
-        (0.0, 1.0, 3.0, 6.0, 10.0, 14.0, 18.0, 65.0), min_length=2, description="band edges, years"
-    )
-    height_round_cm: float = Field(5.0, gt=0, description="heights are rounded to this step")
+    ACTION_PRESERVATION = "action_preservation"
+    REIDENTIFICATION = "reidentification"
 
 
 class GateConfig(_Frozen):
-    """Thresholds a clip, subject and run must meet."""
+    """Thresholds a clip, subject and run must meet.
+
+    The report and the release gate read these same gates (:func:`anonymizer.audit.report.subject_gates`):
+    a subject is released only when every gate the report shows for it passes. Action
+    preservation and re-identification are measured by ``anonymizer audit`` only, so a plain
+    ``anonymizer run`` releases nobody while they are on; ``switched_off`` turns one off with
+    the reason, which the report and the dataset card then state.
+    """
 
     min_angle_correlation: float = Field(
-        0.0, ge=-1, le=1, description="mean joint-angle correlation per limb a track must reach"
+        0.3,
+        ge=-1,
+        le=1,
+        description="mean over measured limbs of the joint-angle correlation (fit vs mesh video) a track must reach; "
+        "0.3 because a mean near 0 means the mesh video's limbs do not move with the fit's",
     )
     min_normalised_preservation: float = Field(
         0.5, description="action preservation (same child - floor) / (ceiling - floor) a subject and the run must reach"
@@ -125,6 +123,20 @@ class GateConfig(_Frozen):
     max_reid_advantage: float = Field(
         0.25, ge=0, le=1, description="top-1 re-identification may exceed chance by at most this (after mitigation)"
     )
+    switched_off: dict[SwitchableGate, str] = Field(
+        default_factory=dict,
+        description="gates switched off, each with the reason (shown in the report and the dataset card)",
+    )
+
+    @model_validator(mode="after")
+    def _switched_off_needs_a_reason(self) -> GateConfig:
+        blank = [gate.value for gate, reason in self.switched_off.items() if not reason.strip()]
+        if blank:
+            raise ValueError(f"switched_off gates need a reason: {', '.join(blank)}")
+        return self
+
+    def is_on(self, gate: SwitchableGate) -> bool:
+        return gate not in self.switched_off
 
 
 class AuditConfig(_Frozen):
@@ -132,7 +144,13 @@ class AuditConfig(_Frozen):
 
     min_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="keypoints of the original counted in PCK")
     body_keypoints_only: bool = Field(True, description="PCK on the 12 body joints (no face, no feet)")
-    min_pck_010: float = Field(0.7, ge=0, le=1, description="a track passes when PCK@0.1 reaches this")
+    min_pck_010: float = Field(
+        0.7,
+        ge=0,
+        le=1,
+        description="a track passes when its mesh-video agreement reaches this: PCK@0.1 of keypoints re-detected on "
+        "the mesh video against the detections the fit was fitted to (agreement of the render with the fit, not accuracy)",
+    )
     pixel_leak: PixelLeakConfig = PixelLeakConfig()
     action: ActionConfig = ActionConfig()
     reid: ReidConfig = ReidConfig()

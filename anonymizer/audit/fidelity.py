@@ -1,4 +1,5 @@
-"""Kinematic fidelity: keypoints re-detected on the mesh video against the original's."""
+"""Mesh-video agreement with the fit: keypoints re-detected on the mesh video against the
+detections the fit was fitted to. It shows that the render shows the fit; it is not accuracy."""
 
 from __future__ import annotations
 

@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from anonymizer.audit.records import RunReport, Scenario
+from anonymizer.audit.report import ACTION_GATE
 
 logger = logging.getLogger(__name__)
 
@@ -28,59 +29,95 @@ _SCENARIO_LABELS = {
 
 _TEMPLATE = """<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
 <meta http-equiv="Content-Security-Policy" content="default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'">
-<title>Audit report: {{ report.pipeline }}</title>
+<title>{{ 'DRY RUN - ' if report.stand_ins else '' }}Audit report: {{ report.pipeline }}</title>
 <style>
-body { font-family: sans-serif; margin: 2em; color: #222; max-width: 1100px; }
+body { font-family: sans-serif; margin: 2em; color: #222; max-width: 1100px; overflow-wrap: break-word; }
 h1 { margin-bottom: 0.2em; } table { border-collapse: collapse; margin: 0.5em 0 1.5em; }
 td, th { border: 1px solid #ccc; padding: 4px 8px; text-align: left; font-size: 0.9em; }
 .pass { color: #176317; font-weight: bold; } .fail { color: #b00020; font-weight: bold; }
+.off { color: #8a5a00; font-weight: bold; } .nm { color: #666; font-style: italic; }
 .decision { font-size: 1.4em; padding: 0.4em 0.8em; display: inline-block; border: 2px solid; }
+.dryrun { color: #7a4a00; }
+.banner { position: sticky; top: 0; z-index: 10; background: #fff3cd; color: #5c3c00; border: 2px solid #d39e00;
+  padding: 0.5em 0.8em; margin: 0 0 1em; font-weight: bold; }
+.flag { background: #fde7ea; border-left: 4px solid #b00020; padding: 0.3em 0.6em; }
 img.plot { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
-img.thumb { height: 150px; margin-right: 4px; border: 1px solid #ddd; }
+img.thumb { height: 150px; max-width: 100%; object-fit: contain; margin-right: 4px; border: 1px solid #ddd; }
 .note { color: #555; font-size: 0.9em; }
+@media print { .banner { position: fixed; top: 0; left: 0; right: 0; } body { margin-top: 4em; } }
+@media (max-width: 640px) {
+  body { margin: 0.6em; } td, p, li { overflow-wrap: anywhere; }
+  table.stack, table.stack tbody, table.stack tr, table.stack td { display: block; width: auto; }
+  table.stack tr:first-child { display: none; }
+  table.stack tr { border: 1px solid #ccc; margin-bottom: 0.6em; }
+  table.stack td { border: none; border-bottom: 1px solid #eee; }
+  table.stack td::before { content: attr(data-label) ": "; font-weight: bold; color: #555; }
+  table.wide { display: block; overflow-x: auto; }
+}
 </style></head>
 <body data-images-expected="{{ images_expected }}">
+{% if report.stand_ins %}<div class="banner" id="dry-run">DRY RUN: {{ report.stand_ins | join(', ') }} stood in for a model.
+Their scores measure nothing; this report cannot pass and releases nobody on them.</div>{% endif %}
 <h1>Audit report</h1>
 <p class="note">Pipeline {{ report.pipeline }} &middot; report {{ report.report_version }} &middot; scope {{ report.scope.value }}.
 Subjects appear under pseudonymous ids; no source frame, name or path is in this file.</p>
-<p><span class="decision {{ 'pass' if report.passed else 'fail' }}">{{ decision }}</span></p>
+<p><span class="decision {{ decision_class }}">{{ report.decision }}</span>
+<span class="note">{{ released | length }} of {{ report.release | length }} fitted subject(s) released.</span></p>
+{% for f in report.flags %}<p class="flag">Flagged: {{ f }}</p>{% endfor %}
 {% if report.missing %}<h2>Missing measurements</h2><ul>{% for m in report.missing %}<li class="fail">{{ m }}</li>{% endfor %}</ul>{% endif %}
+{% if report.switched_off %}<h2>Gates switched off</h2>
+<p class="note">The pipeline switched these gates off; neither this report nor the release checks them.</p>
+<ul>{% for g in report.switched_off %}<li><span class="off">{{ g.gate | replace('_', ' ') }}</span>: {{ g.reason }}</li>{% endfor %}</ul>{% endif %}
+
+<h2>Release</h2>
+<p class="note">The release holds exactly the subjects marked released here: the release gate reads these gates.</p>
+{% if report.release %}<table class="stack" id="release"><tr><th>subject</th><th>clip</th><th>released</th><th>decided by</th></tr>
+{% for e in report.release %}<tr><td data-label="subject">{{ e.subject_id }}</td><td data-label="clip">{{ e.clip_id }}</td>
+<td data-label="released" class="{{ 'pass' if e.released else 'fail' }}">{{ 'released' if e.released else 'not released' }}</td>
+<td data-label="decided by">{% if e.released %}every gate passed{% if e.waived %} (waived: {{ e.waived | join(', ') }}){% endif %}{% else %}{{ e.decided_by | join('; ') }}{% endif %}</td></tr>{% endfor %}
+</table>{% else %}<p class="fail">Nobody is released: no fitted subject reached the release gate.</p>{% endif %}
 
 <h2>Run gates</h2>
-<table><tr><th>gate</th><th>value</th><th>threshold</th><th>result</th></tr>
-{% for g in report.gates %}<tr><td>{{ g.name }}</td><td>{{ fmt(g.value) }}</td><td>{{ g.comparison }} {{ fmt(g.threshold) }}</td>
-<td class="{{ 'pass' if g.passed else 'fail' }}">{{ 'pass' if g.passed else 'FAIL' }}</td></tr>{% endfor %}
+<table class="stack"><tr><th>gate</th><th>value</th><th>threshold</th><th>result</th></tr>
+{% for g in report.gates %}<tr><td data-label="gate">{{ g.name }}</td><td data-label="value">{{ fmt(g.value) }}</td><td data-label="threshold">{{ g.comparison }} {{ fmt(g.threshold) }}</td>
+<td data-label="result" class="{{ 'pass' if g.passed else 'fail' }}">{{ 'pass' if g.passed else 'FAIL' }}</td></tr>{% endfor %}
 </table>
 
 {% if report.subjects %}<h2>Subjects</h2>
-<table><tr><th>subject</th><th>clip</th><th>action</th><th>failed gates</th><th>result</th></tr>
-{% for s in report.subjects %}<tr><td>{{ s.subject_id }}</td><td>{{ s.clip_id }}</td><td>{{ s.action or '' }}</td>
-<td>{{ s.gates | rejectattr('passed') | map(attribute='name') | join('; ') }}</td>
-<td class="{{ 'pass' if s.passed else 'fail' }}">{{ 'pass' if s.passed else 'FAIL' }}</td></tr>{% endfor %}
+<table class="stack" id="subjects"><tr><th>subject</th><th>clip</th><th>action</th><th>failed gates</th><th>result</th></tr>
+{% for s in report.subjects %}<tr><td data-label="subject">{{ s.subject_id }}</td><td data-label="clip">{{ s.clip_id }}</td><td data-label="action">{{ s.action or '' }}</td>
+<td data-label="failed gates">{{ s.gates | rejectattr('passed') | map(attribute='name') | join('; ') }}</td>
+<td data-label="result" class="{{ 'pass' if s.passed else 'fail' }}">{{ 'pass' if s.passed else 'FAIL' }}</td></tr>{% endfor %}
 </table>{% endif %}
 
 <h2>Does the mesh-only release still show what each child did?</h2>
 {% if action %}<p class="note">Describer {{ action.describer }}, judge {{ action.judge }}, {{ action.clips }} clips. Means with bootstrap 95 % intervals.</p>
-<table><tr><th>scenario</th><th>similarity %</th><th>95 % interval</th><th>pairs</th></tr>
-{% for name, iv in scenarios %}<tr><td>{{ name }}</td>{% if iv %}<td>{{ '%.1f' % iv.mean }}</td><td>{{ '%.1f' % iv.low }} - {{ '%.1f' % iv.high }}</td><td>{{ iv.n }}</td>{% else %}<td colspan="3" class="fail">no scores</td>{% endif %}</tr>{% endfor %}
-<tr><th>normalised preservation</th>{% if action.overall.normalised_preservation %}{% set n = action.overall.normalised_preservation %}<td>{{ '%.3f' % n.mean }}</td><td>{{ '%.3f' % n.low }} - {{ '%.3f' % n.high }}</td><td></td>{% else %}<td colspan="3" class="fail">not measured</td>{% endif %}</tr>
+{% if action.stand_ins %}<p class="dryrun"><b>{{ action.stand_ins | join(', ') }}: stand-ins, not models.</b> The numbers below show the pipeline ran; they measure nothing.</p>{% endif %}
+<table class="stack"><tr><th>scenario</th><th>similarity %</th><th>95 % interval</th><th>pairs</th></tr>
+{% for name, iv in scenarios %}<tr><td data-label="scenario">{{ name }}</td>{% if iv %}<td data-label="similarity %">{{ '%.1f' % iv.mean }}</td><td data-label="95 % interval">{{ '%.1f' % iv.low }} - {{ '%.1f' % iv.high }}</td><td data-label="pairs">{{ iv.n }}</td>{% else %}<td colspan="3" class="fail">not measured</td>{% endif %}</tr>{% endfor %}
+<tr><td data-label="scenario"><b>normalised preservation</b></td>{% if action.overall.normalised_preservation %}{% set n = action.overall.normalised_preservation %}<td data-label="value">{{ '%.3f' % n.mean }}</td><td data-label="95 % interval">{{ '%.3f' % n.low }} - {{ '%.3f' % n.high }}</td><td></td>{% else %}<td colspan="3" class="fail">not measured</td>{% endif %}</tr>
 </table>
 {% if action.failures %}<p class="fail">{{ action.failures | length }} model call(s) failed:</p><ul>{% for f in action.failures %}<li>{{ f.clip_id }}: {{ f.what }}: {{ f.problem }}</li>{% endfor %}</ul>{% endif %}
 {% else %}<p class="fail">Action preservation was not measured in this report.</p>{% endif %}
 {% for p in plots.action %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
-<h2>Kinematic fidelity</h2>
-<p class="note">Keypoints re-detected on the mesh video against the original's: PCK@0.1 per joint group, and the correlation of each limb's joint-angle time series.</p>
-<table><tr><th>clip</th><th>subject</th><th>PCK@0.05</th><th>PCK@0.1</th><th>re-detected</th><th>result</th></tr>
-{% for c in report.clips %}{% for t in c.tracks %}<tr><td>{{ c.clip_id }}</td><td>{{ t.subject_id }}</td><td>{{ '%.2f' % t.pck_005 }}</td><td>{{ '%.2f' % t.pck_010 }}</td><td>{{ '%.0f' % (100 * t.redetected_fraction) }} %</td>
+<h2>Mesh-video agreement with the fit (not accuracy)</h2>
+<p class="note">Keypoints re-detected on the mesh video, compared with the detections the fit was fitted to: PCK@0.1 per joint
+group, and the correlation of each limb's joint-angle time series. This checks that the mesh video shows the fit. It is
+<b>not accuracy</b>: no ground truth is involved, and a fit that is wrong in the same way as the detections agrees fully.
+"not measured" means too few frames or a limb that hardly moved; it is not r = 0.</p>
+<table class="wide"><tr><th>clip</th><th>subject</th><th>agreement PCK@0.05</th><th>agreement PCK@0.1</th><th>mean angle r</th><th>re-detected</th><th>result</th></tr>
+{% for c in report.clips %}{% for t in c.tracks %}<tr><td>{{ c.clip_id }}</td><td>{{ t.subject_id }}</td><td>{{ '%.2f' % t.pck_005 }}</td><td>{{ '%.2f' % t.pck_010 }}</td>
+<td>{% set r = mean_r(t) %}{% if r is none %}<span class="nm">not measured</span>{% else %}{{ '%.2f' % r }}{% endif %}</td><td>{{ '%.0f' % (100 * t.redetected_fraction) }} %</td>
 <td class="{{ 'pass' if t.passed else 'fail' }}">{{ 'pass' if t.passed else 'FAIL' }}</td></tr>{% endfor %}{% endfor %}
 </table>
 {% for p in plots.kinematics %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Could anyone find out who the child is?</h2>
 <h3>Pixels and metadata</h3>
-<table><tr><th>clip</th><th>frames checked</th><th>worst unexplained share</th><th>largest unexplained patch</th><th>worst source similarity</th><th>result</th></tr>
+<table class="wide"><tr><th>clip</th><th>frames checked</th><th>worst unexplained share</th><th>largest unexplained patch</th><th>worst source similarity</th><th>result</th></tr>
 {% for c in report.clips %}{% set l = c.pixel_leak %}<tr><td>{{ c.clip_id }}</td><td>{{ l.frames_checked }}</td><td>{{ '%.4f' % l.worst_unexplained_fraction }}</td><td>{{ l.worst_unexplained_region_px }} px</td><td>{{ fmt(l.worst_source_similarity) }}</td>
 <td class="{{ 'pass' if l.passed else 'fail' }}">{{ 'pass' if l.passed else 'FAIL' }}</td></tr>{% endfor %}
 </table>
@@ -88,7 +125,7 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 <span class="{{ 'pass' if report.privacy.passed else 'fail' }}">{{ 'pass' if report.privacy.passed else 'FAIL' }}</span></p>
 {% if report.privacy.findings %}<ul>{% for f in report.privacy.findings %}<li>{{ f.file }}: {{ f.what }}</li>{% endfor %}</ul>{% endif %}
 <h3>Re-identification (linkage attack across clips)</h3>
-{% if reid %}<table><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
+{% if reid %}<table class="wide"><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
 {% for when, rows in [('none (fitted shapes)', reid.before), (reid.mitigation ~ ' (released shapes)', reid.after)] %}{% for r in rows %}<tr><td>{{ r.features }}</td><td>{{ when }}</td><td>{{ r.probes }}</td><td>{{ fmt(r.top1) }}</td><td>{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
 </table>
 <p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: the released joints lie {{ fmt(reid.kinematic_cost_mpjpe_mm) }} mm from the fitted ones on average; PCK@0.1 of their projections changes by {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
@@ -98,6 +135,7 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 <h2>Mesh videos (thumbnails)</h2>
 <p class="note">Frames of the rendered mesh videos only; never a source frame.</p>
 {% for clip_id, thumbs in thumbnails %}<p>{{ clip_id }}<br>{% for t in thumbs %}<img class="thumb" alt="mesh frame of {{ clip_id }}" src="{{ t }}">{% endfor %}</p>{% endfor %}
+{% if report.stand_ins %}<div class="banner">DRY RUN: {{ report.stand_ins | join(', ') }} stood in for a model. Not a decision.</div>{% endif %}
 <script>
 (function () {
   function count() {
@@ -128,76 +166,113 @@ def _figure(width: float = 8.0, height: float = 3.6):
     return Figure(figsize=(width, height))
 
 
+NOT_MEASURED = "not measured"
+
+
+def _not_measured(ax, x: float, size: int = 8) -> None:
+    """Write "not measured" upright at ``x`` (data) across the axes' height, where a bar would be:
+    an empty slot must not read as a zero."""
+    from matplotlib.transforms import blended_transform_factory
+
+    where = blended_transform_factory(ax.transData, ax.transAxes)
+    ax.text(x, 0.5, NOT_MEASURED, transform=where, rotation=90, ha="center", va="center", fontsize=size, color="#666666")
+
+
 def _interval_bars(ax, labels: Sequence[str], intervals, ylabel: str) -> None:
     x = np.arange(len(labels))
     means = [iv.mean if iv else np.nan for iv in intervals]
     err = np.array([[iv.mean - iv.low, iv.high - iv.mean] if iv else [0, 0] for iv in intervals]).T
     ax.bar(x, means, yerr=err, capsize=4, color="#6c8ebf")
+    for xi, iv in zip(x, intervals):
+        if iv is None:
+            _not_measured(ax, xi)
     ax.set_xticks(x, labels, fontsize=8)
     ax.set_ylabel(ylabel)
     ax.grid(axis="y", alpha=0.3)
 
 
-def action_plots(report: RunReport) -> list[dict]:
+def action_figures(report: RunReport) -> list[tuple[str, object]]:
+    """(alt text, matplotlib Figure) of the action-preservation plots."""
     action = report.action_preservation
     if action is None:
         return []
-    plots = []
+    figures = []
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
     _interval_bars(ax, [_SCENARIO_LABELS[s] for s in Scenario], [action.overall.scenarios.get(s) for s in Scenario], "similarity (%)")
     ax.set_ylim(0, 100)
-    ax.set_title("Description similarity in the four scenarios (95 % intervals)")
-    plots.append({"alt": "action scenarios", "src": _png(fig)})
+    title = "Description similarity in the four scenarios (95 % intervals)"
+    ax.set_title(title + (" - DRY RUN, stand-in adapters" if action.stand_ins else ""))
+    figures.append(("action scenarios", fig))
     if action.per_action:
         fig = _figure()
         ax = fig.add_subplot(1, 1, 1)
         names = list(action.per_action)
         _interval_bars(ax, names, [action.per_action[a].normalised_preservation for a in names], "normalised preservation")
-        ax.axhline(report_gate(report), color="#b00020", linestyle="--", linewidth=1)
-        ax.set_title("Normalised action preservation per action (dashed: gate)")
-        plots.append({"alt": "preservation per action", "src": _png(fig)})
-    return plots
+        threshold = report_gate(report)
+        if threshold is not None:
+            ax.axhline(threshold, color="#b00020", linestyle="--", linewidth=1)
+        ax.set_title("Normalised action preservation per action" + (" (dashed: gate)" if threshold is not None else " (gate switched off)"))
+        figures.append(("preservation per action", fig))
+    return figures
 
 
-def report_gate(report: RunReport) -> float:
-    for gate in report.gates:
-        if gate.name.startswith("normalised action preservation"):
+def report_gate(report: RunReport) -> float | None:
+    """Threshold of the action-preservation gate (None: the gate is switched off)."""
+    for gate in report.gates + [g for s in report.subjects for g in s.gates]:
+        if gate.name.startswith(ACTION_GATE):
             return gate.threshold
-    return 0.5
+    return None
 
 
-def kinematic_plots(report: RunReport) -> list[dict]:
+def kinematic_figures(report: RunReport) -> list[tuple[str, object]]:
+    """(alt text, Figure) of mesh-video agreement per joint group and joint-angle correlation per limb.
+
+    A slot with nothing measured says "not measured"; every measured value also gets a dot, so
+    r = 0 shows as a dot on the zero line, unlike an empty slot."""
     tracks = [(c.clip_id, t) for c in report.clips for t in c.tracks]
     if not tracks:
         return []
-    plots = []
+    figures = []
     for title, attr, ylabel in (
-        ("PCK@0.1 per joint group", "pck_010_by_group", "PCK@0.1"),
-        ("Joint-angle correlation per limb (original vs mesh video)", "angle_correlation", "Pearson r"),
+        ("Mesh-video agreement with the fit, PCK@0.1 per joint group (not accuracy)", "pck_010_by_group", "agreement PCK@0.1"),
+        ("Joint-angle correlation per limb, fit's detections vs mesh video (not accuracy)", "angle_correlation", "Pearson r"),
     ):
         keys = sorted({k for _, t in tracks for k in getattr(t, attr)})
-        if not keys:
-            continue
         fig = _figure(9.0, 3.6)
         ax = fig.add_subplot(1, 1, 1)
+        ax.set_ylim(-1.0 if attr == "angle_correlation" else 0.0, 1.0)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=10)
+        if not keys:
+            ax.text(0.5, 0.5, NOT_MEASURED, transform=ax.transAxes, ha="center", va="center", fontsize=14, color="#666666")
+            ax.set_xticks([])
+            figures.append((title, fig))
+            continue
         width = 0.8 / len(tracks)
         x = np.arange(len(keys))
         for n, (_, track) in enumerate(tracks):
             values = [getattr(track, attr).get(k) for k in keys]
-            ax.bar(x + n * width, [np.nan if v is None else v for v in values], width, label=track.subject_id)
+            slots = x + n * width
+            bars = ax.bar(slots, [np.nan if v is None else v for v in values], width, label=track.subject_id)
+            colour = bars.patches[0].get_facecolor() if bars.patches else "black"
+            measured = [(xi, v) for xi, v in zip(slots, values) if v is not None]
+            if measured:
+                ax.scatter([m[0] for m in measured], [m[1] for m in measured], s=14, color=[colour], edgecolors="black", zorder=3)
+            for xi, v in zip(slots, values):
+                if v is None:
+                    _not_measured(ax, xi, 7)
+        if attr == "angle_correlation":
+            ax.axhline(0.0, color="black", linewidth=0.6)
         ax.set_xticks(x + 0.4 - width / 2, [k.replace("_", "\n") for k in keys], fontsize=8)
-        ax.set_ylim(-1.0 if attr == "angle_correlation" else 0.0, 1.0)
-        ax.set_ylabel(ylabel)
-        ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
         if len(tracks) <= 8:
             ax.legend(fontsize=7, ncol=2)
-        plots.append({"alt": title, "src": _png(fig)})
-    return plots
+        figures.append((title, fig))
+    return figures
 
 
-def reid_plots(report: RunReport) -> list[dict]:
+def reid_figures(report: RunReport) -> list[tuple[str, object]]:
     reid = report.reidentification
     if reid is None or not reid.before:
         return []
@@ -206,15 +281,28 @@ def reid_plots(report: RunReport) -> list[dict]:
     names = [r.features for r in reid.before]
     x = np.arange(len(names))
     after = {r.features: r for r in reid.after}
-    ax.bar(x - 0.2, [r.top1 if r.top1 is not None else np.nan for r in reid.before], 0.4, label="top-1, as released", color="#b85450")
-    ax.bar(x + 0.2, [after[n].top1 if n in after and after[n].top1 is not None else np.nan for n in names], 0.4, label=f"top-1, {reid.mitigation}", color="#6c8ebf")
+    before_top1 = [r.top1 for r in reid.before]
+    after_top1 = [after[n].top1 if n in after else None for n in names]
+    ax.bar(x - 0.2, [np.nan if v is None else v for v in before_top1], 0.4, label="top-1, fitted shapes", color="#b85450")
+    ax.bar(x + 0.2, [np.nan if v is None else v for v in after_top1], 0.4, label=f"top-1, {reid.mitigation} (released)", color="#6c8ebf")
+    for xi, (b, a) in enumerate(zip(before_top1, after_top1)):
+        if b is None:
+            _not_measured(ax, xi - 0.2)
+        if a is None:
+            _not_measured(ax, xi + 0.2)
+        elif b is not None and a > b:
+            ax.annotate("raised", (xi + 0.2, a), xytext=(0, 4), textcoords="offset points", ha="center", fontsize=8, color="#b00020")
     ax.scatter(x, [r.chance if r.chance is not None else np.nan for r in reid.before], color="black", zorder=3, label="chance")
     ax.set_xticks(x, names)
-    ax.set_ylim(0, 1)
+    ax.set_ylim(0, 1.1)
     ax.set_ylabel("share of probes re-identified")
     ax.set_title("Linkage attack across clips")
     ax.legend(fontsize=8)
-    return [{"alt": "re-identification", "src": _png(fig)}]
+    return [("re-identification", fig)]
+
+
+def _pngs(figures) -> list[dict]:
+    return [{"alt": alt, "src": _png(fig)} for alt, fig in figures]
 
 
 def thumbnail_urls(frames: Sequence[np.ndarray], height_px: int = 150) -> list[str]:
@@ -236,18 +324,23 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _mean_r(track) -> float | None:
+    measured = [c for c in track.angle_correlation.values() if c is not None]
+    return float(np.mean(measured)) if measured else None
+
+
 def render_html(report: RunReport, thumbnails: dict[str, list[np.ndarray]]) -> str:
     """The whole report as one HTML document (``thumbnails``: clip id -> mesh-video frames)."""
     import jinja2
 
     env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
     template = env.from_string(_TEMPLATE)
-    plots = {"action": action_plots(report), "kinematics": kinematic_plots(report), "reid": reid_plots(report)}
+    plots = {"action": _pngs(action_figures(report)), "kinematics": _pngs(kinematic_figures(report)), "reid": _pngs(reid_figures(report))}
     thumbs = [(clip_id, thumbnail_urls(frames)) for clip_id, frames in sorted(thumbnails.items())]
     action = report.action_preservation
     scenarios = [(_SCENARIO_LABELS[s].replace("\n", " "), action.overall.scenarios.get(s)) for s in Scenario] if action else []
     images = sum(len(p) for p in plots.values()) + sum(len(t) for _, t in thumbs)
-    decision = "PASS" if report.passed else ("INCOMPLETE" if not report.complete else "FAIL")
+    decision_class = "dryrun" if report.stand_ins else ("pass" if report.passed else "fail")
     return template.render(
         report=report,
         action=action,
@@ -256,6 +349,25 @@ def render_html(report: RunReport, thumbnails: dict[str, list[np.ndarray]]) -> s
         plots=plots,
         thumbnails=thumbs,
         images_expected=images,
-        decision=decision,
+        decision_class=decision_class,
+        released=[e for e in report.release if e.released],
+        mean_r=_mean_r,
         fmt=_fmt,
     )
+
+
+def write_html_report(report: RunReport, thumbnails: dict[str, list[np.ndarray]], path, tokens, secret: bytes) -> None:
+    """Render the report and write it to ``path``, after scanning the page for every source token
+    and the secret (:func:`anonymizer.audit.privacy.scan_bytes`); nothing is written on a finding."""
+    from pathlib import Path
+
+    from anonymizer.audit.privacy import scan_bytes
+    from anonymizer.core.errors import PrivacyError
+    from anonymizer.core.sealing import write_text_sealed
+
+    path = Path(path)
+    html = render_html(report, thumbnails)
+    findings = scan_bytes(path.name, html.encode("utf-8"), list(tokens), secret)
+    if findings:
+        raise PrivacyError("the audit report would hold " + ", ".join(sorted({f.what for f in findings})) + "; nothing was written")
+    write_text_sealed(path, html)

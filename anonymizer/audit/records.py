@@ -10,10 +10,9 @@ from enum import Enum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from anonymizer.audit.config import ReidConfig
+from anonymizer.shapes.records import RELEASED_SHAPES_VERSION, ReleasedShape, ReleasedShapes  # noqa: F401 - part of the report's vocabulary
 
-REPORT_VERSION = "2.0.0"
-RELEASED_SHAPES_VERSION = "1.0.0"
+REPORT_VERSION = "2.1.0"  # 2.1.0: release section, switched-off gates, stand-ins, flags
 
 
 class _Frozen(BaseModel):
@@ -25,14 +24,21 @@ class TrackAudit(_Frozen):
     subject_id: str
     frames_compared: int = Field(description="frames where the original had this track")
     redetected_fraction: float = Field(ge=0, le=1, description="share of those frames where the mesh video's person was found")
-    pck_005: float = Field(ge=0, le=1, description="PCK@0.05 of the larger side of the original 2D box")
-    pck_010: float = Field(ge=0, le=1, description="PCK@0.1 of the larger side of the original 2D box")
+    pck_005: float = Field(
+        ge=0, le=1, description="mesh-video agreement at 0.05 of the box's larger side: keypoints re-detected on the mesh "
+        "video against the detections the fit was fitted to (the render against the fit, not accuracy)"
+    )
+    pck_010: float = Field(
+        ge=0, le=1, description="mesh-video agreement at 0.1 of the box's larger side: keypoints re-detected on the mesh "
+        "video against the detections the fit was fitted to (the render against the fit, not accuracy)"
+    )
     pck_010_by_group: dict[str, float | None] = Field(
-        default_factory=dict, description="PCK@0.1 per joint group (None: the original never saw the group)"
+        default_factory=dict, description="mesh-video agreement at 0.1 per joint group (None: not measured, the original never saw the group)"
     )
     angle_correlation: dict[str, float | None] = Field(
         default_factory=dict,
-        description="Pearson correlation of each limb's joint-angle time series, original vs re-detected (None: too few frames or no motion)",
+        description="Pearson correlation of each limb's joint-angle time series, detections the fit was fitted to vs "
+        "re-detected on the mesh video (None: not measured, too few frames or no motion; never the same as r = 0)",
     )
     passed: bool
 
@@ -106,6 +112,10 @@ class CallFailure(_Frozen):
 class ActionPreservation(_Frozen):
     describer: str = Field(description="adapter/model")
     judge: str = Field(description="adapter/model")
+    stand_ins: list[str] = Field(
+        default_factory=list,
+        description="adapters that are fakes or dry runs (no model): their scores measure nothing and the report cannot pass",
+    )
     clips: int
     overall: ActionScores
     per_action: dict[str, ActionScores]
@@ -132,35 +142,6 @@ class ReidAudit(_Frozen):
     reidentified_subjects: list[str] = Field(description="subjects linked to their other clip by some feature after mitigation")
 
 
-class ReleasedShape(_Frozen):
-    """The shape one fitted track is released with (see :mod:`anonymizer.audit.mitigation`)."""
-
-    clip_id: str = Field(description="pseudonymous clip id")
-    track_id: int = Field(ge=0)
-    subject_id: str = Field(description="pseudonymous subject id")
-    body_model: str
-    generalised: bool = Field(description="False when the fitted shape is released unchanged (mitigation none)")
-    phenotype: dict[str, float] = Field(description="body-model shape parameters of the release")
-    height_m: float = Field(gt=0, description="rest-pose standing height of the released phenotype, metres")
-    height_sd_m: float | None = Field(
-        description="one-SD uncertainty of the fitted height; None when generalised (it would describe the fitted shape)"
-    )
-    age_years: float | None = Field(description="age the released phenotype's age parameter stands for")
-
-
-class ReleasedShapes(_Frozen):
-    """``shapes.json`` of the run-level ``shapes`` output: every fitted track's released shape."""
-
-    shapes_version: str = RELEASED_SHAPES_VERSION
-    mitigation: ReidConfig = Field(description="the generalisation applied")
-    fit_keys: list[str] = Field(description="keys of the fit outputs the shapes were computed from, sorted")
-    shapes: list[ReleasedShape] = Field(description="sorted by clip id, then track id")
-
-    def for_clip(self, clip_id: str) -> dict[int, ReleasedShape]:
-        """Track id -> released shape, of one clip."""
-        return {s.track_id: s for s in self.shapes if s.clip_id == clip_id}
-
-
 class Gate(_Frozen):
     name: str
     value: float | None
@@ -176,6 +157,27 @@ class SubjectAudit(_Frozen):
     action: str | None
     gates: list[Gate]
     passed: bool
+
+
+class SwitchedOff(_Frozen):
+    """A gate the pipeline switched off (``[audit.gates.switched_off]``), with its reason."""
+
+    gate: str
+    reason: str
+
+
+class ReleaseEntry(_Frozen):
+    """Whether one fitted subject is in the release, and what decided it.
+
+    The release holds exactly the subjects whose entry says ``released``: the runner admits no
+    other (:func:`anonymizer.audit.report.release_entries`).
+    """
+
+    subject_id: str
+    clip_id: str
+    released: bool
+    decided_by: list[str] = Field(description="the failed gates or steward checks that kept the subject out (empty: released)")
+    waived: list[str] = Field(default_factory=list, description="steward checks waived with the package's override_reason")
 
 
 class ReportScope(str, Enum):
@@ -198,4 +200,19 @@ class RunReport(_Frozen):
     gates: list[Gate] = Field(default_factory=list, description="run-level gates")
     missing: list[str] = Field(default_factory=list, description="measurements the scope needs that are absent")
     complete: bool = Field(True, description="every measurement of the scope is present")
+    release: list[ReleaseEntry] = Field(default_factory=list, description="every fitted subject: released or not, and why")
+    switched_off: list[SwitchedOff] = Field(default_factory=list, description="gates switched off, with the reasons")
+    stand_ins: list[str] = Field(
+        default_factory=list, description="fake or dry-run adapters behind a measurement: the report can then never pass"
+    )
+    flags: list[str] = Field(default_factory=list, description="findings a reviewer must see (e.g. a mitigation that raised re-identification)")
     passed: bool
+
+    @property
+    def decision(self) -> str:
+        """PASS, FAIL, INCOMPLETE, or DRY RUN when a fake adapter measured something."""
+        if self.stand_ins:
+            return "DRY RUN"
+        if self.passed:
+            return "PASS"
+        return "INCOMPLETE" if not self.complete else "FAIL"

@@ -1,7 +1,8 @@
-"""Audit stage unit: kinematic fidelity and pixel-leak check of one clip's mesh video.
+"""Audit stage unit: mesh-video agreement with the fit and pixel-leak check of one clip's mesh video.
 
-One pass over the mesh video re-detects keypoints on every frame (PCK overall and per joint
-group, joint-angle series per limb) and tests every frame's pixels against the render model and
+One pass over the mesh video re-detects keypoints on every frame and compares them with the
+detections the fit was fitted to (PCK overall and per joint group, joint-angle series per limb):
+the agreement of the render with the fit, not accuracy, for no ground truth is involved. It tests every frame's pixels against the render model and
 against the source frame of the same index. The source is read only when the runner hands it
 over (``spec.source``); its path is never written. Without it the pixel-leak check records that
 frames were not compared, and fails.
@@ -32,18 +33,31 @@ from anonymizer.audit.pixels import PixelLeakCheck
 from anonymizer.audit.records import ClipAudit, TrackAudit
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.errors import AnonymizerError
-from anonymizer.core.records import TrackedFrame, read_jsonl
-from anonymizer.fit.stage import load_fit
-from anonymizer.ingest.stage import load_clip
+from anonymizer.core.stage import Stage, StageOutput, Unit
+from anonymizer.fit.stage import FitOutput
+from anonymizer.ingest.stage import IngestOutput, clip_frames
 from anonymizer.detect.registry import create_detector
-from anonymizer.render.stage import VIDEO_FILE, mesh_colours
+from anonymizer.render.stage import RenderOutput, mesh_colours
 from anonymizer.render.video import read_video_frames
-from anonymizer.track.stage import TRACKS_FILE
+from anonymizer.track.stage import TrackOutput
 
 logger = logging.getLogger(__name__)
 
 AUDIT_FILE = "audit.json"
 _THRESHOLDS = (0.05, 0.1)
+
+
+class AuditOutput(StageOutput):
+    """``audit.json``: the :class:`ClipAudit` of one clip."""
+
+    stage = "audit"
+
+    def audit(self) -> ClipAudit:
+        return ClipAudit.model_validate(json.loads((self.folder / AUDIT_FILE).read_text(encoding="utf-8")))
+
+    @staticmethod
+    def write(folder: Path, audit: ClipAudit) -> None:
+        write_json_atomic(Path(folder) / AUDIT_FILE, audit)
 
 
 def stream_summary(path: Path) -> tuple[int, str]:
@@ -79,14 +93,14 @@ class _TrackTally:
         self.angles_redetected: dict[str, list[float]] = {name: [] for name in LIMB_ANGLES}
 
 
-def run(spec, folder: Path, progress) -> dict:
+def run(spec: Unit, folder: Path, progress) -> dict:
     config = spec.config
     pipeline = spec.pipeline
-    clip = load_clip(spec.input_dir("ingest"))
-    _, tracks, _ = load_fit(spec.input_dir("fit"))
+    clip = spec.input(IngestOutput).clip()
+    tracks = spec.input(FitOutput).tracks()
     fitted = {t.track_id: t for t in tracks}
-    video = spec.input_dir("render") / VIDEO_FILE
-    originals = read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
+    video = spec.input(RenderOutput).video
+    originals = spec.input(TrackOutput).frames()
     tally = {t: _TrackTally() for t in fitted}
     pixels = PixelLeakCheck(background_rgb8(pipeline.render), mesh_colours(pipeline.render), config.pixel_leak)
     sources: Iterator[np.ndarray | None]
@@ -161,9 +175,16 @@ def run(spec, folder: Path, progress) -> dict:
         pixel_leak=leak,
         passed=audio == 0 and leak.passed and all(a.passed for a in audits),
     )
-    write_json_atomic(folder / AUDIT_FILE, result)
+    AuditOutput.write(folder, result)
     return {"passed": result.passed, "tracks": len(audits), "pixel_leak_passed": leak.passed}
 
 
+# The pixel-leak check compares every rendered frame with its source frame: the unit reads the source.
+STAGE = Stage(
+    name="audit", output=AuditOutput, reads=(IngestOutput, TrackOutput, FitOutput, RenderOutput), reads_source=True,
+    progress_total=clip_frames,
+)
+
+
 def load_audit(folder: Path) -> ClipAudit:
-    return ClipAudit.model_validate(json.loads((folder / AUDIT_FILE).read_text(encoding="utf-8")))
+    return AuditOutput(folder).audit()

@@ -1,7 +1,7 @@
 """Render stage unit: the released meshes of one clip as a mesh-only H.264 video.
 
 Frames are drawn from the fitted pose and the *released* shape alone (the run's ``shapes``
-input, see :mod:`anonymizer.audit.mitigation`: the fitted shape under mitigation ``none``, the
+input, see :mod:`anonymizer.shapes`: the fitted shape under mitigation ``none``, the
 generalised one otherwise, with the translation the package stage releases), at the source's
 size, frame rate and camera; no source pixel is ever read here.
 
@@ -18,18 +18,30 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import torch
 
-from anonymizer.audit.mitigation import clip_released_shapes, released_frames
-from anonymizer.audit.records import ReleasedShape
 from anonymizer.body.anny_model import AnnyBody
 from anonymizer.core.records import FitFrame, FitTrack
+from anonymizer.core.stage import Stage, StageOutput, Unit
 from anonymizer.fit.body import build_body
-from anonymizer.fit.stage import load_fit
-from anonymizer.ingest.stage import load_clip
+from anonymizer.fit.stage import FitOutput
+from anonymizer.ingest.stage import IngestOutput, clip_frames
 from anonymizer.render.config import RenderConfig
 from anonymizer.render.offscreen import MeshRenderer
 from anonymizer.render.video import H264Writer
+from anonymizer.shapes.mitigation import released_frames
+from anonymizer.shapes.records import ReleasedShape
+from anonymizer.shapes.stage import ShapesOutput
 
 VIDEO_FILE = "mesh.mp4"
+
+
+class RenderOutput(StageOutput):
+    """``mesh.mp4``: the mesh-only H.264 video of one clip."""
+
+    stage = "render"
+
+    @property
+    def video(self) -> Path:
+        return self.folder / VIDEO_FILE
 
 
 def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.ndarray:
@@ -39,7 +51,9 @@ def posed_vertices(body: AnnyBody, phenotype: dict[str, float], records) -> np.n
     transl = torch.tensor([r.transl for r in records], dtype=body.dtype)
     pose = torch.tensor([r.body_pose for r in records], dtype=body.dtype).reshape(len(records), -1, 3)
     with torch.no_grad():
-        return body(pheno, orient, transl, pose, vertices=True)["vertices"].numpy()
+        verts = body.pose(pheno, orient, transl, pose, vertices=True).vertices
+    assert verts is not None
+    return verts.numpy()
 
 
 def mesh_colours(config) -> list[tuple[float, float, float]]:
@@ -109,10 +123,14 @@ def render_mesh_video(
     return clip.n_frames
 
 
-def run(spec, folder: Path, progress) -> dict:
-    clip = load_clip(spec.input_dir("ingest"))
-    camera, tracks, frames = load_fit(spec.input_dir("fit"))
-    shapes = clip_released_shapes(spec, "render", tracks)
+def run(spec: Unit, folder: Path, progress) -> dict:
+    clip = spec.input(IngestOutput).clip()
+    fit = spec.input(FitOutput)
+    tracks = fit.tracks()
+    shapes = spec.input(ShapesOutput).for_tracks(spec.stage, spec.clip_id, tracks)
     body = build_body(spec.pipeline.fit)
-    n_frames = render_mesh_video(folder / VIDEO_FILE, clip, camera, tracks, frames, shapes, body, spec.config, progress)
+    n_frames = render_mesh_video(RenderOutput(folder).video, clip, fit.camera(), tracks, fit.frames(), shapes, body, spec.config, progress)
     return {"frames": n_frames, "tracks": len(tracks)}
+
+
+STAGE = Stage(name="render", output=RenderOutput, reads=(IngestOutput, FitOutput, ShapesOutput), progress_total=clip_frames)

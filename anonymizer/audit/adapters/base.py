@@ -52,6 +52,13 @@ class Judge(Protocol):
     def judge(self, first: str, second: str, prompt: str) -> Judgement: ...
 
 
+def is_stand_in(adapter) -> bool:
+    """Whether an adapter (or the one a reliable wrapper holds) is a fake or a dry run: it says
+    so with ``stand_in = True``, or its registered name starts with ``fake``."""
+    inner = getattr(adapter, "inner", adapter)
+    return bool(getattr(inner, "stand_in", False)) or str(getattr(inner, "name", "")).startswith("fake")
+
+
 class AdapterError(AnonymizerError):
     """A model call failed for good (bad key, bad request, unusable answer, remote refused)."""
 

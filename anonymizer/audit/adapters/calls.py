@@ -31,6 +31,7 @@ from anonymizer.audit.adapters.base import (
     check_answer_size,
 )
 from anonymizer.core.hashing import sha256_bytes
+from anonymizer.core.sealing import write_bytes_sealed
 
 logger = logging.getLogger(__name__)
 
@@ -192,10 +193,7 @@ class ResponseCache:
             logger.warning("response of %d bytes not cached: the cache keeps at most %d", len(data), self.max_bytes)
             return
         path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        write_bytes_sealed(path, data, unique=True)  # several workers may answer the same call
         with self._lock:
             index = self._load_index()
             if path in index:

@@ -32,9 +32,12 @@ class MotionDescriber:
     """Describes a video's motion from frame differences (a stand-in for a vision-language model)."""
 
     name = "fake-motion"
+    stand_in = True  # no model: a report that used it can never pass (anonymizer.audit.report)
 
     def __init__(self, config=None):
-        self.model = (config.model if config is not None and config.model else "frame-differences-v1")
+        # Never the configured model's name: "fake-motion/Qwen/Qwen2.5-VL-7B-Instruct" passed a
+        # dry run off as a real describer's.
+        self.model = "frame-differences-v1"
 
     def describe(self, frames: Sequence[JpegFrame], prompt: str) -> str:
         images = [decode_jpeg(f).astype(np.float64) for f in frames]
@@ -89,9 +92,10 @@ class OverlapJudge:
     """Similarity of two descriptions as the Jaccard index of their content words, in percent."""
 
     name = "fake-overlap"
+    stand_in = True
 
     def __init__(self, config=None):
-        self.model = (config.model if config is not None and config.model else "jaccard-words-v1")
+        self.model = "jaccard-words-v1"
 
     def judge(self, first: str, second: str, prompt: str) -> Judgement:
         a, b = content_words(first), content_words(second)
@@ -105,6 +109,8 @@ class OverlapJudge:
 class FunctionDescriber:
     """A describer whose answers come from ``fn(frames, prompt)``."""
 
+    stand_in = True  # a test double: its answers measure nothing
+
     def __init__(self, fn: Callable[[Sequence[JpegFrame], str], str], name: str = "function", model: str = "function"):
         self.fn = fn
         self.name = name
@@ -116,6 +122,8 @@ class FunctionDescriber:
 
 class FunctionJudge:
     """A judge whose answers come from ``fn(first, second, prompt)``."""
+
+    stand_in = True
 
     def __init__(self, fn: Callable[[str, str, str], Judgement], name: str = "function", model: str = "function"):
         self.fn = fn

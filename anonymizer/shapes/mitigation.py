@@ -1,13 +1,13 @@
 """The shape the release holds: the re-identification mitigation, applied once per run.
 
-``[audit.reid]`` (:class:`~anonymizer.audit.config.ReidConfig`) names a generalisation of shape
-(:func:`~anonymizer.audit.reid.generalise_shapes`). It is applied here, not only measured:
+``[audit.reid]`` (:class:`~anonymizer.shapes.config.ReidConfig`) names a generalisation of shape
+(:func:`~anonymizer.shapes.generalise.generalise_shapes`). It is applied here, not only measured:
 
-1. After every clip's fit, the runner computes every fitted track's :class:`ReleasedShape` in
-   one call (``k_anonymous`` clusters across all tracks of the run, so one clip's released shape
-   depends on every clip's fit). They are sealed as the run-level ``shapes`` output
-   (``work/shapes/<key>/shapes.json``, a :class:`ReleasedShapes`), whose key hashes the
-   mitigation config and the keys of every fit it was computed from.
+1. After every clip's fit, the shapes stage (:mod:`anonymizer.shapes.stage`) computes every
+   fitted track's :class:`ReleasedShape` in one call (``k_anonymous`` clusters across all tracks
+   of the run, so one clip's released shape depends on every clip's fit). They are sealed as the
+   run-level ``shapes`` output (``work/shapes/<key>/shapes.json``, a :class:`ReleasedShapes`),
+   whose key hashes the mitigation config and the keys of every fit it was computed from.
 2. The render and package units of a clip read that output (``spec.inputs["shapes"]``); their
    keys hash a digest of the clip's own released shapes (:func:`clip_shapes_digest`), so a
    changed mitigation re-renders and re-packages, and a run whose clip's shapes did not change
@@ -38,40 +38,27 @@ fits of that model; a track of a body model without a generalisation fails its c
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from anonymizer.audit.config import Mitigation, ReidConfig
-from anonymizer.audit.records import ReleasedShape, ReleasedShapes
-from anonymizer.audit.reid import generalise_shapes
-from anonymizer.core.artifacts import StageStore, write_json_atomic
-from anonymizer.core.codeversion import code_version
 from anonymizer.core.errors import StageError
-from anonymizer.core.hashing import canonical_json, sha256_bytes, stage_key
+from anonymizer.core.hashing import canonical_json, sha256_bytes
 from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack
+from anonymizer.shapes.config import Mitigation, ReidConfig
+from anonymizer.shapes.generalise import generalise_shapes
+from anonymizer.shapes.records import ReleasedShape, ReleasedShapes
 
 if TYPE_CHECKING:
     from anonymizer.body.interface import BodyModel
     from anonymizer.fit.config import FitConfig
 
-STAGE = "shapes"
-SHAPES_FILE = "shapes.json"
+STAGE = "shapes"  # the stage whose failures this module raises
 GENERALISABLE_BODY_MODELS = frozenset({"anny", "smpl-a"})
 FOOT_KEYPOINTS: tuple[int, ...] = tuple(
     KEYPOINT_NAMES.index(f"{side}_{part}") for side in ("left", "right") for part in ("ankle", "big_toe", "small_toe", "heel")
 )
 _CHUNK = 256  # frames posed at once by released_frames
-
-
-def shapes_code_version() -> str:
-    return code_version(__name__)
-
-
-def shapes_key(config: ReidConfig, fit_keys: Iterable[str]) -> str:
-    """Key of the run's ``shapes`` output: the mitigation config and every fit key, sorted."""
-    return stage_key(STAGE, shapes_code_version(), config, sorted(fit_keys))
 
 
 def check_generalisable(clip_id: str, tracks: Sequence[FitTrack], config: ReidConfig) -> None:
@@ -91,10 +78,6 @@ def height_body(config: "FitConfig") -> "BodyModel":
     """The body model of a run's fit, on the CPU in float64, for solving released heights exactly."""
     import torch
 
-    if config.body_model == "anny":
-        from anonymizer.body.anny_model import AnnyBody
-
-        return AnnyBody(device="cpu", dtype=torch.float64)
     from anonymizer.fit.body import build_body
 
     return build_body(config.model_copy(update={"device": "cpu"}), dtype=torch.float64)
@@ -167,36 +150,10 @@ def compute_released_shapes(
     ]
 
 
-def write_released_shapes(store: StageStore, key: str, shapes: ReleasedShapes) -> None:
-    """Seal ``shapes`` as the ``shapes`` output of ``key`` (written whole or not at all)."""
-    with store.writing(
-        STAGE, key, code_version=shapes_code_version(), unit="run", inputs=list(shapes.fit_keys),
-        config=shapes.mitigation.model_dump(mode="json"),
-    ) as writer:
-        write_json_atomic(writer.folder / SHAPES_FILE, shapes)
-        writer.summary = {"tracks": len(shapes.shapes), "generalised": sum(s.generalised for s in shapes.shapes)}
-
-
-def load_released_shapes(folder: Path) -> ReleasedShapes:
-    return ReleasedShapes.model_validate_json((Path(folder) / SHAPES_FILE).read_text(encoding="utf-8"))
-
-
 def clip_shapes_digest(shapes: ReleasedShapes, clip_id: str) -> str:
     """Digest of what one clip's release depends on: the mitigation and its tracks' shapes."""
     mine = sorted(shapes.for_clip(clip_id).values(), key=lambda s: s.track_id)
     return sha256_bytes(canonical_json({"mitigation": shapes.mitigation, "shapes": mine}))
-
-
-def clip_released_shapes(spec, stage: str, tracks: Sequence[FitTrack]) -> dict[int, ReleasedShape]:
-    """Track id -> released shape of a unit's clip, from its ``shapes`` input; every track must have one."""
-    if "shapes" not in spec.inputs:
-        raise StageError(stage, spec.clip_id, "no released-shapes input: the runner computes it after the fit")
-    shapes = load_released_shapes(spec.input_dir("shapes")).for_clip(spec.clip_id)
-    for track in tracks:
-        shape = shapes.get(track.track_id)
-        if shape is None or shape.subject_id != track.subject_id:
-            raise StageError(stage, spec.clip_id, f"track {track.track_id} has no released shape from this fit")
-    return shapes
 
 
 def released_track(track: FitTrack, shape: ReleasedShape) -> FitTrack:
@@ -239,10 +196,10 @@ def _pose_chunk(body: "BodyModel", shape: ReleasedShape, records: list[FitFrame]
     transl = np.array([r.transl for r in records], dtype=np.float64)  # (n, 3) metres
     fitted = np.array([r.joints3d for r in records], dtype=np.float64)  # (n, K, 3) metres
     with torch.no_grad():
-        at_fit = body(pheno, orient, torch.as_tensor(transl, dtype=body.dtype, device=body.device), pose)["keypoints"]
+        at_fit = body.pose(pheno, orient, torch.as_tensor(transl, dtype=body.dtype, device=body.device), pose).keypoints
         feet = at_fit.double().cpu().numpy()[:, FOOT_KEYPOINTS].mean(axis=1)  # (n, 3)
         moved = transl + fitted[:, FOOT_KEYPOINTS].mean(axis=1) - feet  # (n, 3)
-        joints = body(pheno, orient, torch.as_tensor(moved, dtype=body.dtype, device=body.device), pose)["keypoints"]
+        joints = body.pose(pheno, orient, torch.as_tensor(moved, dtype=body.dtype, device=body.device), pose).keypoints
     joints_np = joints.double().cpu().numpy()  # (n, K, 3) metres
     return [
         r.model_copy(update={"transl": tuple(float(v) for v in moved[i]), "joints3d": [tuple(float(v) for v in p) for p in joints_np[i]]})
