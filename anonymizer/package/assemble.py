@@ -49,26 +49,51 @@ def packaged_sessions(folder: Path, summary: dict) -> list[PackagedSession]:
     return sessions
 
 
-def release_build_key(config, package_keys: dict[str, str]) -> str:
-    """Hash of what a release is made of: code, package config, package outputs, templates."""
+def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None) -> str:
+    """Hash of what a release is made of: code, package config, package outputs, templates, the
+    subjects the report admits and the gates switched off (the card states them)."""
     templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
     return sha256_bytes(canonical_json({
         "code_version": code_version(__name__),  # this module and the package stage it reads
         "config": config.package,
         "packages": sorted(package_keys.items()),
         "templates": templates,
+        "admitted": sorted(admitted) if admitted is not None else None,
+        "switched_off": {g.value: r for g, r in sorted(config.audit.gates.switched_off.items(), key=lambda i: i[0].value)},
     }))[:24]
 
 
+def card_config(config):
+    """The package config the card is written from: with gates switched off, the card's
+    limitations say which and why, ahead of the configured (or template) text."""
+    from anonymizer.package.card import CARD_DEFAULTS
+
+    off = config.audit.gates.switched_off
+    if not off:
+        return config.package
+    card = config.package.card
+    limitations = card.limitations or json.loads((TEMPLATE_DIR / CARD_DEFAULTS).read_text(encoding="utf-8"))["limitations"]
+    named = "; ".join(f"{g.value.replace('_', ' ')}: {r}" for g, r in sorted(off.items(), key=lambda i: i[0].value))
+    note = f"Release gates switched off by the steward, so the released subjects were not checked for them ({named})."
+    return config.package.model_copy(update={"card": card.model_copy(update={"limitations": f"{note} {limitations}"})})
+
+
 def assemble_release(
-    config, store: StageStore, keys: dict[str, dict[str, str]], final: Path, signing_key: Ed25519PrivateKey
+    config,
+    store: StageStore,
+    keys: dict[str, dict[str, str]],
+    final: Path,
+    signing_key: Ed25519PrivateKey,
+    admitted: set[str] | None = None,
 ) -> Path | None:
     """Build ``<final>/<dataset name>/<version>/`` from every clip's package output.
 
     ``final`` is the run's release root (``OUT/release``); ``signing_key`` the steward's
     (:func:`~anonymizer.package.signing.release_signing_key`), which signs the manifest. Returns
     the release folder, or None when no subject passed the gate. A rebuild from the same package outputs, config and
-    templates leaves the release untouched.
+    templates leaves the release untouched. ``admitted``: the subjects the run's report releases
+    (:func:`anonymizer.audit.report.released_subjects`); a packaged session of anyone else is left
+    out. None admits every packaged session.
     """
     sessions: list[PackagedSession] = []
     package_keys = {}
@@ -77,8 +102,9 @@ def assemble_release(
         if manifest is None:
             raise ReleaseError(f"package output of clip {clip_id} is missing or incomplete")
         package_keys[clip_id] = clip_keys["package"]
-        sessions.extend(packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary))
+        packaged = packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary)
+        sessions.extend(s for s in packaged if admitted is None or s.subject_id in admitted)
     return build_release(
-        config.package, sessions, Path(final), build=release_build_key(config, package_keys),
+        card_config(config), sessions, Path(final), build=release_build_key(config, package_keys, admitted),
         signing_key=signing_key, shape_mitigation=config.audit.reid,
     )

@@ -1,10 +1,12 @@
 """The documents of a release filled from the templates in the repository's ``release/`` folder.
 
-- ``README.md``: the dataset card, with Hugging Face front matter (``README.md.tmpl``);
+- ``README.md``: the dataset card (``README.md.tmpl``) under front matter built with
+  ``huggingface_hub``'s ``DatasetCardData``: licence, tags, task categories, the Parquet config and,
+  unless ``gated`` is off, the access form of a gated dataset;
 - ``LICENSE.md``: the data licence and the body model's terms (``LICENSE.md.tmpl``);
-- ``croissant.json``: Croissant 1.0 JSON-LD with the responsible-AI fields (``croissant.json``),
-  its distribution (every Parquet shard with its SHA-256) and record set (the frame columns)
-  added here.
+- ``croissant.json``: Croissant 1.0 JSON-LD built with ``mlcroissant``'s classes from the texts
+  of ``croissant.json`` (with the responsible-AI fields), its distribution (every file of the
+  release with its SHA-256) and record set (the frame columns).
 
 The card also states the data steward's Ed25519 public key and its fingerprint, the key
 ``manifest.sig`` verifies under (:mod:`anonymizer.package.signing`); :func:`card_public_key`
@@ -22,16 +24,17 @@ import json
 import re
 import string
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from anonymizer.audit.config import Mitigation, ReidConfig
 from anonymizer.core.artifacts import FileEntry
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.errors import ReleaseError
+from anonymizer.package.resources import resource_dir
 from anonymizer.package.signing import PUBLIC_KEY_FILE, SIGNATURE_FILE, fingerprint
 
-TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "release"
+TEMPLATE_DIR = resource_dir("release")
 CARD_TEMPLATE = "README.md.tmpl"
 LICENSE_TEMPLATE = "LICENSE.md.tmpl"
 CROISSANT_TEMPLATE = "croissant.json"
@@ -73,6 +76,7 @@ class ReleaseStats:
     override_reason: str | None
     shape_mitigation: ReidConfig | None = None  # what the released shapes underwent; None: not recorded
     public_key: str | None = None  # the steward's raw Ed25519 public key, hex; None: not signed
+    world_sessions: int = 0  # sessions with a gravity-aligned world frame (a calibrated camera and floor)
 
 
 def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
@@ -111,6 +115,28 @@ def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
         f"clusters of at least {mitigation.k} and each holds its cluster's mean {parameters} and the height that "
         f"shape stands. The shape parameters, height, 3D joints, skeletons and mesh videos all show that shape, "
         f"not the fitted one; {kept}"
+    )
+
+
+def world_text(stats: ReleaseStats) -> str:
+    """What the card says of the world frame: which sessions have one, and why the others do not."""
+    convention = (
+        "a gravity-aligned `world` frame: z up (gravity is -z), the floor is z = 0, y the camera's viewing direction "
+        "along the floor, x = y cross z, the origin on the floor under the subject's root at the session's first "
+        "frame (the frame table's `*_world` columns, the `.npz`'s `*_world` arrays, `world_from_camera` in "
+        "`subject.json` and the MCAP's `/tf`)"
+    )
+    absent = (
+        "no gravity-aligned world frame: no calibrated camera and floor were given for them, and none is guessed from the pixels "
+        "(`has_world` is false, the `*_world` columns NaN, `coordinate_frames` is `[\"camera\"]`)"
+    )
+    if stats.world_sessions == 0:
+        return f"Positions are in the source camera's frame only: the sessions have {absent}."
+    if stats.world_sessions == stats.n_sessions:
+        return f"Every session also states its motion in {convention}."
+    return (
+        f"{stats.world_sessions} of {stats.n_sessions} sessions also state their motion in {convention}; "
+        f"the other {stats.n_sessions - stats.world_sessions} have {absent}."
     )
 
 
@@ -171,6 +197,7 @@ def _duration(seconds: float) -> str:
 def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> dict[str, str]:
     texts = _texts(config, template_dir)
     optional = {
+        "npz": "subjects/<subject>/<session>.npz    AMASS-like arrays for np.load: global_orient, body_pose, transl, phenotype and its labels, joints3d, fps, intrinsics",
         "usd": "subjects/<subject>/<session>.usdz   UsdSkel package: skeleton, animation (value clips) and, for anny or with embed_licensed_mesh, the skinned mesh (metres, Y up)",
         "bvh": "subjects/<subject>/<session>.bvh    skeleton animation (metres, Y up)",
         "gltf": "subjects/<subject>/<session>.glb    animated skeleton and, for anny or with embed_licensed_mesh, the skinned mesh (glTF 2.0 binary)",
@@ -184,15 +211,17 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         )
     else:
         gate = "No check was waived."
-    license_extra = ""
-    if config.license == "other":
-        license_extra = "license_name: release-terms\nlicense_link: LICENSE.md"
+    access = (
+        "Access to this dataset is gated: the data steward grants it through the access form of its Hugging Face "
+        "page, for research that does not try to identify anyone."
+        if config.gated else "Access to this dataset is not gated."
+    )
     ages = f"{min(stats.ages):.1f} to {max(stats.ages):.1f} years" if stats.ages else "not estimated"
     return {
         "pretty_name": config.dataset_name,
         "version": config.version,
         "license": config.license,
-        "license_extra": license_extra,
+        "access_text": access,
         "body_model": stats.body_model,
         "size_category": size_category(stats.n_frames),
         "split": config.split,
@@ -212,15 +241,55 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "body_model_licence": licence_text(stats.body_model, template_dir),
         "gate_text": gate,
         "shape_text": shape_text(stats.shape_mitigation, stats.body_model),
+        "world_text": world_text(stats),
         "signature_text": signature_text(stats.public_key),
         **texts,
     }
 
 
+# Hugging Face task categories the data serves (the Hub's list): 2D keypoints and 3D pose per frame.
+TASK_CATEGORIES = ("keypoint-detection", "other")
+GATED_PROMPT = (
+    "This dataset holds the motion of children, anonymized into body-model parameters. Access is granted by the "
+    "data steward for research that does not try to identify any person in it."
+)
+GATED_FIELDS = {
+    "Name": "text",
+    "Affiliation": "text",
+    "Intended use": "text",
+    "I will not attempt to identify any person in this dataset, nor link it with other data to do so": "checkbox",
+    "I will delete my copy when a newer version withdraws a subject": "checkbox",
+}
+
+
+def card_data(config: PackageConfig, stats: ReleaseStats):
+    """The card's front matter as ``huggingface_hub``'s :class:`DatasetCardData`."""
+    from huggingface_hub import DatasetCardData
+
+    extra: dict[str, Any] = {}
+    if config.license == "other":
+        extra.update(license_name="release-terms", license_link="LICENSE.md")
+    if config.gated:
+        extra.update(extra_gated_prompt=GATED_PROMPT, extra_gated_fields=dict(GATED_FIELDS))
+    return DatasetCardData(
+        pretty_name=config.dataset_name,
+        license=config.license,
+        tags=["3d-human-pose", "human-motion", "body-mesh", "children", "anonymized", stats.body_model],
+        size_categories=[size_category(stats.n_frames)],
+        task_categories=list(TASK_CATEGORIES),
+        configs=[{"config_name": "default", "data_files": [{"split": config.split, "path": f"data/{config.split}-*.parquet"}]}],
+        **extra,
+    )
+
+
 def render_card(config: PackageConfig, stats: ReleaseStats, template_dir: Path = TEMPLATE_DIR) -> str:
-    """The dataset card, ``README.md``."""
+    """The dataset card, ``README.md``: ``huggingface_hub``'s :class:`DatasetCard` of
+    :func:`card_data` over the template's text."""
+    from huggingface_hub import DatasetCard
+
     template = string.Template((template_dir / CARD_TEMPLATE).read_text(encoding="utf-8"))
-    return template.substitute(_context(config, stats, template_dir))
+    body = template.substitute(_context(config, stats, template_dir))
+    return str(DatasetCard(f"---\n{card_data(config, stats).to_yaml()}\n---\n\n{body.lstrip()}"))
 
 
 def render_licence(config: PackageConfig, stats: ReleaseStats, template_dir: Path = TEMPLATE_DIR) -> str:
@@ -255,6 +324,7 @@ _COLUMN_TYPES: tuple[tuple[str, str, bool, str], ...] = (
     ("keypoints2d", "sc:Float", True, "2D keypoints (keypoints x 3): x px, y px, confidence"),
     ("has_keypoints", "sc:Boolean", False, "the subject was detected in the frame"),
     ("observed", "sc:Boolean", False, "False where the frame was interpolated"),
+    ("joints_observed", "sc:Boolean", True, "per keypoint: the fit used a detection of it (False: out of view, rejected or interpolated)"),
     ("reprojection_error_px", "sc:Float", False, "mean 2D reprojection error, pixels"),
     ("fx", "sc:Float", False, "focal length, pixels"),
     ("fy", "sc:Float", False, "focal length, pixels"),
@@ -262,16 +332,52 @@ _COLUMN_TYPES: tuple[tuple[str, str, bool, str], ...] = (
     ("cy", "sc:Float", False, "principal point, pixels"),
     ("image_width", "sc:Integer", False, "pixels"),
     ("image_height", "sc:Integer", False, "pixels"),
+    ("has_world", "sc:Boolean", False, "the session has a gravity-aligned world frame (a calibrated camera and floor)"),
+    ("global_orient_world", "sc:Float", True, "axis-angle of the body, radians, world frame (z up, floor z = 0); NaN without one"),
+    ("transl_world", "sc:Float", True, "translation, metres, world frame; NaN without one"),
+    ("joints3d_world", "sc:Float", True, "3D keypoints (keypoints x 3), metres, world frame; NaN without one"),
 )
+
+
+# Media types of a release's files, by suffix (IANA where registered; the formats' own otherwise).
+_ENCODINGS = {
+    ".parquet": "application/x-parquet", ".mcap": "application/x-mcap", ".usdz": "model/vnd.usdz+zip",
+    ".glb": "model/gltf-binary", ".bvh": "application/x-bvh", ".npz": "application/x-npz", ".json": "application/json",
+    ".mp4": "video/mp4", ".md": "text/markdown", ".pub": "application/x-pem-file",
+}
+_DESCRIPTIONS = (
+    ("data/", "Parquet shard of the frame table"),
+    (".mcap", "session: body parameters, 3D joints, 2D keypoints, camera and Foxglove scene with the posed mesh (MCAP, protobuf)"),
+    (".npz", "session: AMASS-like arrays for numpy (pose, translation, phenotype and labels, joints, fps, intrinsics)"),
+    (".usdz", "session: UsdSkel skeleton and animation (with anny's mesh)"),
+    (".glb", "session: animated skeleton (with anny's skinned mesh), glTF 2.0 binary"),
+    (".bvh", "session: skeleton animation, BVH"),
+    ("mesh.mp4", "the clip's mesh-only video (H.264, no audio)"),
+    ("subject.json", "the subject record: body model, bones, keypoints, sessions"),
+    ("schemas/", "JSON Schema of the release's JSON documents"),
+)
+
+
+def _file_description(path: str) -> str:
+    return next((text for key, text in _DESCRIPTIONS if path.startswith(key) or path.endswith(key)), "release file")
 
 
 def render_croissant(
     config: PackageConfig,
     stats: ReleaseStats,
-    shards: list[FileEntry],
+    files: list[FileEntry],
     template_dir: Path = TEMPLATE_DIR,
 ) -> dict[str, Any]:
-    """Croissant JSON-LD of the release: the template's metadata, the shards and their columns."""
+    """Croissant JSON-LD of the release, built with ``mlcroissant``'s own classes: the template's
+    texts (with the responsible-AI fields), every data file of ``files`` with its digest (shards,
+    MCAP, USDZ, GLB, BVH, npz, mesh videos, subject records, schemas: all but the documents at the
+    release's root, which the card, licence and key are, and the manifest lists), and the frame table's
+    record set. ``datePublished`` is the configured ``date_published``; there is no ``url``
+    unless one is configured (a Hub address is the steward's to choose, not this code's)."""
+    import datetime
+
+    import mlcroissant as mlc
+
     context = _context(config, stats, template_dir)
     licence_url = (
         f"https://spdx.org/licenses/{config.license.upper()}.html" if config.license != "other" else "LICENSE.md"
@@ -280,52 +386,68 @@ def render_croissant(
         "name": config.dataset_name,
         "version": config.version,
         "license_url": licence_url,
-        "url": f"https://huggingface.co/datasets/{config.dataset_name}",
         **{k: context[k] for k in ("body_model", *_RAI_KEYS)},
     }
-    document = _fill(json.loads((template_dir / CROISSANT_TEMPLATE).read_text(encoding="utf-8")), values)
-    distribution = [
-        {
-            "@type": "cr:FileObject",
-            "@id": entry.path,
-            "name": entry.path,
-            "contentUrl": entry.path,
-            "contentSize": f"{entry.size} B",
-            "encodingFormat": "application/x-parquet",
-            "sha256": entry.sha256,
-        }
-        for entry in shards
+    texts = _fill(json.loads((template_dir / CROISSANT_TEMPLATE).read_text(encoding="utf-8")), values)
+    distribution: list[Any] = [
+        mlc.FileObject(
+            id=entry.path,
+            name=entry.path,
+            description=_file_description(entry.path),
+            content_url=entry.path,
+            content_size=f"{entry.size} B",
+            encoding_formats=[_ENCODINGS.get(PurePosixPath(entry.path).suffix, "application/octet-stream")],
+            sha256=entry.sha256,
+        )
+        for entry in files
+        if "/" in entry.path  # the data; the release's own documents at its root (card, licence, key) describe it
     ]
-    distribution.append({
-        "@type": "cr:FileSet",
-        "@id": "parquet-shards",
-        "name": "parquet-shards",
-        "description": "the frame table, one row per frame (the FileObjects above)",
-        "encodingFormat": "application/x-parquet",
-        "includes": f"data/{config.split}-*.parquet",
-    })
-    fields = []
-    for name, kind, repeated, description in _COLUMN_TYPES:
-        field: dict[str, Any] = {
-            "@type": "cr:Field",
-            "@id": f"frames/{name}",
-            "name": name,
-            "description": description,
-            "dataType": kind,
-            "source": {"fileSet": {"@id": "parquet-shards"}, "extract": {"column": name}},
-        }
-        if repeated:
-            field["repeated"] = True
-        fields.append(field)
-    document["distribution"] = distribution
-    document["recordSet"] = [{
-        "@type": "cr:RecordSet",
-        "@id": "frames",
-        "name": "frames",
-        "description": "one record per frame of every released session",
-        "field": fields,
-    }]
-    return document
+    distribution.append(mlc.FileSet(
+        id="parquet-shards",
+        name="parquet-shards",
+        description="the frame table, one row per frame (the Parquet FileObjects above)",
+        encoding_formats=["application/x-parquet"],
+        includes=[f"data/{config.split}-*.parquet"],
+    ))
+    kinds = {"sc:Text": mlc.DataType.TEXT, "sc:Integer": mlc.DataType.INTEGER, "sc:Float": mlc.DataType.FLOAT, "sc:Boolean": mlc.DataType.BOOL}
+    fields = [
+        mlc.Field(
+            id=f"frames/{name}",
+            name=name,
+            description=description + (f" ({', '.join(stats.phenotype_labels)})" if name == "phenotype" else ""),
+            data_types=[kinds[kind]],
+            repeated=True if repeated else None,
+            source=mlc.Source(file_set="parquet-shards", extract=mlc.Extract(column=name)),
+        )
+        for name, kind, repeated, description in (
+            *_COLUMN_TYPES,
+            *((f"phenotype_{label}", "sc:Float", False, f"body-model shape parameter {label!r}") for label in stats.phenotype_labels),
+        )
+    ]
+    published = config.date_published
+    metadata = mlc.Metadata(
+        name=texts["name"],
+        description=texts["description"],
+        version=texts["version"],
+        license=[texts["license"]],
+        url=config.homepage,
+        cite_as=texts["citeAs"],
+        keywords=texts["keywords"],
+        date_published=datetime.datetime(published.year, published.month, published.day) if published else None,
+        distribution=distribution,
+        record_sets=[mlc.RecordSet(id="frames", name="frames", description="one record per frame of every released session", fields=fields)],
+        data_collection=texts["rai:dataCollection"],
+        personal_sensitive_information=[texts["rai:personalSensitiveInformation"]],
+        data_limitations=[texts["rai:dataLimitations"]],
+        data_biases=[texts["rai:dataBiases"]],
+        data_use_cases=[texts["rai:dataUseCases"]],
+        data_preprocessing_protocol=[texts["rai:dataPreprocessingProtocol"]],
+        data_release_maintenance_plan=texts["rai:dataReleaseMaintenancePlan"],
+    )
+    errors = metadata.issues.errors
+    if errors:
+        raise ReleaseError(f"Croissant metadata invalid: {'; '.join(sorted(errors))}")
+    return metadata.to_json()
 
 
 def croissant_problems(path: Path) -> list[str]:

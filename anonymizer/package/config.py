@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 from enum import Enum
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -45,6 +46,12 @@ class PackageConfig(BaseModel):
     usd: bool = Field(True, description="write a UsdSkel file per subject and session")
     bvh: bool = Field(True, description="write a BVH skeleton animation per subject and session")
     gltf: bool = Field(True, description="write a skinned, animated GLB per subject and session")
+    mcap_mesh: bool = Field(
+        True,
+        description="the MCAP scene also carries the body mesh posed in every frame (Foxglove does not play a GLB's "
+        "skinning): about 110 kB a frame for anny against 1.7 kB without; needs a mesh in the rig (anny, or smpl-a "
+        "with embed_licensed_mesh)",
+    )
     embed_licensed_mesh: bool = Field(
         False,
         description="smpl-a: USD and glTF also carry the shaped SMPL mesh, skin and pose correctives, which SMPL's "
@@ -62,6 +69,15 @@ class PackageConfig(BaseModel):
     )
     override_reason: str | None = Field(None, description="why the overrides are justified (required with them)")
     card: CardConfig = CardConfig()
+    date_published: datetime.date | None = Field(
+        None, description="publication date the Croissant metadata and card state (a date the steward sets; no build time is ever recorded)"
+    )
+    homepage: str | None = Field(
+        None, pattern=r"^https://", description="where the release is published (e.g. its Hugging Face dataset page); unset: no URL is stated"
+    )
+    gated: bool = Field(
+        True, description="the Hugging Face card asks for access (gated dataset with an access form): the default for data of children"
+    )
 
     @model_validator(mode="after")
     def _overrides_need_a_reason(self) -> PackageConfig:

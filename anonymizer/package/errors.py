@@ -1,14 +1,11 @@
-"""Errors of packaging and of reading a release (all under :class:`AnonymizerError`)."""
+"""Errors of packaging and of reading a release (all under :class:`AnonymizerError`).
+
+:class:`ReleaseError` is defined with the reader (:mod:`anonymizer.release.errors`), which
+installs on its own without this package's dependencies; packaging raises the same class.
+"""
 
 from __future__ import annotations
 
-from anonymizer.core.errors import AnonymizerError
+from anonymizer.release.errors import ReleaseError
 
-
-class ReleaseError(AnonymizerError):
-    """A release cannot be built or opened; ``path`` names the release or file concerned."""
-
-    def __init__(self, problem: str, path: str | None = None):
-        self.problem = problem
-        self.path = path
-        super().__init__(f"{path}: {problem}" if path else problem)
+__all__ = ["ReleaseError"]

@@ -3,8 +3,16 @@
 A subject is released only when every check passes:
 
 - ``consent``: the steward's roster records consent for it (``TrackRole.consented``);
-- ``audit``: its track passed the audit (``TrackAudit.passed`` of the clip's audit);
+- ``audit``: its track passed the audit (``TrackAudit.passed`` of the clip's audit: mesh-video
+  agreement with the fit) and its clip passed the pixel-leak check, with no audio stream;
 - ``role``: its role is ``child`` and confirmed by the roster or an override file.
+
+This is the package stage's part, per clip. The release holds only the subjects the run's
+report marks released (:func:`anonymizer.audit.report.release_entries`): those this gate
+admitted *and* whose every report gate passes, action preservation and re-identification
+included unless ``[audit.gates.switched_off]`` names them. :func:`package_decisions` reads this
+gate's verdicts back for it, and :func:`release_disagreement` proves a built release holds
+exactly the report's released subjects.
 
 A check fails closed: no roles file, no role for a track, or no audit entry for it counts as a
 failure. ``PackageConfig.gate_overrides`` may waive ``consent``, ``audit`` or ``role`` with a
@@ -33,6 +41,7 @@ from anonymizer.package.config import GateCheck
 logger = logging.getLogger(__name__)
 
 ROLES_FILE = "roles.json"
+GATE_FILE = "gate.json"  # in each package output: the decision on every fitted track of its clip
 
 
 class GateDecision(BaseModel):
@@ -105,7 +114,13 @@ def decide(
         reasons.append("no audit of this track")
     elif not track_audit.passed:
         failed.append(GateCheck.AUDIT)
-        reasons.append(f"audit failed (PCK@0.1 {track_audit.pck_010:.2f})")
+        reasons.append(f"audit failed (mesh-video agreement with the fit, PCK@0.1 {track_audit.pck_010:.2f})")
+    elif not audit.pixel_leak.passed:
+        failed.append(GateCheck.AUDIT)
+        reasons.append("the clip's mesh video failed the pixel-leak check")
+    elif audit.mesh_video_audio_streams:
+        failed.append(GateCheck.AUDIT)
+        reasons.append("the clip's mesh video has an audio stream")
     decided_other = role.confirmed and role.role in (Role.ADULT, Role.OTHER)
     if role.role != Role.CHILD or not role.confirmed:
         failed.append(GateCheck.ROLE)
@@ -120,3 +135,37 @@ def decide(
         waived=waived,
         reasons=reasons,
     )
+
+
+def package_decisions(store, keys: dict[str, dict[str, str]]) -> list[tuple[str, GateDecision]]:
+    """(clip id, decision) of every fitted track of the clips in ``keys`` (clip -> stage -> key),
+    read from each package output's ``gate.json``; a clip without a complete package output has
+    none (nobody of it can be released)."""
+    decisions = []
+    for clip_id, clip_keys in sorted(keys.items()):
+        key = clip_keys.get("package")
+        if key is None or store.load("package", key) is None:
+            continue
+        path = store.path("package", key) / GATE_FILE
+        try:
+            payload = json.loads(path.read_text(encoding="utf-8"))
+            decisions += [(clip_id, GateDecision.model_validate(d)) for d in payload["decisions"]]
+        except (OSError, ValueError, KeyError, TypeError, ValidationError) as exc:
+            raise StageError("package", GATE_FILE, f"unreadable gate decisions of clip {clip_id} ({exc})") from exc
+    return decisions
+
+
+def release_disagreement(report, release: Path | None) -> list[str]:
+    """How a built release differs from its report's release section (empty: they agree).
+
+    ``release`` is the release folder (None: none was built, as when nobody is released)."""
+    from anonymizer.audit.report import released_subjects
+    from anonymizer.core.artifacts import MANIFEST_NAME
+
+    wanted = released_subjects(report)
+    held: set[str] = set()
+    if release is not None and (Path(release) / MANIFEST_NAME).is_file():
+        held = set(json.loads((Path(release) / MANIFEST_NAME).read_text(encoding="utf-8"))["subjects"])
+    problems = [f"subject {s} is in the release, but the report does not release it" for s in sorted(held - wanted)]
+    problems += [f"subject {s} is released by the report, but not in the release" for s in sorted(wanted - held)]
+    return problems

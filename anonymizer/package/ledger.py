@@ -1,7 +1,8 @@
 """Writers that hash what they write, and the ledger their files are entered into.
 
 Every shard writer of this package writes ``<name>.incomplete`` through a :class:`HashingFile`
-(or hashes the file its library exported), renames it into place only when whole, and enters
+(or hashes the file its library exported), seals it into place only when whole
+(:mod:`anonymizer.core.sealing`), and enters
 ``(path, size, sha256)`` into a :class:`FileLedger` on close. A release manifest is the ledger
 of its folder, checked against what is on disk.
 """
@@ -17,6 +18,7 @@ from typing import IO
 from anonymizer.core.artifacts import FileEntry
 from anonymizer.core.errors import VerificationError
 from anonymizer.core.hashing import sha256_file
+from anonymizer.core.sealing import discard, seal, staging_path
 
 
 class HashingFile:
@@ -126,13 +128,14 @@ class SealedOutput:
     def __init__(self, path: str | Path, ledger: FileLedger | None = None):
         self.path = Path(path)
         self.ledger = ledger
-        self.tmp = self.path.with_name(self.path.name + ".incomplete")
+        self.tmp = staging_path(self.path)
         self.entry: FileEntry | None = None
         self.size = 0
         self.sha256 = ""
 
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        discard(self.tmp)  # a killed writer's leftover
         self._open()
         return self
 
@@ -146,14 +149,14 @@ class SealedOutput:
             try:
                 self._abort()
             finally:
-                self.tmp.unlink(missing_ok=True)
+                discard(self.tmp)
             return
         try:
             self.size, self.sha256 = self._finish()
         except BaseException:
-            self.tmp.unlink(missing_ok=True)
+            discard(self.tmp)
             raise
-        os.replace(self.tmp, self.path)
+        seal(self.tmp, self.path)
         if self.ledger is not None:
             self.entry = self.ledger.add(self.path, self.size, self.sha256)
         else:

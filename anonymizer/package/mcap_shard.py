@@ -12,8 +12,27 @@ topic                     schema                            messages
 ``/keypoints/2d``         ``anonymizer.Keypoints2D``        one per frame with a detection
 ``/camera/calibration``   ``foxglove.CameraCalibration``    one per frame
 ``/scene/skeleton``       ``foxglove.SceneUpdate``          one per frame (joints as lines)
-``/tf``                   ``foxglove.FrameTransforms``      one, at time 0 (world Z up)
+``/scene/mesh``           ``foxglove.SceneUpdate``          one per frame where the rig has a mesh:
+                                                            the posed body mesh, a GLB model
+``/keypoints/annotations``  ``foxglove.ImageAnnotations``   one per frame with a detection (2D
+                                                            keypoints and their skeleton, pixels)
+``/tf``                   ``foxglove.FrameTransforms``      one, at time 0: the camera in the
+                                                            ``world`` frame, or in ``camera_upright``
 ========================  ================================  ===============================
+
+Frames: every entity is in ``camera`` (OpenCV axes). With a calibrated camera and floor,
+``/tf`` places it in ``world`` (:mod:`anonymizer.package.world`: z up against gravity, the floor
+z = 0); without, in ``camera_upright``, the camera frame turned so the image's up is +z for
+viewing, which is not gravity-aligned and claims nothing about the floor.
+
+The mesh (:mod:`anonymizer.package.scene_mesh`): Foxglove does not play a GLB's skinning
+animation, so each frame embeds the mesh posed for that frame (``ModelPrimitive.data``,
+``media_type`` ``model/gltf-binary``): the vertices and triangles of the rig the release's GLB
+carries. For anny that is 275 kB a frame before zstd and about 108 kB in the file (a 4 s demo
+session at 25 fps: 10.9 MB against 0.17 MB without the mesh); ``[package] mcap_mesh = false``
+leaves it out. No mesh without one in the rig (SMPL-A unless ``embed_licensed_mesh``). Chunks
+are 4 MiB so that a chunk holds a dozen frames' meshes and zstd stores their shared triangle
+indices once (1 MiB chunks: 134 kB a frame).
 
 The ``foxglove.*`` messages are Foxglove's built-in schemas (written with ``foxglove-sdk``), so
 the motion plays in Foxglove's 3D panel as it is; the ``anonymizer.*`` ones are described in
@@ -50,7 +69,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.stream_reader import CRCValidationError
 
-from anonymizer.core.errors import VerificationError
+from anonymizer.core.errors import StageError, VerificationError
 from anonymizer.core.hashing import sha256_file
 from anonymizer.package.ledger import FileLedger, SealedOutput
 from anonymizer.package.messages import (
@@ -63,7 +82,10 @@ from anonymizer.package.messages import (
     shard_classes,
     shard_descriptor_set,
 )
+from anonymizer.package.rig import SkeletonRig, matrix_to_quat_xyzw
+from anonymizer.package.scene_mesh import MEDIA_TYPE, MeshGlbEncoder, posed_vertices
 from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
+from anonymizer.package.world import CAMERA, WORLD
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", DeprecationWarning)
@@ -80,12 +102,15 @@ TOPIC_JOINTS_3D = "/body/joints3d"
 TOPIC_KEYPOINTS_2D = "/keypoints/2d"
 TOPIC_CAMERA = "/camera/calibration"
 TOPIC_SCENE = "/scene/skeleton"
+TOPIC_MESH = "/scene/mesh"
+TOPIC_ANNOTATIONS = "/keypoints/annotations"
 TOPIC_TF = "/tf"
 ENCODING = "protobuf"
 METADATA_NAME = "anonymizer"
-CAMERA_FRAME = "camera"
-WORLD_FRAME = "world"
-CHUNK_SIZE = 1 << 20  # bytes of uncompressed messages per chunk
+CAMERA_FRAME = CAMERA
+WORLD_FRAME = WORLD  # gravity-aligned, only with a calibrated camera and floor
+VIEW_FRAME = "camera_upright"  # without them: the camera turned image-up to +z, for viewing only
+CHUNK_SIZE = 1 << 22  # bytes of uncompressed messages per chunk
 
 # The schema of each topic; foxglove schemas come from foxglove-sdk.
 TOPIC_SCHEMAS: dict[str, str] = {
@@ -95,17 +120,24 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_KEYPOINTS_2D: KEYPOINTS_2D,
     TOPIC_CAMERA: "foxglove.CameraCalibration",
     TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_MESH: "foxglove.SceneUpdate",
+    TOPIC_ANNOTATIONS: "foxglove.ImageAnnotations",
     TOPIC_TF: "foxglove.FrameTransforms",
 }
+# Topics a shard may lack: the writer's channels appear with their first message, and a rig
+# without a mesh (SMPL-A unless embed_licensed_mesh) gives no /scene/mesh message.
+OPTIONAL_TOPICS = frozenset({TOPIC_MESH})
 _FOXGLOVE_CHANNELS = {
     "foxglove.CameraCalibration": foxglove.channels.CameraCalibrationChannel,
     "foxglove.SceneUpdate": foxglove.channels.SceneUpdateChannel,
+    "foxglove.ImageAnnotations": foxglove.channels.ImageAnnotationsChannel,
     "foxglove.FrameTransforms": foxglove.channels.FrameTransformsChannel,
 }
 
 # Lines of the skeleton drawn in the scene, by keypoint name (pairs with a missing name are skipped).
 SKELETON_EDGES: tuple[tuple[str, str], ...] = (
     ("nose", "left_eye"), ("nose", "right_eye"), ("left_eye", "left_ear"), ("right_eye", "right_ear"),
+    ("left_ear", "left_shoulder"), ("right_ear", "right_shoulder"),  # the face joined to the body (COCO's skeleton)
     ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
     ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
     ("left_shoulder", "left_hip"), ("right_shoulder", "right_hip"), ("left_hip", "right_hip"),
@@ -113,8 +145,8 @@ SKELETON_EDGES: tuple[tuple[str, str], ...] = (
     ("left_ankle", "left_heel"), ("left_ankle", "left_big_toe"), ("left_big_toe", "left_small_toe"),
     ("right_ankle", "right_heel"), ("right_ankle", "right_big_toe"), ("right_big_toe", "right_small_toe"),
 )  # fmt: skip
-# Camera frame -> a Z-up world frame: -90 degrees about x (camera forward = world +y).
-_CAMERA_IN_WORLD = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # quaternion x, y, z, w
+# Camera frame -> camera_upright: -90 degrees about x (camera forward = +y, image up = +z).
+_CAMERA_IN_VIEW = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # quaternion x, y, z, w
 
 # Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8) + crc (4),
 # followed by the 8-byte closing magic.
@@ -167,10 +199,18 @@ class SessionMcapWriter(SealedOutput):
     written by ``foxglove-sdk``'s MCAP writer (Rust; the pure-Python ``mcap`` writer costs about
     90 us a message, five times more) in its own logging context, so no other channel of the
     process reaches it; it is hashed once closed.
+
+    ``rig``: the subject's rig; where it holds a mesh, ``/scene/mesh`` carries it posed per frame.
     """
 
-    def __init__(self, path: str | Path, info: SessionInfo, ledger: FileLedger | None = None):
+    def __init__(
+        self, path: str | Path, info: SessionInfo, rig: SkeletonRig | None = None, ledger: FileLedger | None = None
+    ):
         super().__init__(path, ledger)
+        if rig is not None and len(rig.animated) != len(info.pose_bones) + 1:
+            raise StageError("package", info.session_id, "the rig does not pose the session's bones")
+        self._rig = rig if rig is not None and rig.has_mesh else None
+        self._mesh = MeshGlbEncoder(rig.faces, len(rig.rest_vertices)) if self._rig is not None else None
         self.info = info
         self.counts: dict[str, int] = {topic: 0 for topic in TOPIC_SCHEMAS}
         self._writer: Any = None
@@ -228,16 +268,7 @@ class SessionMcapWriter(SealedOutput):
         if info.age_years is not None:
             subject.age_years = info.age_years
         self._log(TOPIC_SUBJECT, 0, subject.SerializeToString())
-        transform = fox.FrameTransform(
-            timestamp=_stamp(0),
-            parent_frame_id=WORLD_FRAME,
-            child_frame_id=CAMERA_FRAME,
-            translation=fox.Vector3(x=0.0, y=0.0, z=0.0),
-            rotation=fox.Quaternion(
-                x=_CAMERA_IN_WORLD[0], y=_CAMERA_IN_WORLD[1], z=_CAMERA_IN_WORLD[2], w=_CAMERA_IN_WORLD[3]
-            ),
-        )
-        self._log(TOPIC_TF, 0, fox.FrameTransforms(transforms=[transform]))
+        self._log(TOPIC_TF, 0, fox.FrameTransforms(transforms=[camera_transform(info)]))
 
     def _log(self, topic: str, time_ns: int, message: Any) -> None:
         assert self._writer is not None, "use SessionMcapWriter as a context manager"
@@ -261,6 +292,8 @@ class SessionMcapWriter(SealedOutput):
         keypoints = batch.keypoints2d.astype(np.float32).reshape(n, -1).tolist()
         errors = batch.reprojection_error_px.astype(np.float32).tolist()
         observed = batch.observed.tolist()
+        # Fit records without per-keypoint flags: every keypoint of a fitted frame.
+        joints_seen = (batch.joints_observed if batch.joints_observed is not None else np.repeat(batch.observed[:, None], batch.joints3d.shape[1], 1)).tolist()
         detected = batch.has_keypoints.tolist()
         origin = fox.Pose(
             position=fox.Vector3(x=0.0, y=0.0, z=0.0),
@@ -273,9 +306,10 @@ class SessionMcapWriter(SealedOutput):
                 frame=frame, global_orient=orient[i], transl=transl[i], body_pose=pose[i],
                 reprojection_error_px=errors[i], observed=observed[i],
             ).SerializeToString())
-            self._log(TOPIC_JOINTS_3D, time_ns, joints(frame=frame, positions=flat_positions[i]).SerializeToString())
+            self._log(TOPIC_JOINTS_3D, time_ns, joints(frame=frame, positions=flat_positions[i], observed=joints_seen[i]).SerializeToString())
             if detected[i]:
                 self._log(TOPIC_KEYPOINTS_2D, time_ns, points(frame=frame, keypoints=keypoints[i]).SerializeToString())
+                self._log(TOPIC_ANNOTATIONS, time_ns, self._annotations(_stamp(time_ns), batch.keypoints2d[i]))
             stamp = _stamp(time_ns)
             self._log(TOPIC_CAMERA, time_ns, fox.CameraCalibration(
                 timestamp=stamp, frame_id=CAMERA_FRAME, width=cam.width, height=cam.height,
@@ -288,6 +322,39 @@ class SessionMcapWriter(SealedOutput):
             )
             entity = fox.SceneEntity(timestamp=stamp, frame_id=CAMERA_FRAME, id=self.info.subject_id, lines=[line])
             self._log(TOPIC_SCENE, time_ns, fox.SceneUpdate(entities=[entity]))
+        if self._mesh is not None:
+            self._write_meshes(batch)
+
+    def _write_meshes(self, batch: FrameBatch) -> None:
+        """One ``/scene/mesh`` update per frame: the frame's posed mesh as an embedded GLB."""
+        assert self._rig is not None and self._mesh is not None
+        vertices = posed_vertices(self._rig, batch.global_orient, batch.transl, batch.body_pose)  # (T, V, 3)
+        origin = fox.Pose(position=fox.Vector3(x=0.0, y=0.0, z=0.0), orientation=fox.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+        unit = fox.Vector3(x=1.0, y=1.0, z=1.0)
+        colour = fox.Color(r=0.80, g=0.82, b=0.86, a=1.0)
+        for i, frame in enumerate(batch.frame.tolist()):
+            time_ns = frame_time_ns(frame, self.info.fps)
+            model = fox.ModelPrimitive(
+                pose=origin, scale=unit, color=colour, override_color=False, media_type=MEDIA_TYPE,
+                data=self._mesh.encode(vertices[i]),
+            )
+            entity = fox.SceneEntity(timestamp=_stamp(time_ns), frame_id=CAMERA_FRAME, id=f"{self.info.subject_id}/mesh", models=[model])
+            self._log(TOPIC_MESH, time_ns, fox.SceneUpdate(entities=[entity]))
+
+    def _annotations(self, stamp: Any, keypoints: np.ndarray) -> Any:
+        """The frame's 2D keypoints (K, 3: x px, y px, confidence) as Foxglove image annotations:
+        the detected points, and the skeleton's edges between two detected points."""
+        seen = np.isfinite(keypoints).all(axis=1) & (keypoints[:, 2] > 0)
+        colour = fox.Color(r=0.95, g=0.55, b=0.15, a=1.0)
+        dots = [fox.Point2(x=float(x), y=float(y)) for x, y in keypoints[seen, :2].tolist()]
+        pairs = [(a, b) for a, b in zip(self._edges[0::2], self._edges[1::2]) if seen[a] and seen[b]]
+        segments = [fox.Point2(x=float(keypoints[j, 0]), y=float(keypoints[j, 1])) for pair in pairs for j in pair]
+        return fox.ImageAnnotations(points=[
+            fox.PointsAnnotation(timestamp=stamp, type=fox.PointsAnnotationType.Points, points=dots,
+                                 outline_color=colour, fill_color=colour, thickness=4.0),
+            fox.PointsAnnotation(timestamp=stamp, type=fox.PointsAnnotationType.LineList, points=segments,
+                                 outline_color=colour, thickness=2.0),
+        ])
 
     def _finish(self) -> tuple[int, str]:
         assert self._writer is not None
@@ -301,6 +368,22 @@ class SessionMcapWriter(SealedOutput):
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def camera_transform(info: SessionInfo) -> Any:
+    """The ``/tf`` transform placing the camera: in ``world`` where the session has one, else in
+    ``camera_upright`` (a viewing frame, not gravity-aligned)."""
+    if info.world is not None:
+        x, y, z, w = matrix_to_quat_xyzw(info.world.rotation).tolist()
+        tx, ty, tz = info.world.translation.tolist()
+        parent = WORLD_FRAME
+    else:
+        (x, y, z, w), (tx, ty, tz) = _CAMERA_IN_VIEW, (0.0, 0.0, 0.0)
+        parent = VIEW_FRAME
+    return fox.FrameTransform(
+        timestamp=_stamp(0), parent_frame_id=parent, child_frame_id=CAMERA_FRAME,
+        translation=fox.Vector3(x=tx, y=ty, z=tz), rotation=fox.Quaternion(x=x, y=y, z=z, w=w),
+    )
 
 
 @dataclass(frozen=True)
@@ -403,10 +486,13 @@ def _classes_of(schema_data: bytes) -> dict[str, type]:
     return message_classes(schema_data)
 
 
-def iter_decoded(path: str | Path) -> Iterator[tuple[RawMessage, Any]]:
-    """``(raw, message)`` for every message, decoded with the schema embedded in the file."""
+def iter_decoded(path: str | Path, topics: frozenset[str] | None = None) -> Iterator[tuple[RawMessage, Any]]:
+    """``(raw, message)`` for every message (of ``topics``, default all), decoded with the schema
+    embedded in the file. Every chunk is read and CRC-checked either way."""
     path = Path(path)
     for raw in iter_mcap_messages(path):
+        if topics is not None and raw.topic not in topics:
+            continue
         try:
             cls = _classes_of(raw.schema_data).get(raw.schema_name)
             if cls is None:
@@ -428,17 +514,6 @@ def read_subject_message(path: str | Path) -> Any:
     raise VerificationError([f"{path}: the first message is not a {TOPIC_SUBJECT} message"])
 
 
-def read_mcap_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """Name -> key/value metadata records of an MCAP file (summary CRC checked)."""
-    path = Path(path)
-    _check_end_records(path)
-    try:
-        with open(path, "rb") as handle:
-            reader = SeekingReader(handle, validate_crcs=True)
-            return {record.name: dict(record.metadata) for record in reader.iter_metadata()}
-    except _DECODE_ERRORS as exc:
-        raise VerificationError([f"{path}: damaged MCAP ({type(exc).__name__}: {exc})"]) from exc
-
 
 @dataclass
 class SessionArrays:
@@ -455,9 +530,11 @@ class SessionArrays:
     reprojection_error_px: np.ndarray  # (T,) float32
     observed: np.ndarray  # (T,) bool
     joints3d: np.ndarray  # (T, K, 3) float32
+    joints_observed: np.ndarray  # (T, K) bool, the fit used a detection of the keypoint
     keypoints2d: np.ndarray  # (T, K, 3) float32
     has_keypoints: np.ndarray  # (T,) bool
     camera_k: np.ndarray  # (T, 9) float64, row-major intrinsics per frame
+    world_from_camera: np.ndarray | None = None  # (4, 4) from /tf; None: no world frame
 
 
 def read_session_mcap(path: str | Path) -> SessionArrays:
@@ -474,9 +551,12 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
     subject = None
     bodies: list[Any] = []
     joints: dict[int, list[float]] = {}
+    joints_seen: dict[int, list[bool]] = {}
     points: dict[int, list[float]] = {}
     cameras: dict[int, list[float]] = {}
-    for raw, message in iter_decoded(path):
+    world_from_camera = None
+    # The mesh is most of the file's bytes and none of the arrays: its messages are not decoded.
+    for raw, message in iter_decoded(path, frozenset(TOPIC_SCHEMAS) - {TOPIC_MESH}):
         if raw.topic == TOPIC_SUBJECT:
             subject = message
         elif raw.topic == TOPIC_BODY_PARAMS:
@@ -485,10 +565,15 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
             bodies.append(message)
         elif raw.topic == TOPIC_JOINTS_3D:
             joints[message.frame] = message.positions
+            joints_seen[message.frame] = message.observed
         elif raw.topic == TOPIC_KEYPOINTS_2D:
             points[message.frame] = message.keypoints
         elif raw.topic == TOPIC_CAMERA:
             cameras[_frame_of(raw, subject, path)] = message.K
+        elif raw.topic == TOPIC_TF:
+            for transform in message.transforms:
+                if transform.parent_frame_id == WORLD_FRAME and transform.child_frame_id == CAMERA_FRAME:
+                    world_from_camera = _transform_matrix(transform)
     if subject is None:
         raise VerificationError([f"{path}: no {TOPIC_SUBJECT} message"])
     n, nb, k = len(bodies), len(subject.pose_bones), len(subject.keypoint_names)
@@ -506,9 +591,11 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
             reprojection_error_px=np.array([b.reprojection_error_px for b in bodies], dtype=np.float32),
             observed=np.array([b.observed for b in bodies], dtype=bool),
             joints3d=np.array([joints[f] for f in frames.tolist()], dtype=np.float32).reshape(n, k, 3),
+            joints_observed=np.array([joints_seen[f] for f in frames.tolist()], dtype=bool).reshape(n, k),
             keypoints2d=np.full((n, k, 3), np.nan, dtype=np.float32),
             has_keypoints=np.isin(frames, list(points)),
             camera_k=np.array([cameras[f] for f in frames.tolist()], dtype=np.float64).reshape(n, 9),
+            world_from_camera=world_from_camera,
         )
     except (KeyError, ValueError) as exc:
         raise VerificationError([f"{path}: messages do not fit the session ({type(exc).__name__}: {exc})"]) from exc
@@ -516,6 +603,17 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
         rows = np.searchsorted(frames, sorted(points))
         arrays.keypoints2d[rows] = np.array([points[f] for f in sorted(points)], dtype=np.float32).reshape(-1, k, 3)
     return arrays
+
+
+def _transform_matrix(transform: Any) -> np.ndarray:
+    """(4, 4) parent-from-child matrix of a decoded ``foxglove.FrameTransform``."""
+    from scipy.spatial.transform import Rotation
+
+    q, t = transform.rotation, transform.translation
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    out[:3, 3] = (t.x, t.y, t.z)
+    return out
 
 
 def _frame_of(raw: RawMessage, subject: Any, path: Path) -> int:
@@ -555,7 +653,7 @@ def check_shard_schemas(path: str | Path) -> list[str]:
             continue
         if schema.name.startswith("anonymizer.") and _descriptor_differs(schema.data, ours):
             problems.append(f"{path}: {schema.name} schema differs from version {SHARD_SCHEMA_VERSION}")
-    missing = set(TOPIC_SCHEMAS) - {c.topic for c in summary.channels.values()}
+    missing = set(TOPIC_SCHEMAS) - OPTIONAL_TOPICS - {c.topic for c in summary.channels.values()}
     problems.extend(f"{path}: no {topic} channel" for topic in sorted(missing))
     return problems
 

@@ -11,7 +11,9 @@ row-major, with their shapes given by the ``Subject`` message:
 - ``anonymizer.BodyParams`` (per frame): ``global_orient`` (3, axis-angle, radians, camera frame),
   ``transl`` (3, metres, camera frame), ``body_pose`` (len(pose_bones) x 3, axis-angle, radians),
   ``reprojection_error_px``, ``observed`` (False where the frame was interpolated).
-- ``anonymizer.Joints3D`` (per frame): ``positions`` (len(keypoint_names) x 3, metres, camera frame).
+- ``anonymizer.Joints3D`` (per frame): ``positions`` (len(keypoint_names) x 3, metres, camera frame),
+  ``observed`` (len(keypoint_names): True where the fit used a detection of the keypoint; False
+  out of view, rejected as a detector error or interpolated, where the priors placed it).
 - ``anonymizer.Keypoints2D`` (per frame the subject was detected): ``keypoints``
   (len(keypoint_names) x 3: x px, y px, confidence 0-1).
 
@@ -23,23 +25,31 @@ descriptor in ``tests/golden/`` fails a test otherwise.
 the models whose JSON Schemas ``anonymizer schemas`` publishes in ``schemas/``.
 
 Coordinates are those of the fit: metres, OpenCV camera frame (x right, y down, z forward).
+A session whose camera and floor were calibrated also states its gravity-aligned ``world``
+frame (:mod:`anonymizer.package.world`): the session document's ``world`` and the MCAP ``/tf``
+carry the world-from-camera transform, the frame table and ``.npz`` the trajectories in it.
 Times are from the start of the clip, never wall-clock times.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from pydantic import BaseModel, ConfigDict, Field
+
+from anonymizer.package.world import CAMERA, GRAVITY_WORLD, NO_WORLD_REASON, WORLD, WORLD_FRAME_TEXT
+
+if TYPE_CHECKING:
+    from anonymizer.package.world import WorldFrame
 
 SCHEMA_ID_PREFIX = "https://anonymizer.invalid/schemas/"
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
 SHARD_PROTO_FILE = "anonymizer/shard.proto"
 SHARD_PROTO_PACKAGE = "anonymizer"
-SHARD_SCHEMA_VERSION = "2.0.0"
+SHARD_SCHEMA_VERSION = "2.3.0"  # 2.1.0: Joints3D.observed; 2.2.0: /keypoints/annotations, the face joined to the shoulders; 2.3.0: /scene/mesh, the world frame in /tf
 
 SUBJECT = "anonymizer.Subject"
 BODY_PARAMS = "anonymizer.BodyParams"
@@ -80,6 +90,7 @@ _MESSAGES: dict[str, list[tuple[str, int, int, Any]]] = {
     "Joints3D": [
         ("frame", 1, _F.TYPE_UINT32, _SCALAR),
         ("positions", 2, _F.TYPE_FLOAT, _REPEATED),
+        ("observed", 3, _F.TYPE_BOOL, _REPEATED),
     ],
     "Keypoints2D": [
         ("frame", 1, _F.TYPE_UINT32, _SCALAR),
@@ -176,11 +187,25 @@ class CameraDocument(_Document):
     height: int = Field(gt=0, description="image height, pixels")
 
 
+class WorldDocument(_Document):
+    """A session's gravity-aligned world frame (:mod:`anonymizer.package.world`)."""
+
+    SCHEMA_NAME: ClassVar[str] = "anonymizer.World"
+    SCHEMA_VERSION: ClassVar[str] = "1.0.0"
+
+    world_from_camera: list[list[float]] = Field(
+        min_length=4, max_length=4, description="4 x 4 rigid transform: x_world = M @ (x_camera, 1), metres"
+    )
+    up_axis: Literal["z"] = Field("z", description="the world axis against gravity; the floor is z = 0")
+    gravity: tuple[float, float, float] = Field(GRAVITY_WORLD, description="unit direction of gravity, world frame")
+    description: str = Field(WORLD_FRAME_TEXT, description="the frame's convention, in words")
+
+
 class SessionDocument(_Document):
     """One session (clip) of one subject: what its files hold and how to read them."""
 
     SCHEMA_NAME: ClassVar[str] = "anonymizer.Session"
-    SCHEMA_VERSION: ClassVar[str] = "1.0.0"
+    SCHEMA_VERSION: ClassVar[str] = "1.1.0"  # 1.1.0: coordinate_frames, world, world_absent
 
     session_id: str = Field(description="pseudonymous session (clip) id")
     fps: float = Field(gt=0, description="frames per second")
@@ -196,13 +221,29 @@ class SessionDocument(_Document):
     files: dict[str, str] = Field(
         description="format (mcap, usd, bvh, gltf) -> path relative to the subject folder"
     )
+    coordinate_frames: list[Literal["camera", "world"]] = Field(
+        [CAMERA], description="frames the trajectories are stated in: camera always, world with a calibrated camera and floor"
+    )
+    world: WorldDocument | None = Field(None, description="the gravity-aligned world frame; null: none was given")
+    world_absent: str | None = Field(None, description="why there is no world frame (null when there is one)")
+
+
+def world_fields(world: WorldFrame | None) -> dict[str, Any]:
+    """The :class:`SessionDocument` fields that state a session's world frame, or its absence."""
+    if world is None:
+        return {"coordinate_frames": [CAMERA], "world": None, "world_absent": NO_WORLD_REASON}
+    return {
+        "coordinate_frames": [CAMERA, WORLD],
+        "world": WorldDocument(world_from_camera=world.matrix.tolist()),
+        "world_absent": None,
+    }
 
 
 class SubjectDocument(_Document):
     """``subjects/<pseudonym>/subject.json``: a subject and its sessions."""
 
     SCHEMA_NAME: ClassVar[str] = "anonymizer.Subject"
-    SCHEMA_VERSION: ClassVar[str] = "1.0.0"
+    SCHEMA_VERSION: ClassVar[str] = "1.1.0"  # 1.1.0: sessions state their coordinate frames (Session 1.1.0)
 
     subject_id: str = Field(description="pseudonymous subject id")
     body_model: str = Field(description="body model the parameters belong to")
@@ -221,13 +262,6 @@ def schema_id(name: str, version: str) -> str:
     """The ``$id`` of a schema: ``https://anonymizer.invalid/schemas/<name>/<version>``."""
     return f"{SCHEMA_ID_PREFIX}{name}/{version}"
 
-
-def schema_version_from_id(value: str) -> str | None:
-    """The version part of one of our schema ids, or None for any other id."""
-    if not value.startswith(SCHEMA_ID_PREFIX):
-        return None
-    _, _, version = value[len(SCHEMA_ID_PREFIX):].rpartition("/")
-    return version or None
 
 
 def message_json_schema(model: type[_Document]) -> dict[str, Any]:

@@ -16,6 +16,7 @@ frame                       int32                clip frame index
 time_s                      float64              seconds from the clip start, frame / fps
 body_model                  string               body model of the parameters
 phenotype                   float32[P]           shape parameters (labels in the metadata)
+phenotype_<label>           float32              each shape parameter by name (``phenotype_age``)
 global_orient               float32[3]           axis-angle, radians, camera frame
 transl                      float32[3]           metres, camera frame
 body_pose                   float32[NB][3]       axis-angle per posed bone, radians
@@ -23,10 +24,20 @@ joints3d                    float32[K][3]        metres, camera frame
 keypoints2d                 float32[K][3]        x px, y px, confidence; NaN if not detected
 has_keypoints               bool                 the subject was detected in the frame
 observed                    bool                 False where the frame was interpolated
+joints_observed             bool[K]              the fit used a detection of the keypoint
 reprojection_error_px       float32              confidence-weighted mean 2D error
 fx, fy, cx, cy              float32              pinhole intrinsics, pixels
 image_width, image_height   int32                pixels
+has_world                   bool                 the session has a gravity-aligned world frame
+global_orient_world         float32[3]           axis-angle, radians, world frame; NaN without
+transl_world                float32[3]           metres, world frame (z: height above the floor)
+joints3d_world              float32[K][3]        metres, world frame; NaN without
 ==========================  ===================  ==============================================
+
+The world frame (:mod:`anonymizer.package.world`: z up against gravity, the floor z = 0) exists
+only for sessions whose camera and floor were calibrated; elsewhere ``has_world`` is False and
+the ``*_world`` columns are NaN, never a guessed frame. The columns are in every table so that
+sessions with and without a world share one schema (one Hugging Face dataset).
 
 The schema's key-value metadata ``anonymizer`` (JSON) names the table version, the posed bones,
 the keypoints and the phenotype labels. Pages carry CRC checksums, checked on every read here;
@@ -53,7 +64,7 @@ from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
 
 logger = logging.getLogger(__name__)
 
-PARQUET_SCHEMA_VERSION = "1.0.0"
+PARQUET_SCHEMA_VERSION = "1.3.0"  # 1.1.0: joints_observed; 1.2.0: phenotype_<label> columns; 1.3.0: the world frame
 METADATA_KEY = b"anonymizer"
 DEFAULT_SPLIT = "train"
 ROW_GROUP_ROWS = 8192
@@ -100,6 +111,16 @@ def _array_type(dims: tuple[int, ...]) -> pa.DataType:
     return kind
 
 
+def _bool_list(k: int) -> pa.DataType:
+    """A fixed-size list of ``k`` booleans, items named ``element`` like :func:`_array_type`'s."""
+    return pa.list_(pa.field("element", pa.bool_()), k)
+
+
+def phenotype_column(label: str) -> str:
+    """The column of one named shape parameter."""
+    return f"phenotype_{label}"
+
+
 def frame_schema(layout: TableLayout) -> pa.Schema:
     """The Arrow schema of a frame table of this layout, with its metadata."""
     f32 = pa.float32()
@@ -112,6 +133,8 @@ def frame_schema(layout: TableLayout) -> pa.Schema:
         _field("time_s", pa.float64(), "seconds from the clip start, frame / fps"),
         _field("body_model", pa.string(), "body model the parameters belong to"),
         _field("phenotype", _array_type((p,)), "body-model shape parameters, in phenotype_labels order"),
+        # The same values by name: a table viewer or DataFrame shows "age", not element 1 of 6.
+        *(_field(phenotype_column(label), f32, f"body-model shape parameter {label!r}") for label in layout.phenotype_labels),
         _field("global_orient", vec3, "axis-angle of the body, radians, camera frame"),
         _field("transl", vec3, "translation of the body, metres, camera frame"),
         _field("body_pose", _array_type((nb, 3)), "axis-angle per posed bone, radians, pose_bones order"),
@@ -119,6 +142,11 @@ def frame_schema(layout: TableLayout) -> pa.Schema:
         _field("keypoints2d", _array_type((k, 3)), "x px, y px, confidence 0-1; NaN where not detected"),
         _field("has_keypoints", pa.bool_(), "the subject was detected in this frame"),
         _field("observed", pa.bool_(), "False where the frame was interpolated, not fitted"),
+        _field(
+            "joints_observed", _bool_list(k),
+            "per keypoint: True where the fit used a detection of it; False where out of view, rejected as a detector "
+            "error or interpolated, so the priors and neighbouring frames placed it",
+        ),
         _field("reprojection_error_px", f32, "confidence-weighted mean 2D error, pixels"),
         _field("fx", f32, "focal length, pixels"),
         _field("fy", f32, "focal length, pixels"),
@@ -126,6 +154,10 @@ def frame_schema(layout: TableLayout) -> pa.Schema:
         _field("cy", f32, "principal point, pixels"),
         _field("image_width", pa.int32(), "pixels"),
         _field("image_height", pa.int32(), "pixels"),
+        _field("has_world", pa.bool_(), "the session has a gravity-aligned world frame (a calibrated camera and floor)"),
+        _field("global_orient_world", vec3, "axis-angle of the body, radians, world frame (z up, floor z = 0); NaN without one"),
+        _field("transl_world", vec3, "translation of the body, metres, world frame; NaN without one"),
+        _field("joints3d_world", _array_type((k, 3)), "3D keypoints, metres, world frame, keypoint_names order; NaN without one"),
     ]
     metadata = {METADATA_KEY: json.dumps(layout.metadata(), sort_keys=True).encode("utf-8")}
     return pa.schema(fields, metadata=metadata)
@@ -137,6 +169,13 @@ def _fixed(values: np.ndarray, dims: tuple[int, ...]) -> pa.Array:
     for depth in range(len(dims) - 1, -1, -1):
         out = pa.FixedSizeListArray.from_arrays(out, type=_array_type(dims[depth:]))
     return out
+
+
+def _joints_observed(batch: FrameBatch, k: int) -> pa.Array:
+    """(N,) fixed-size lists of K booleans; fit records without the flags read as every keypoint
+    of a fitted frame."""
+    flags = batch.joints_observed if batch.joints_observed is not None else np.repeat(batch.observed[:, None], k, axis=1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(flags, dtype=bool).reshape(-1)), type=_bool_list(k))
 
 
 def batch_table(info: SessionInfo, batch: FrameBatch, schema: pa.Schema) -> pa.Table:
@@ -151,6 +190,7 @@ def batch_table(info: SessionInfo, batch: FrameBatch, schema: pa.Schema) -> pa.T
         "time_s": pa.array(batch.frame / info.fps),
         "body_model": pa.array([info.body_model] * n, pa.string()),
         "phenotype": _fixed(pheno, (len(info.phenotype),)),
+        **{phenotype_column(label): pa.array(np.full(n, value, np.float32)) for label, value in info.phenotype.items()},
         "global_orient": _fixed(batch.global_orient, (3,)),
         "transl": _fixed(batch.transl, (3,)),
         "body_pose": _fixed(batch.body_pose, (info.n_bones, 3)),
@@ -158,6 +198,7 @@ def batch_table(info: SessionInfo, batch: FrameBatch, schema: pa.Schema) -> pa.T
         "keypoints2d": _fixed(batch.keypoints2d, (info.n_keypoints, 3)),
         "has_keypoints": pa.array(batch.has_keypoints),
         "observed": pa.array(batch.observed),
+        "joints_observed": _joints_observed(batch, info.n_keypoints),
         "reprojection_error_px": pa.array(batch.reprojection_error_px.astype(np.float32)),
         "fx": pa.array(np.full(n, cam.fx, np.float32)),
         "fy": pa.array(np.full(n, cam.fy, np.float32)),
@@ -165,8 +206,25 @@ def batch_table(info: SessionInfo, batch: FrameBatch, schema: pa.Schema) -> pa.T
         "cy": pa.array(np.full(n, cam.cy, np.float32)),
         "image_width": pa.array(np.full(n, cam.width, np.int32)),
         "image_height": pa.array(np.full(n, cam.height, np.int32)),
+        **_world_columns(info, batch),
     }
     return pa.Table.from_arrays([columns[f.name] for f in schema], schema=schema)
+
+
+def _world_columns(info: SessionInfo, batch: FrameBatch) -> dict[str, pa.Array]:
+    """The ``*_world`` columns of a batch: its trajectories in the session's world, NaN without one."""
+    n, k = len(batch), info.n_keypoints
+    world = info.world
+    if world is None:
+        orient, transl, joints = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, k, 3), np.nan)
+    else:
+        orient, transl, joints = world.orientations(batch.global_orient), world.translations(batch.transl), world.points(batch.joints3d)
+    return {
+        "has_world": pa.array(np.full(n, world is not None)),
+        "global_orient_world": _fixed(orient, (3,)),
+        "transl_world": _fixed(transl, (3,)),
+        "joints3d_world": _fixed(joints, (k, 3)),
+    }
 
 
 def _writer(where: Path, schema: pa.Schema) -> pq.ParquetWriter:
@@ -293,11 +351,6 @@ def reshard(
     assert index == n_shards - 1
     return shards
 
-
-def read_layout(path: str | Path) -> TableLayout:
-    """The layout a frame table's metadata names."""
-    metadata = pq.read_schema(str(path)).metadata or {}
-    return TableLayout.from_metadata(json.loads(metadata[METADATA_KEY]))
 
 
 def verify_parquet(path: str | Path) -> list[str]:

@@ -5,13 +5,14 @@ Layout (``<root>/<dataset name>/<version>/``)::
     README.md                      dataset card, Hugging Face front matter
     LICENSE.md                     data licence and the body model's terms
     croissant.json                 Croissant 1.0 JSON-LD with the responsible-AI fields
+    foxglove-layout.json           a Foxglove layout for the MCAP shards (import it in Foxglove)
     manifest.json                  this module's ReleaseManifest, written last but one
     manifest.sig                   the steward's Ed25519 signature of manifest.json, written last
     manifest.pub                   the steward's public key (PEM), also stated in the card
     schemas/                       JSON Schemas of the release's JSON documents
     data/<split>-<k>-of-<n>.parquet   the frame table (see parquet_shard)
     subjects/<subject>/subject.json   SubjectDocument
-    subjects/<subject>/<session>.{mcap,usdz,bvh,glb}
+    subjects/<subject>/<session>.{mcap,npz,usdz,bvh,glb}
     clips/<session>/mesh.mp4       the mesh-only video, when shipped
 
 ``manifest.json`` lists every other file with its size and SHA-256, the version of every schema
@@ -32,7 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anonymizer.audit.config import ReidConfig
 from anonymizer.core.artifacts import MANIFEST_NAME, FileEntry, copy_file, verify_folder, write_json_atomic
-from anonymizer.core.errors import VerificationError
+from anonymizer.core.sealing import discard, seal, staging_path
 from anonymizer.core.hashing import sha256_file
 from anonymizer.package.bvh import verify_bvh
 from anonymizer.package.card import (
@@ -56,12 +56,14 @@ from anonymizer.package.card import (
     render_card,
     render_croissant,
     render_licence,
+    TEMPLATE_DIR,
 )
 from anonymizer.package.config import GateCheck, PackageConfig
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.gltf import verify_glb
 from anonymizer.package.ledger import FileLedger
 from anonymizer.package.mcap_shard import verify_session_mcap
+from anonymizer.package.npz import verify_npz
 from anonymizer.package.messages import (
     JSON_SCHEMA_DIALECT,
     MESSAGE_MODELS,
@@ -74,6 +76,7 @@ from anonymizer.package.messages import (
     schema_id,
 )
 from anonymizer.package.parquet_shard import PARQUET_SCHEMA_VERSION, reshard, verify_parquet
+from anonymizer.package.resources import resource_dir
 from anonymizer.package.signing import (
     PUBLIC_KEY_FILE,
     SIGNATURE_FILE,
@@ -84,6 +87,19 @@ from anonymizer.package.signing import (
     signed_by,
 )
 from anonymizer.package.usd_shard import USD_SUFFIXES, validate_usd
+from anonymizer.release.layout import (  # shared with the reader, which installs without this package
+    CARD_FILE,
+    CROISSANT_FILE,
+    DATA_DIR,
+    LICENSE_FILE,
+    SCHEMAS_DIR,
+    SESSION_SUFFIXES,
+    SUBJECT_FILE,
+    VIDEO_FILE,
+)
+from anonymizer.release.reader import find_releases
+
+FOXGLOVE_LAYOUT_FILE = "foxglove-layout.json"
 
 logger = logging.getLogger(__name__)
 
@@ -91,15 +107,7 @@ RELEASE_MANIFEST_VERSION = "2.1.0"  # 2.1.0: shape_mitigation
 RELEASE_MANIFEST_SCHEMA = "anonymizer.ReleaseManifest"
 SHARD_SCHEMA = "anonymizer.shard"
 FRAME_TABLE_SCHEMA = "anonymizer.FrameTable"
-DEFAULT_SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
-SUBJECT_FILE = "subject.json"
-CARD_FILE = "README.md"
-LICENSE_FILE = "LICENSE.md"
-CROISSANT_FILE = "croissant.json"
-SCHEMAS_DIR = "schemas"
-DATA_DIR = "data"
-VIDEO_FILE = "mesh.mp4"
-SESSION_SUFFIXES = {"mcap": ".mcap", "usd": ".usdz", "bvh": ".bvh", "gltf": ".glb"}
+DEFAULT_SCHEMA_DIR = resource_dir("schemas")
 
 
 class ReleaseGateRecord(BaseModel):
@@ -214,9 +222,10 @@ def build_release(
                 f"session {s.document.session_id} of {s.subject_id} has another body model or layout "
                 f"than {first.document.session_id}: one release holds one"
             )
-    staging = final.with_name(final.name + ".incomplete")
-    if staging.exists():
-        shutil.rmtree(staging)
+    # Built beside the published release and sealed over it whole (:mod:`anonymizer.core.sealing`);
+    # a build that fails leaves its staging for inspection, cleared by the next build.
+    staging = staging_path(final)
+    discard(staging)
     staging.mkdir(parents=True)
     ledger = FileLedger(staging)
 
@@ -268,17 +277,21 @@ def build_release(
         pose_bones=first.pose_bones,
         keypoint_names=first.keypoint_names,
         phenotype_labels=tuple(first.document.phenotype),
-        formats=tuple(f for f in ("usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
+        formats=tuple(f for f in ("npz", "usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
         waived={k: [c.value for c in v] for k, v in waived.items()},
         override_reason=config.override_reason,
         shape_mitigation=shape_mitigation,
         public_key=public_key.hex(),
+        world_sessions=sum(1 for s in sessions if s.document.world is not None),
     )
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
     _write_text(staging / PUBLIC_KEY_FILE, public_key_pem(public_key), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
-    shard_entries = [ledger.add_file(p) for p in shards]
-    _write_json(staging / CROISSANT_FILE, render_croissant(config, stats, shard_entries), ledger)
+    # Foxglove opens every session's MCAP with this layout: skeleton, 2D keypoints, fit error.
+    _write_text(staging / FOXGLOVE_LAYOUT_FILE, (TEMPLATE_DIR / FOXGLOVE_LAYOUT_FILE).read_text(encoding="utf-8"), ledger)
+    for shard in shards:
+        ledger.add_file(shard)
+    _write_json(staging / CROISSANT_FILE, render_croissant(config, stats, ledger.entries()), ledger)
 
     ledger.check_against_disk()
     manifest = ReleaseManifest(
@@ -301,7 +314,7 @@ def build_release(
     )
     write_json_atomic(staging / MANIFEST_NAME, manifest)
     sign_manifest(staging, signing_key)
-    _swap(staging, final)
+    seal(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
     return final
 
@@ -335,28 +348,7 @@ def _write_text(path: Path, text: str, ledger: FileLedger) -> None:
     ledger.add_file(path)
 
 
-def _swap(staging: Path, final: Path) -> None:
-    if final.exists():
-        old = final.with_name(final.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-        os.replace(staging, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(staging, final)
-
-
 # --- verification -----------------------------------------------------------------------------
-
-
-def find_releases(path: str | Path) -> list[Path]:
-    """The release folders at or under ``path``: itself if it holds a manifest, else any
-    ``<name>/<version>/`` below it that does."""
-    path = Path(path)
-    if (path / MANIFEST_NAME).is_file():
-        return [path]
-    return sorted(p.parent for p in path.glob(f"*/*/{MANIFEST_NAME}") if p.is_file())
 
 
 def verify_release(path: str | Path, schema_dir: Path | None = None, public_key: str | None = None) -> list[str]:
@@ -454,6 +446,8 @@ def _verify_one(release: Path, schema_dir: Path | None, public_key: str | None) 
             found = verify_bvh(file, frames_of.get(rel))
         elif file.suffix == ".glb":
             found = verify_glb(file, frames_of.get(rel))
+        elif file.suffix == ".npz":
+            found = verify_npz(file, frames_of.get(rel))
         elif rel == CROISSANT_FILE:
             found = _verify_croissant(release, file, manifest)
         elif file.suffix == ".json":
@@ -559,10 +553,3 @@ def _verify_video(path: Path) -> list[str]:
     except (av.FFmpegError, OSError) as exc:
         return [f"{path}: unreadable video ({exc})"]
     return []
-
-
-def verify_or_raise(path: str | Path, public_key: str | None = None) -> None:
-    """Raise :class:`VerificationError` listing every problem of the release(s) at ``path``."""
-    problems = verify_release(path, public_key=public_key)
-    if problems:
-        raise VerificationError(problems)

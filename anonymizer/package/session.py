@@ -16,6 +16,7 @@ import numpy as np
 from anonymizer.audit.records import ReleasedShape
 from anonymizer.core.errors import StageError
 from anonymizer.core.records import Camera, FitFrame, FitTrack, Person2D
+from anonymizer.package.world import WorldFrame
 
 DEFAULT_BATCH = 1024
 
@@ -37,6 +38,7 @@ class SessionInfo:
     camera: Camera
     age_years: float | None = None
     height_sd_m: float | None = None
+    world: WorldFrame | None = None  # None: no calibrated camera and floor, camera frame only
 
     @classmethod
     def from_fit(
@@ -47,11 +49,14 @@ class SessionInfo:
         camera: Camera,
         keypoint_names: Iterable[str],
         shape: ReleasedShape | None = None,
+        world: WorldFrame | None = None,
     ) -> SessionInfo:
         """The session of a fitted track, with the shape it is released with.
 
         ``shape`` (the run's :class:`~anonymizer.audit.records.ReleasedShape` of this track)
         replaces the fitted phenotype, height, its uncertainty and age; None releases the fit's.
+        ``world``: the session's gravity-aligned frame (:func:`~anonymizer.package.world.world_frame`)
+        where the camera and floor were calibrated.
         """
         if shape is not None and (shape.track_id, shape.subject_id) != (track.track_id, track.subject_id):
             raise StageError("package", session_id, f"the released shape of track {shape.track_id} was given for track {track.track_id}")
@@ -69,6 +74,7 @@ class SessionInfo:
             camera=camera,
             age_years=shape.age_years if shape is not None else track.age_years,
             height_sd_m=shape.height_sd_m if shape is not None else track.height_sd_m,
+            world=world,
         )
 
     @property
@@ -94,6 +100,9 @@ class FrameBatch:
         has_keypoints: (T,) bool, whether the subject was detected in the frame.
         reprojection_error_px: (T,) float.
         observed: (T,) bool, False where the frame was interpolated.
+        joints_observed: (T, K) bool, True where the fit used a detection of the keypoint (False
+            out of view, rejected as a detector error, or in an interpolated frame); None where
+            the fit records predate it, read as every keypoint of a fitted frame.
     """
 
     frame: np.ndarray
@@ -105,6 +114,7 @@ class FrameBatch:
     has_keypoints: np.ndarray
     reprojection_error_px: np.ndarray
     observed: np.ndarray
+    joints_observed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -122,6 +132,8 @@ class FrameBatch:
             "reprojection_error_px": (n,),
             "observed": (n,),
         }
+        if self.joints_observed is not None:
+            expected["joints_observed"] = (n, info.n_keypoints)
         for name, shape in expected.items():
             value = getattr(self, name)
             if value.shape != shape:
@@ -213,4 +225,6 @@ def _batch(info: SessionInfo, rows: list[tuple[FitFrame, Person2D | None]]) -> F
         has_keypoints=has,
         reprojection_error_px=np.array([fit.reprojection_error_px for fit, _ in rows], dtype=np.float64),
         observed=np.array([fit.observed for fit, _ in rows], dtype=bool),
+        joints_observed=np.array([fit.joints_observed for fit, _ in rows], dtype=bool).reshape(n, k)
+        if all(fit.joints_observed is not None for fit, _ in rows) else None,
     )

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import os
 import re
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from anonymizer.core.artifacts import MANIFEST_NAME
+from anonymizer.core.sealing import write_bytes_sealed
 
 SIGNATURE_FILE = "manifest.sig"
 PUBLIC_KEY_FILE = "manifest.pub"
@@ -84,9 +84,7 @@ def sign_manifest(release: Path, key: Ed25519PrivateKey) -> Path:
     """Write ``manifest.sig``: the signature of ``manifest.json``'s bytes (written last)."""
     signature = key.sign((release / MANIFEST_NAME).read_bytes())
     target = release / SIGNATURE_FILE
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_bytes(signature)
-    os.replace(tmp, target)
+    write_bytes_sealed(target, signature)
     return target
 
 

@@ -3,14 +3,14 @@
 Output folder (work area, never published as such)::
 
     gate.json                                 every track's gate decision (steward-only)
-    subjects/<subject>/<clip>.{mcap,usdz,bvh,glb}
+    subjects/<subject>/<clip>.{mcap,npz,usdz,bvh,glb}
     parts/<subject>/<clip>.parquet            the session's rows of the frame table
     sessions/<subject>/<clip>.json            SessionDocument
     clips/<clip>/mesh.mp4                     when include_mesh_video: the released tracks alone
 
 The stage reads ``roles.json`` from the fit output and the audit from the audit output (see
 :mod:`anonymizer.package.gate`). Shape, height, age and ``joints3d`` are the released ones of the
-run's ``shapes`` input (:mod:`anonymizer.audit.mitigation`), never the fitted ones when a
+run's ``shapes`` input (:mod:`anonymizer.shapes`), never the fitted ones when a
 mitigation generalised them; skeleton formats are rigged from the released phenotype too. Each
 session is read once, in batches, and fanned out to every writer, so memory stays flat in the
 session's length.
@@ -18,42 +18,79 @@ session's length.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
-import os
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Iterable
 
-from anonymizer.audit.mitigation import clip_released_shapes, released_frames, released_track
+import numpy as np
+
 from anonymizer.audit.records import ClipAudit
+from anonymizer.audit.stage import AuditOutput
 from anonymizer.core.artifacts import copy_file, write_json_atomic
 from anonymizer.core.errors import StageError
-from anonymizer.core.records import KEYPOINT_NAMES, FitFrame, FitTrack, TrackedFrame, read_jsonl
+from anonymizer.core.records import KEYPOINT_NAMES, FitTrack
+from anonymizer.core.sealing import write_text_sealed
+from anonymizer.core.stage import Opener, Stage, StageOutput, Unit
+from anonymizer.fit.stage import FitOutput
+from anonymizer.ingest.stage import IngestOutput
 from anonymizer.package.bvh import SessionBvhWriter
 from anonymizer.package.config import PackageConfig
-from anonymizer.package.gate import GateDecision, decide, load_roles
+from anonymizer.package.gate import GATE_FILE, GateDecision, decide, load_roles
 from anonymizer.package.gltf import SessionGltfWriter
 from anonymizer.package.mcap_shard import SessionMcapWriter
-from anonymizer.package.messages import CameraDocument, SessionDocument, document_json
+from anonymizer.package.npz import SessionNpzWriter
+from anonymizer.package.messages import CameraDocument, SessionDocument, document_json, world_fields
 from anonymizer.package.parquet_shard import SessionParquetWriter
 from anonymizer.package.release import SESSION_SUFFIXES
 from anonymizer.package.rig import SkeletonRig
 from anonymizer.package.session import FrameBatch, SessionInfo, fit_batches
 from anonymizer.package.usd_shard import SessionUsdWriter
+from anonymizer.package.world import world_frame
+from anonymizer.shapes.mitigation import released_frames, released_track
+from anonymizer.render.stage import RenderOutput
+from anonymizer.shapes.stage import ShapesOutput
+from anonymizer.track.stage import TrackOutput
 
 logger = logging.getLogger(__name__)
 
-GATE_FILE = "gate.json"
 SUBJECTS_DIR = "subjects"
 PARTS_DIR = "parts"
 SESSIONS_DIR = "sessions"
 CLIPS_DIR = "clips"
 
 
+class PackageOutput(StageOutput):
+    """One clip's packaged sessions (``subjects/``, ``parts/``, ``sessions/``, ``clips/``, see
+    :mod:`anonymizer.package.assemble`) and ``gate.json``, the release gate's decision on every track."""
+
+    stage = "package"
+
+    def decisions(self) -> list[GateDecision]:
+        return [GateDecision.model_validate(d) for d in json.loads((self.folder / GATE_FILE).read_text(encoding="utf-8"))["decisions"]]
+
+    @staticmethod
+    def write_gate(folder: Path, decisions: list[GateDecision]) -> None:
+        write_json_atomic(Path(folder) / GATE_FILE, {"decisions": [d.model_dump(mode="json") for d in decisions]})
+
+
+SKELETON_FORMATS = ("usd", "bvh", "gltf")  # the formats posed with a rig
+
+
 def formats(config: PackageConfig) -> list[str]:
-    """The per-session file formats the config asks for, MCAP always."""
-    return ["mcap"] + [f for f in ("usd", "bvh", "gltf") if getattr(config, f)]
+    """The per-session file formats the config asks for, MCAP and the AMASS-like .npz always."""
+    return ["mcap", "npz"] + [f for f in SKELETON_FORMATS if getattr(config, f)]
+
+
+def needs_rig(config: PackageConfig) -> bool:
+    return any(getattr(config, f) for f in SKELETON_FORMATS)
+
+
+def wants_rig(config: PackageConfig) -> bool:
+    """The stage builds each subject's rig: for the skeleton formats, or the MCAP scene's mesh."""
+    return needs_rig(config) or config.mcap_mesh
 
 
 def write_session(
@@ -65,16 +102,18 @@ def write_session(
 ) -> SessionDocument:
     """Write one session's files under ``folder`` (the stage layout) from one pass over its batches."""
     wanted = formats(config)
-    if rig is None and len(wanted) > 1:
+    if rig is None and needs_rig(config):
         raise StageError("package", info.session_id, "skeleton formats need the body model's rig")
     names = {fmt: f"{info.session_id}{SESSION_SUFFIXES[fmt]}" for fmt in wanted}
     subject_dir = folder / SUBJECTS_DIR / info.subject_id
-    writer_types = {"mcap": SessionMcapWriter, "usd": SessionUsdWriter, "bvh": SessionBvhWriter, "gltf": SessionGltfWriter}
+    writer_types = {"mcap": SessionMcapWriter, "npz": SessionNpzWriter, "usd": SessionUsdWriter, "bvh": SessionBvhWriter, "gltf": SessionGltfWriter}
     observed = detected = 0
     with ExitStack() as stack:
         writers = [stack.enter_context(SessionParquetWriter(folder / PARTS_DIR / info.subject_id / f"{info.session_id}.parquet", info))]
         for fmt in wanted:
-            args = (subject_dir / names[fmt], info) if fmt == "mcap" else (subject_dir / names[fmt], info, rig)
+            args = (subject_dir / names[fmt], info, rig) if fmt in SKELETON_FORMATS else (subject_dir / names[fmt], info)
+            if fmt == "mcap" and config.mcap_mesh:
+                args = (subject_dir / names[fmt], info, rig)  # its mesh, posed per frame, in the Foxglove scene
             writers.append(stack.enter_context(writer_types[fmt](*args)))
         for batch in batches:
             for writer in writers:
@@ -95,13 +134,11 @@ def write_session(
         height_sd_m=info.height_sd_m,
         camera=CameraDocument(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height),
         files=names,
+        **world_fields(info.world),
     )
     target = folder / SESSIONS_DIR / info.subject_id / f"{info.session_id}.json"
-    target.parent.mkdir(parents=True, exist_ok=True)
     # Not key-sorted: the phenotype's order is the order of the stored arrays.
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(json.dumps(document_json(document), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, target)
+    write_text_sealed(target, json.dumps(document_json(document), indent=2) + "\n")
     return document
 
 
@@ -118,13 +155,13 @@ def session_rig(track: FitTrack, config: PackageConfig, spec, bodies: dict[str, 
 
     if track.body_model == "anny":
         if "anny" not in bodies:
-            from anonymizer.body.anny_model import AnnyBody
+            from anonymizer.body.registry import load_body_model
 
-            bodies["anny"] = AnnyBody(device="cpu", dtype=torch.float64)  # the rig is built once, exactly
+            bodies["anny"] = load_body_model("anny", dtype=torch.float64)  # the rig is built once, exactly
         return SkeletonRig.from_anny(bodies["anny"], track.phenotype, track.pose_bones)
     if track.body_model == "smpl-a":
         if "smpl-a" not in bodies:
-            from anonymizer.body.interface import load_body_model
+            from anonymizer.body.registry import load_body_model
 
             fit = spec.pipeline.fit
             paths = {name: getattr(fit, name, None) for name in ("model_path", "kid_template_path")}
@@ -163,15 +200,14 @@ def write_released_video(
     scene, and everyone in it is released anyway.
     """
     from anonymizer.fit.body import build_body
-    from anonymizer.fit.stage import FRAMES_FILE
-    from anonymizer.render.stage import VIDEO_FILE, render_mesh_video
+    from anonymizer.render.stage import render_mesh_video
 
     chosen = [t for t in tracks if t.track_id in released]
     if len(chosen) == len(tracks):
-        copy_file(spec.input_dir("render") / VIDEO_FILE, target)
+        copy_file(spec.input(RenderOutput).video, target)
         return
     target.parent.mkdir(parents=True, exist_ok=True)
-    frames = read_jsonl(spec.input_dir("fit") / FRAMES_FILE, FitFrame)
+    frames = spec.input(FitOutput).frames()
     body = body if body is not None else build_body(spec.pipeline.fit)
     render_mesh_video(target, clip, camera, chosen, frames, shapes, body, spec.pipeline.render)
     logger.info(
@@ -179,31 +215,29 @@ def write_released_video(
     )
 
 
-def _load_audit(folder: Path) -> ClipAudit | None:
-    from anonymizer.audit.stage import load_audit
-
+def _load_audit(spec: Unit) -> ClipAudit | None:
     try:
-        return load_audit(folder)
+        return spec.input(AuditOutput).audit()
     except FileNotFoundError:
         return None
 
 
 def run(spec, folder: Path, progress) -> dict:
-    from anonymizer.fit.stage import FRAMES_FILE, load_fit
-    from anonymizer.ingest.stage import load_clip
+    from anonymizer.fit.stage import load_floor
     from anonymizer.render.stage import VIDEO_FILE
-    from anonymizer.track.stage import TRACKS_FILE
 
     config: PackageConfig = spec.config
-    clip = load_clip(spec.input_dir("ingest"))
-    fit_dir = spec.input_dir("fit")
-    camera, tracks, _ = load_fit(fit_dir)
+    clip = spec.input(IngestOutput).clip()
+    fit = spec.input(FitOutput)
+    fit_dir = fit.folder
+    camera, tracks = fit.camera(), fit.tracks()
+    floor = load_floor(fit_dir)  # None: no calibrated camera, no world frame
     roles = load_roles(fit_dir)
-    audit = _load_audit(spec.input_dir("audit"))
+    audit = _load_audit(spec)
     decisions: list[GateDecision] = [
         decide(track, roles.get(track.track_id), audit, set(config.gate_overrides)) for track in tracks
     ]
-    write_json_atomic(folder / GATE_FILE, {"decisions": [d.model_dump(mode="json") for d in decisions]})
+    PackageOutput.write_gate(folder, decisions)
     for d in decisions:
         if not d.released:
             logger.warning("release gate: subject %s of clip %s refused: %s", d.subject_id, clip.clip_id, "; ".join(d.reasons))
@@ -211,7 +245,7 @@ def run(spec, folder: Path, progress) -> dict:
             logger.warning("release gate: subject %s released with %s waived", d.subject_id, ", ".join(c.value for c in d.waived))
     released = {d.track_id for d in decisions if d.released}
 
-    shapes = clip_released_shapes(spec, "package", tracks)
+    shapes = spec.input(ShapesOutput).for_tracks(spec.stage, spec.clip_id, tracks)
     rig_bodies: dict[str, object] = {}  # body model name -> the model rigs are built from
     pose_body = None
     sessions = []
@@ -221,18 +255,25 @@ def run(spec, folder: Path, progress) -> dict:
             continue
         shape = shapes[fitted.track_id]
         track = released_track(fitted, shape)  # what every writer, the rig included, reads
-        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES, shape)
-        rig = session_rig(track, config, spec, rig_bodies) if len(formats(config)) > 1 else None
-        frames = (r for r in read_jsonl(fit_dir / FRAMES_FILE, FitFrame) if r.track_id == track.track_id)
+        rig = session_rig(track, config, spec, rig_bodies) if wants_rig(config) else None
+        frames = (r for r in fit.frames() if r.track_id == track.track_id)
         if shape.generalised:
             if pose_body is None:
                 from anonymizer.fit.body import build_body
 
                 pose_body = build_body(spec.pipeline.fit)  # the very body the render poses the shape with
             frames = released_frames(pose_body, shape, frames)
+        world = None
+        if floor is not None:
+            first = next(frames)
+            frames = itertools.chain([first], frames)
+            # The root about which global_orient turns: anny's origin, SMPL-A's shaped pelvis.
+            offset = (rig or session_rig(track, config, spec, rig_bodies)).root_offset if track.body_model != "anny" else None
+            world = world_frame(floor, np.asarray(first.transl), offset)
+        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES, shape, world)
         keypoints = (
             (f.frame, p.person)
-            for f in read_jsonl(spec.input_dir("track") / TRACKS_FILE, TrackedFrame)
+            for f in spec.input(TrackOutput).frames()
             for p in f.persons
             if p.track_id == track.track_id
         )
@@ -246,3 +287,15 @@ def run(spec, folder: Path, progress) -> dict:
         "refused": len(decisions) - len(sessions),
         "waived": {d.subject_id: [c.value for c in d.waived] for d in decisions if d.released and d.waived},
     }
+
+
+def _fitted_tracks(inputs: Opener) -> int:
+    return len(inputs(FitOutput).tracks())
+
+
+# Progress counts every fitted track, released or refused.
+STAGE = Stage(
+    name="package", output=PackageOutput,
+    reads=(IngestOutput, TrackOutput, FitOutput, ShapesOutput, RenderOutput, AuditOutput),
+    progress_unit="tracks", progress_total=_fitted_tracks,
+)

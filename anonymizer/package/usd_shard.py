@@ -70,6 +70,7 @@ from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdSkel, UsdValidation, Vt
 
 from anonymizer.core.errors import StageError
 from anonymizer.core.hashing import sha256_file
+from anonymizer.core.sealing import staging_path
 from anonymizer.package.ledger import FileLedger, SealedOutput
 from anonymizer.package.rig import SkeletonRig, matrix_to_quat_xyzw
 from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
@@ -157,7 +158,7 @@ class SessionUsdWriter(SealedOutput):
             raise StageError("package", info.session_id, "the rig does not pose the session's bones")
         if clip_frames < 1:
             raise StageError("package", info.session_id, "clip_frames must be positive")
-        self.tmp = self.path.with_name(f"{self.path.stem}.incomplete{self.path.suffix}")
+        self.tmp = staging_path(self.path, keep_suffix=True)  # USD picks its format by the suffix
         self.info = info
         self.rig = rig
         self.clip_frames = clip_frames

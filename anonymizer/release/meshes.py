@@ -13,7 +13,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from anonymizer.package.errors import ReleaseError
+from anonymizer.release.errors import ReleaseError
 
 _BATCH = 64
 _LICENSED = {"smpl-a": "SMPL-A meshes need the SMPL model and kid template files (model_path, kid_template_path), which their licences forbid redistributing"}
@@ -36,9 +36,9 @@ class AnnyMeshModel:
     """anny, as the fit used it (:class:`~anonymizer.body.anny_model.AnnyBody`)."""
 
     def __init__(self) -> None:
-        from anonymizer.body.anny_model import AnnyBody
+        from anonymizer.body.registry import load_body_model
 
-        self._body = AnnyBody(device="cpu")
+        self._body = load_body_model("anny")
         self.faces = self._body.faces.numpy()
 
     def vertices(self, phenotype, pose_bones, global_orient, transl, body_pose) -> np.ndarray:
@@ -55,22 +55,23 @@ class AnnyMeshModel:
         with torch.no_grad():
             for start in range(0, len(body_pose), _BATCH):
                 window = slice(start, start + _BATCH)
-                result = self._body(
+                posed = self._body.pose(
                     pheno,
                     torch.as_tensor(np.asarray(global_orient[window]), dtype=dtype),
                     torch.as_tensor(np.asarray(transl[window]), dtype=dtype),
                     torch.as_tensor(np.asarray(body_pose[window]), dtype=dtype),
                     vertices=True,
                 )
-                out.append(result["vertices"].numpy())
+                assert posed.vertices is not None
+                out.append(posed.vertices.numpy())
         return np.concatenate(out) if out else np.zeros((0, self.faces.max() + 1, 3), np.float32)
 
 
 class LicensedMeshModel:
-    """A body model built from user-supplied files (:func:`anonymizer.body.interface.load_body_model`)."""
+    """A body model built from user-supplied files (:func:`anonymizer.body.registry.load_body_model`)."""
 
     def __init__(self, name: str, model_path: str, kid_template_path: str):
-        from anonymizer.body.interface import load_body_model
+        from anonymizer.body.registry import load_body_model
 
         self._body = load_body_model(name, model_path=model_path, kid_template_path=kid_template_path)  # type: ignore[arg-type]
         self.faces = self._body.faces.numpy()
@@ -101,7 +102,12 @@ class LicensedMeshModel:
 def body_mesh_model(name: str, model_path: str | None = None, kid_template_path: str | None = None) -> MeshModel:
     """The mesh model of a body model by its release name (licensed ones need their files)."""
     if name == "anny":
-        return AnnyMeshModel()
+        try:
+            return AnnyMeshModel()
+        except ImportError as exc:
+            raise ReleaseError(
+                f"anny meshes need the body model: pip install 'anonymizer-reader[meshes]' or the full anonymizer ({exc.name} missing)"
+            ) from None
     if name in _LICENSED:
         if model_path is None or kid_template_path is None:
             raise ReleaseError(_LICENSED[name])

@@ -1,4 +1,10 @@
-"""The objects :func:`open` returns: a release, its subjects and sessions, frames."""
+"""The objects :func:`open` returns: a release, its subjects and sessions, frames.
+
+Only numpy is imported with the module, pyarrow when frames are first read; PyTorch (:meth:`Release.torch_dataset`) and the
+body model (:meth:`Session.vertices`) are imported when first used, so the reader installs and imports on its own. Reading
+the MCAP shard and verifying a release are the full package's, which sits above the reader
+(:func:`anonymizer.package.mcap_shard.read_session_mcap`, :func:`anonymizer.package.release.verify_release`).
+"""
 
 from __future__ import annotations
 
@@ -6,22 +12,13 @@ import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.dataset as ds
 
-from anonymizer.core.artifacts import MANIFEST_NAME
-from anonymizer.package.errors import ReleaseError
-from anonymizer.package.messages import SessionDocument, SubjectDocument, parse_document
-from anonymizer.package.release import (
-    DATA_DIR,
-    SUBJECT_FILE,
-    ReleaseManifest,
-    find_releases,
-    verify_release,
-)
+from anonymizer.release.errors import ReleaseError
+from anonymizer.release.layout import CAMERA_FRAME, DATA_DIR, MANIFEST_NAME, SUBJECT_FILE, SUBJECTS_DIR
+from anonymizer.release.records import Camera, ManifestRecord, SessionRecord, SubjectRecord, WorldRecord
 
 # Frame-table columns and the numpy dtype each becomes.
 ARRAY_FIELDS: dict[str, np.dtype] = {
@@ -35,11 +32,19 @@ ARRAY_FIELDS: dict[str, np.dtype] = {
     "has_keypoints": np.dtype(bool),
     "observed": np.dtype(bool),
     "reprojection_error_px": np.dtype(np.float32),
+    # The world frame (z up against gravity, the floor z = 0): NaN where has_world is False.
+    "has_world": np.dtype(bool),
+    "global_orient_world": np.dtype(np.float32),
+    "transl_world": np.dtype(np.float32),
+    "joints3d_world": np.dtype(np.float32),
 }
+WORLD_FIELDS = ("global_orient_world", "transl_world", "joints3d_world")
 
 
-def _column_array(column: pa.ChunkedArray, dtype: np.dtype) -> np.ndarray:
-    """A (nested fixed-size list) column as an (N, *shape) numpy array."""
+def _column_array(column, dtype: np.dtype) -> np.ndarray:
+    """A (nested fixed-size list) pyarrow column as an (N, *shape) numpy array."""
+    import pyarrow as pa
+
     array = column.combine_chunks()
     shape = [len(array)]
     while pa.types.is_fixed_size_list(array.type):
@@ -50,7 +55,7 @@ def _column_array(column: pa.ChunkedArray, dtype: np.dtype) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Frame:
-    """One frame of one session (NB posed bones, K keypoints); units as in the frame table."""
+    """One frame of one session (NB posed bones, K keypoints, P shape parameters)."""
 
     subject_id: str
     session_id: str
@@ -64,12 +69,18 @@ class Frame:
     has_keypoints: bool
     observed: bool
     reprojection_error_px: float
+    phenotype: np.ndarray  # (P,) shape parameters, Session.phenotype_labels order
+    intrinsics: np.ndarray  # (3, 3) pinhole K of the source camera, pixels
+    # The same in the session's world frame (Session.world); None where it has none.
+    global_orient_world: np.ndarray | None = None  # (3,) axis-angle, radians
+    transl_world: np.ndarray | None = None  # (3,) metres; the root's z is its height above the floor
+    joints3d_world: np.ndarray | None = None  # (K, 3) metres
 
 
 class Session:
     """One session (clip) of one subject."""
 
-    def __init__(self, release: Release, subject: Subject, document: SessionDocument):
+    def __init__(self, release: Release, subject: Subject, document: SessionRecord):
         self.release = release
         self.subject = subject
         self.document = document
@@ -90,8 +101,41 @@ class Session:
     def phenotype(self) -> dict[str, float]:
         return dict(self.document.phenotype)
 
+    @property
+    def phenotype_labels(self) -> tuple[str, ...]:
+        return tuple(self.document.phenotype)
+
+    @property
+    def camera(self) -> Camera:
+        return self.document.camera
+
+    @property
+    def coordinate_frame(self) -> str:
+        """What the session's positions and orientations (``transl``, ``joints3d``, ...) are in, plainly."""
+        return CAMERA_FRAME
+
+    @property
+    def coordinate_frames(self) -> tuple[str, ...]:
+        """``("camera",)``, or ``("camera", "world")`` where the camera and floor were calibrated."""
+        return self.document.coordinate_frames
+
+    @property
+    def world(self) -> WorldRecord | None:
+        """The gravity-aligned world frame (``*_world`` fields are in it), or None:
+        :attr:`world_absent` says why."""
+        return self.document.world
+
+    @property
+    def world_absent(self) -> str | None:
+        return self.document.world_absent
+
+    @property
+    def formats(self) -> tuple[str, ...]:
+        """The session's own files (``mcap``, ``usd``, ``bvh``, ``gltf``, ``npz``), sorted."""
+        return tuple(sorted(self.document.files))
+
     def file(self, fmt: str) -> Path:
-        """The session's file of a format (``mcap``, ``usd``, ``bvh``, ``gltf``)."""
+        """The session's file of a format (``mcap``, ``usd``, ``bvh``, ``gltf``, ``npz``)."""
         if fmt not in self.document.files:
             raise ReleaseError(f"session {self.session_id} has no {fmt} file", str(self.release.path))
         return self.subject.folder / self.document.files[fmt]
@@ -99,14 +143,17 @@ class Session:
     def arrays(self, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """The session's frames from the frame table: field -> (T, ...) numpy array, by frame.
 
-        ``fields`` defaults to every array field (:data:`ARRAY_FIELDS`).
+        ``fields`` defaults to every array field (:data:`ARRAY_FIELDS`) the frame table holds (the
+        world-frame ones since table version 1.3.0; NaN in sessions without a world frame).
         """
-        fields = list(fields or ARRAY_FIELDS)
+        fields = list(fields or [f for f in ARRAY_FIELDS if f in self.release._dataset.schema.names])
         unknown = [f for f in fields if f not in ARRAY_FIELDS]
         if unknown:
             raise ReleaseError(f"unknown fields {unknown}; known: {list(ARRAY_FIELDS)}")
+        import pyarrow.dataset as ds  # imports pandas where installed: only when frames are read
+
         columns = list(dict.fromkeys(["frame", *fields]))
-        table = self.release._table().to_table(
+        table = self.release._dataset.to_table(
             columns=columns,
             filter=(ds.field("subject_id") == self.subject.subject_id) & (ds.field("session_id") == self.session_id),
         )
@@ -121,6 +168,8 @@ class Session:
     def frames(self) -> Iterator[Frame]:
         """Every frame of the session, in order."""
         a = self.arrays()
+        phenotype = np.array(list(self.document.phenotype.values()), np.float32)
+        intrinsics = self.camera.intrinsics
         for i in range(self.n_frames):
             yield Frame(
                 subject_id=self.subject.subject_id,
@@ -135,13 +184,15 @@ class Session:
                 has_keypoints=bool(a["has_keypoints"][i]),
                 observed=bool(a["observed"][i]),
                 reprojection_error_px=float(a["reprojection_error_px"][i]),
+                phenotype=phenotype,
+                intrinsics=intrinsics,
+                **({name: a[name][i] for name in WORLD_FIELDS} if self.world is not None else {}),
             )
 
-    def read_mcap(self):
-        """The session's MCAP shard as arrays (:class:`~anonymizer.package.mcap_shard.SessionArrays`)."""
-        from anonymizer.package.mcap_shard import read_session_mcap
-
-        return read_session_mcap(self.file("mcap"))
+    def motion(self) -> dict[str, Any]:
+        """The session's AMASS-like ``.npz`` (see :mod:`anonymizer.package.npz`) as a dict."""
+        with np.load(self.file("npz"), allow_pickle=False) as npz:
+            return {name: npz[name] for name in npz.files}
 
     def vertices(
         self,
@@ -175,7 +226,7 @@ class Session:
 class Subject:
     """One pseudonymous subject and its sessions."""
 
-    def __init__(self, release: Release, folder: Path, document: SubjectDocument):
+    def __init__(self, release: Release, folder: Path, document: SubjectRecord):
         self.release = release
         self.folder = folder
         self.document = document
@@ -189,22 +240,23 @@ class Subject:
         return f"Subject({self.subject_id}, {len(self.sessions)} sessions)"
 
 
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ReleaseError(f"unreadable ({exc})", str(path)) from None
+
+
 class Release:
     """A release folder opened for reading."""
 
     def __init__(self, path: Path):
         self.path = path
-        try:
-            self.manifest = ReleaseManifest.model_validate_json((path / MANIFEST_NAME).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise ReleaseError(f"unreadable {MANIFEST_NAME} ({exc})", str(path)) from exc
+        self.manifest = ManifestRecord.from_json(_read_json(path / MANIFEST_NAME), path / MANIFEST_NAME)
         self.subjects: dict[str, Subject] = {}
         for subject_id in self.manifest.subjects:
-            folder = path / "subjects" / subject_id
-            try:
-                document = parse_document(SubjectDocument, json.loads((folder / SUBJECT_FILE).read_text(encoding="utf-8")))
-            except (OSError, ValueError) as exc:
-                raise ReleaseError(f"unreadable subject {subject_id} ({exc})", str(path)) from exc
+            folder = path / SUBJECTS_DIR / subject_id
+            document = SubjectRecord.from_json(_read_json(folder / SUBJECT_FILE), folder / SUBJECT_FILE)
             self.subjects[subject_id] = Subject(self, folder, document)
 
     def __repr__(self) -> str:
@@ -224,24 +276,36 @@ class Release:
             yield from session.frames()
 
     @functools.cached_property
-    def _dataset(self) -> ds.Dataset:
+    def _dataset(self):
+        import pyarrow.dataset as ds
+
         shards = sorted((self.path / DATA_DIR).glob("*.parquet"))
         if not shards:
             raise ReleaseError("no Parquet shards in data/", str(self.path))
         return ds.dataset([str(p) for p in shards], format="parquet")
 
-    def _table(self) -> ds.Dataset:
-        return self._dataset
-
     def torch_dataset(self, window: int | None = None, stride: int = 1, fields: Sequence[str] | None = None):
         """A PyTorch dataset of frames (``window=None``) or of windows of consecutive frames."""
-        from anonymizer.release.torch_data import FrameDataset
-
+        try:
+            from anonymizer.release.torch_data import FrameDataset
+        except ImportError as exc:
+            raise ReleaseError(f"PyTorch datasets need torch: pip install 'anonymizer-reader[torch]' ({exc.name} missing)") from None
         return FrameDataset(self, window=window, stride=stride, fields=fields)
 
-    def verify(self, public_key: str | None = None) -> list[str]:
-        """Every problem :func:`verify` finds in this release."""
-        return verify_release(self.path, public_key=public_key)
+    def info(self) -> dict[str, Any]:
+        """What the release holds, from its manifest and subject documents alone (JSON-able)."""
+        from anonymizer.release.summary import release_info
+
+        return release_info(self)
+
+
+def find_releases(path: str | Path) -> list[Path]:
+    """The release folders at or under ``path``: itself if it holds a manifest, else any
+    ``<name>/<version>/`` below it that does."""
+    path = Path(path)
+    if (path / MANIFEST_NAME).is_file():
+        return [path]
+    return sorted(p.parent for p in path.glob(f"*/*/{MANIFEST_NAME}") if p.is_file())
 
 
 def open(path: str | Path) -> Release:  # noqa: A001 - the documented one-line entry point
@@ -252,11 +316,4 @@ def open(path: str | Path) -> Release:  # noqa: A001 - the documented one-line e
         found = ", ".join(str(r) for r in releases) or "none"
         raise ReleaseError(f"expected one release (a folder with {MANIFEST_NAME}), found {found}", str(path))
     return Release(releases[0])
-
-
-def verify(path: str | Path, public_key: str | None = None) -> list[str]:
-    """Every problem in the release(s) at ``path``: the steward's signature, checksums, schemas,
-    CRCs; empty means intact. ``public_key`` pins the steward's key (64 hex digits or its
-    ``SHA256:`` fingerprint, as the dataset card states them)."""
-    return verify_release(path, public_key=public_key)
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from anonymizer.package.errors import ReleaseError
+from anonymizer.release.errors import ReleaseError
 
 DEFAULT_FIELDS = ("global_orient", "transl", "body_pose", "joints3d", "keypoints2d", "has_keypoints", "observed")
 
@@ -18,7 +18,11 @@ class FrameDataset(Dataset):
     """Items are frames (``window=None``) or windows of ``window`` consecutive frames of one session.
 
     Each item is a dict: every field in ``fields`` as a tensor (``(…)`` per frame, ``(W, …)`` per
-    window), plus ``subject_id``, ``session_id`` (str) and ``frame`` (the first frame). Windows
+    window), plus the session's ``phenotype`` (P,) shape parameters and ``intrinsics`` (3, 3) K
+    (pixels; ``image_size`` is (width, height)), which are constant over a session, its
+    ``world_from_camera`` (4, 4; NaN where ``has_world`` is False: no calibrated camera and floor),
+    and ``subject_id``, ``session_id`` (str) and ``frame`` (the first frame). The world-frame
+    fields (``transl_world``, ``global_orient_world``, ``joints3d_world``) are asked for by name. Windows
     start every ``stride`` frames and never cross sessions; sessions shorter than ``window``
     give none. Sessions' arrays are read on first use and the ``cache_sessions`` most recent kept.
     """
@@ -67,6 +71,13 @@ class FrameDataset(Dataset):
         arrays = self._arrays(session)
         rows = slice(start, start + self.window) if self.window else start
         item: dict[str, Any] = {name: torch.from_numpy(np.ascontiguousarray(arrays[name][rows])) for name in self.fields}
+        record = self._sessions[session].document
+        item["phenotype"] = torch.tensor(list(record.phenotype.values()), dtype=torch.float32)
+        item["intrinsics"] = torch.from_numpy(record.camera.intrinsics)
+        item["image_size"] = torch.tensor([record.camera.width, record.camera.height], dtype=torch.int64)
+        world = record.world.world_from_camera if record.world is not None else np.full((4, 4), np.nan)
+        item["world_from_camera"] = torch.from_numpy(world.astype(np.float32))
+        item["has_world"] = record.world is not None
         item["subject_id"] = self._sessions[session].subject.subject_id
         item["session_id"] = self._sessions[session].session_id
         item["frame"] = int(arrays["frame"][start])
