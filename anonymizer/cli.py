@@ -1,4 +1,4 @@
-"""Command line: ``anonymizer run | demo | verify | schemas``.
+"""Command line: ``anonymizer run | review | audit | demo | verify | schemas``.
 
 This is the edge of the library: logging, progress bars and exit codes live here, never in the
 stages. Every :class:`AnonymizerError` becomes one clear line and a non-zero exit; Ctrl-C says
@@ -9,73 +9,45 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from anonymizer.core.errors import AnonymizerError, InputError
+from anonymizer.terminal import console, escape, format_seconds, make_progress, native_stderr_to, setup_logging
+from anonymizer.package.resources import resource_dir
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Anonymize videos of people into a 3D body-mesh dataset.")
-console = Console(stderr=True)
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_PIPELINE = REPO_ROOT / "pipelines" / "default.toml"
-
-
-class RichProgress:
-    """Progress bars, one per stage."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self._bars = Progress(
-            TextColumn("[bold]{task.description:<10}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=console,
-            disable=not enabled,
-        )
-        self._tasks: dict[str, int] = {}
-
-    def __enter__(self):
-        self._bars.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        self._bars.__exit__(*exc)
-
-    def start(self, stage: str, total: int) -> None:
-        self._tasks[stage] = self._bars.add_task(stage, total=max(total, 1), completed=0 if total else 1)
-
-    def advance(self, stage: str, n: int) -> None:
-        self._bars.advance(self._tasks[stage], n)
-
-    def finish(self, stage: str) -> None:
-        task = self._tasks[stage]
-        self._bars.update(task, completed=self._bars.tasks[task].total)
+# rich_markup_mode=None: help texts name TOML tables such as [audit.action.describer], which
+# Rich markup would swallow.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None, help="Anonymize videos of people into a 3D body-mesh dataset.")
+# The checkout's folders, or the copies an installed wheel carries (anonymizer.package.resources).
+DEFAULT_PIPELINE = resource_dir("pipelines") / "default.toml"
 
 
 def _setup_logging(quiet: bool) -> None:
-    from rich.logging import RichHandler
+    setup_logging(quiet)
 
-    logging.basicConfig(
-        level=logging.WARNING if quiet else logging.INFO,
-        format="%(message)s",
-        handlers=[RichHandler(console=console, show_path=False, show_time=False)],
-    )
-    for noisy in ("anny", "matplotlib", "PIL", "absl", "OpenGL", "trimesh"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    os.environ.setdefault("GLOG_minloglevel", "2")
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+def _version(value: bool) -> None:
+    if value:
+        from anonymizer import __version__
+
+        print(f"anonymizer {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit"),
+) -> None:
+    """Anonymize videos of people into a 3D body-mesh dataset."""
 
 
 def _fail(exc: AnonymizerError) -> None:
-    console.print(f"[bold red]error:[/] {exc}", soft_wrap=True)
+    console.print(f"[bold red]error:[/] {escape(str(exc))}", soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -102,15 +74,20 @@ def _interrupted(out: Path) -> None:
 
 
 def _print_run(result) -> None:
+    from anonymizer.terminal import stage_units
+
     for stage, stats in result.stages.items():
-        console.print(f"  {stage:<10} ran {stats.ran}, cached {stats.cached}, failed {stats.failed}")
+        # The stage's real wall time, measured by the runner around its units (not a bar's clock).
+        timing = f" in {format_seconds(stats.seconds)} ({stats.frames} {stage_units(stage)})" if stats.ran else ""
+        console.print(f"  {stage:<10} ran {stats.ran}, cached {stats.cached}, failed {stats.failed}{timing}", markup=False)
     if result.report is not None:
         report = result.report
         for clip in report.clips:
             for track in clip.tracks:
                 console.print(
-                    f"  audit {clip.clip_id}/{track.subject_id}: PCK@0.05 {track.pck_005:.2f}, PCK@0.1 {track.pck_010:.2f}, "
-                    f"re-detected {track.redetected_fraction:.0%} -> {'pass' if track.passed else 'FAIL'}"
+                    f"  audit {clip.clip_id}/{track.subject_id}: mesh-video agreement with the fit (not accuracy) "
+                    f"PCK@0.05 {track.pck_005:.2f}, PCK@0.1 {track.pck_010:.2f}, re-detected {track.redetected_fraction:.0%} "
+                    f"-> {'pass' if track.passed else 'FAIL'}"
                 )
         privacy = report.privacy
         console.print(
@@ -118,12 +95,49 @@ def _print_run(result) -> None:
             f"{privacy.audio_streams_in_outputs} audio stream(s) -> {'pass' if privacy.passed else 'FAIL'}"
         )
     for notice in result.notices:
-        console.print(f"  {notice.text}", soft_wrap=True)
+        console.print(f"  {notice.text}", soft_wrap=True, markup=False)
     if result.failures:
         console.print(f"[bold red]{len(result.failures)} input(s) failed:[/]")
         for failure in result.failures:
             # One line per input, never wrapped: a steward greps and copies these.
-            console.print(f"  [red]{failure.source}[/] ({failure.stage}): {failure.problem}", soft_wrap=True)
+            console.print(f"  [red]{escape(failure.source)}[/] ({failure.stage}): {escape(failure.problem)}", soft_wrap=True)
+
+
+def _print_outcomes(result, previews: dict[str, Path], overrides_dir: Path | None) -> None:
+    """One line per input (people found, fitted, left out and why, released), then the release
+    folder, or what a steward does next when nobody was released. The next steps follow the
+    reasons that kept each subject out (a review, ``anonymizer audit`` or a gate switched off, the
+    report), per input and, when nobody was released, for the run."""
+    from anonymizer.pipeline.outcome import REVIEW_STEP, input_outcomes
+
+    outcomes = input_outcomes(result)
+    for outcome in outcomes:
+        console.print(f"  {outcome.line()}", markup=False, highlight=False)
+        for step in outcome.next_steps():
+            console.print(f"    next: {step}", markup=False, highlight=False)
+    for clip_id, folder in previews.items():
+        console.print(f"  preview of {result.clips[clip_id]}: {folder}", markup=False, highlight=False)
+    if result.released is not None and Path(result.released).is_dir():
+        console.print(f"release: {result.released}", markup=False, highlight=False)
+    else:
+        fitted = sum(o.fitted for o in outcomes)
+        gated = sum(o.fitted for o in outcomes if o.packaged)
+        if not fitted:
+            why = "no track was fitted"
+        elif not gated:
+            why = "no clip with a fitted track reached the package stage: see the failures above"
+        else:
+            why = f"none of the {gated} fitted track(s) that reached the release gate passed it"
+        if not fitted:
+            step = "check the inputs show people (see the lines above)"
+        elif not gated:
+            # No gate said why: the failures block the release, and the previews may still show unnamed tracks.
+            step = "fix the failures above and " + REVIEW_STEP.format(source="<input>")
+        else:
+            steps = list(dict.fromkeys(s for o in outcomes for s in o.next_steps(source="<input>")))
+            step = "; ".join(steps) or "nothing to fix if that is right: every refused track is one the steward confirmed as an adult or other"
+        console.print(f"release: nobody released ({why}); no release folder was written. Next: {step}.", markup=False, highlight=False)
+    console.print(f"report:  {result.report_path}", markup=False, highlight=False)
 
 
 def _with_model_files(config, model_path: Path | None, kid_template: Path | None, vposer: Path | None):
@@ -134,9 +148,11 @@ def _with_model_files(config, model_path: Path | None, kid_template: Path | None
         return config
     from anonymizer.fit.config import FitConfig
 
-    fields = dict(config.fit)  # every field, the paths included (a dump leaves them out)
+    # The fields as given, the paths included (a dump leaves them out): a default that follows
+    # another field (weight_pose the pose prior) follows it again.
+    fields = {name: getattr(config.fit, name) for name in config.fit.model_fields_set}
     if model_path is not None or kid_template is not None:
-        fields.update(body_model="smpl-a", model_path=model_path or fields["model_path"], kid_template_path=kid_template or fields["kid_template_path"])
+        fields.update(body_model="smpl-a", model_path=model_path or fields.get("model_path"), kid_template_path=kid_template or fields.get("kid_template_path"))
     if vposer is not None:
         fields.update(pose_prior="vposer", vposer_path=vposer)
     return config.model_copy(update={"fit": FitConfig(**fields)})
@@ -155,30 +171,148 @@ def run(
     body_model_path: Optional[Path] = typer.Option(None, "--body-model-path", help="SMPL-format .pkl/.npz: fit SMPL-A (fit.model_path in the TOML)"),
     kid_template: Optional[Path] = typer.Option(None, "--kid-template", help="AGORA kid template .npy for SMPL-A (fit.kid_template_path)"),
     vposer: Optional[Path] = typer.Option(None, "--vposer", help="VPoser v2 checkpoint: use it as the pose prior (fit.vposer_path)"),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
+    device: Optional[str] = typer.Option(None, "--device", help="torch device of the fit: cpu, cuda, cuda:1 (fit.device in the TOML)"),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="worker processes, one unit each (executor.workers in the TOML)"),
+    preview: bool = typer.Option(True, "--preview/--no-preview", help="write the overlay preview of each clip into --private-dir"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars or progress lines"),
 ) -> None:
-    """Run a pipeline over the inputs."""
+    """Run a pipeline over the inputs.
+
+    Without --overrides-dir, <private-dir>/overrides (where `anonymizer review` writes) is read
+    when it exists.
+    """
     _setup_logging(quiet)
     from anonymizer.core.pseudonym import load_secret
     from anonymizer.pipeline.config import load_pipeline
+    from anonymizer.pipeline.record import write_run_record
     from anonymizer.pipeline.runner import run_pipeline
+    from anonymizer.review.overrides import default_overrides_dir
 
+    if overrides_dir is None and default_overrides_dir(private_dir).is_dir():
+        overrides_dir = default_overrides_dir(private_dir)
+        logging.getLogger(__name__).info("override files: %s", overrides_dir)
     try:
-        config = _with_model_files(load_pipeline(pipeline), body_model_path, kid_template, vposer)
+        config = _with_runtime(_with_model_files(load_pipeline(pipeline), body_model_path, kid_template, vposer), device, workers)
         secret = load_secret(key_file)
         from anonymizer.fit.stage import make_fit_cues
 
         cues = make_fit_cues(camera, roster, overrides_dir)
-        with RichProgress(not quiet) as progress:
+        with native_stderr_to(private_dir / NATIVE_LOG), make_progress(quiet) as progress:
             result = run_pipeline(config, input, out, private_dir, secret, progress=progress, fit_cues=cues)
+        write_run_record(private_dir, out, camera=camera, roster=roster, overrides_dir=overrides_dir)
+        previews = _write_previews(config, result, private_dir, overrides_dir, roster) if preview else {}
     except AnonymizerError as exc:
         _fail(exc)
     except KeyboardInterrupt:
         _interrupted(out)
     _print_run(result)
-    console.print(f"release: {result.release_dir}\nreport:  {result.report_path}")
+    _print_outcomes(result, previews, overrides_dir)
     if result.failures:
         raise typer.Exit(1)
+
+
+# What native libraries (MediaPipe's C++ core, TFLite) write to stderr during a run, kept
+# private: it may name files.
+NATIVE_LOG = "native-output.log"
+
+
+def _with_runtime(config, device: str | None, workers: int | None):
+    """The pipeline config with the command line's device and worker count (the fit config and
+    the executor are validated again)."""
+    if device is not None:
+        from anonymizer.fit.config import FitConfig
+
+        config = config.model_copy(update={"fit": FitConfig(**{**dict(config.fit), "device": device})})
+    if workers is not None:
+        from anonymizer.pipeline.config import ExecutorConfig
+
+        executor = ExecutorConfig(**{**config.executor.model_dump(), "workers": workers})
+        config = config.model_copy(update={"executor": executor})
+    return config
+
+
+def _write_previews(config, result, private_dir: Path, overrides_dir: Path | None, roster: Path | None) -> dict[str, Path]:
+    """The overlay preview of every fitted clip, in the private folder; clip id -> folder."""
+    from anonymizer.core.artifacts import StageStore
+    from anonymizer.pipeline.runner import WORK_DIR
+    from anonymizer.review.preview import write_preview
+
+    store = StageStore(Path(result.out_dir) / WORK_DIR)
+    previews = {}
+    for clip_id, source in result.clips.items():
+        keys = result.keys.get(clip_id, {})
+        tracked = store.load("track", keys["track"]) if "track" in keys else None
+        # A clip whose fit is sealed has a preview, whatever a later stage made of it.
+        if tracked is None or not tracked.summary.get("tracks") or "fit" not in keys or store.load("fit", keys["fit"]) is None:
+            continue  # nobody to look at, or no fit
+        previews[clip_id] = write_preview(
+            config, store, keys, clip_id, Path(source), private_dir, result.out_dir, overrides_dir=overrides_dir, roster=roster
+        )
+    return previews
+
+
+@app.command()
+def review(
+    clip: str = typer.Argument(..., help="an input of the run (its path, as given to run) or the clip id of a folder under <private-dir>/preview"),
+    private_dir: Path = typer.Option(..., "--private-dir", help="the run's steward-only folder (its preview/ holds what you looked at)"),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET); needed to name a clip by its path"),
+    overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="where to write (default: the folder the run read, else <private-dir>/overrides)"),
+    roster: Optional[Path] = typer.Option(None, "--roster", help="roster to check labels against (default: the run's)"),
+    name: List[str] = typer.Option([], "--name", help="TRACK=LABEL: the track is this roster subject (role and consent from the roster)"),
+    role: List[str] = typer.Option([], "--role", help="TRACK=ROLE: child, adult or other, without a roster subject (no consent)"),
+    merge: List[str] = typer.Option([], "--merge", help="TRACK=OTHER: the same person as track OTHER, merged into it"),
+    drop: List[str] = typer.Option([], "--drop", help="TRACK: a false track (a reflection, a poster), never fitted or released"),
+    confirm: List[str] = typer.Option([], "--confirm", help="TRACK: its proposed role stands"),
+) -> None:
+    """Confirm or correct a clip's tracks after looking at its preview, and write the clip's
+    override file; the next `anonymizer run` refits that clip with it. Without a decision, list
+    the clip's tracks and its override file."""
+    _setup_logging(False)
+    from anonymizer.core.pseudonym import clip_pseudonym, load_secret
+    from anonymizer.pipeline.runner import source_digest
+    from anonymizer.review.overrides import Decision, apply_decisions, default_overrides_dir, parse_ids, parse_pairs
+    from anonymizer.review.preview import PREVIEW_DIR, load_preview, preview_dir, preview_lines
+    from anonymizer.track.roles import load_roster, overrides_path
+
+    try:
+        path = Path(clip)
+        clip_id = clip_pseudonym(load_secret(key_file), source_digest(path)) if path.exists() else clip
+        preview = load_preview(private_dir, clip_id)
+        if preview is None:
+            raise InputError(clip, f"no preview of this clip under {private_dir / PREVIEW_DIR}: run `anonymizer run` on it first (without --no-preview)")
+        target = overrides_dir or (Path(preview.overrides_dir) if preview.overrides_dir else default_overrides_dir(private_dir))
+        decisions = (
+            [Decision(t, "subject", v) for t, v in parse_pairs(name, "--name")]
+            + [Decision(t, "role", v.lower()) for t, v in parse_pairs(role, "--role")]
+            + [Decision(t, "same_as", int(v) if v.isdigit() else -1) for t, v in parse_pairs(merge, "--merge")]
+            + [Decision(t, "drop") for t in parse_ids(drop, "--drop")]
+            + [Decision(t, "confirm") for t in parse_ids(confirm, "--confirm")]
+        )
+        roster_file = roster or (Path(preview.roster) if preview.roster else None)
+        roster_data = load_roster(roster_file) if roster_file is not None and decisions else None
+        written = apply_decisions(target, preview, decisions, roster_data) if decisions else None
+    except AnonymizerError as exc:
+        _fail(exc)
+    plain = {"markup": False, "highlight": False}
+    console.print(f"clip {clip_id} ({preview.source}), preview {preview_dir(private_dir, clip_id)}:", **plain)
+    for line in preview_lines(preview):
+        console.print(f"  {line}", **plain)
+    file = written or overrides_path(target, clip_id)
+    if written is None:
+        state = f"override file {file}:" if file.is_file() else f"no override file yet ({file})"
+        console.print(state, **plain)
+        if file.is_file():
+            console.print(file.read_text(encoding="utf-8").rstrip(), **plain)
+        console.print("decide with --name TRACK=LABEL, --role TRACK=ROLE, --merge TRACK=OTHER, --drop TRACK or --confirm TRACK", **plain)
+        return
+    console.print(f"wrote {written}:", **plain)
+    console.print(written.read_text(encoding="utf-8").rstrip(), **plain)
+    for d in decisions:
+        if d.kind == "role" and d.value == "child" or d.kind == "confirm" and next(t for t in preview.tracks if t.track_id == d.track_id).role == "child":
+            console.print(f"note: track {d.track_id} is a child without a roster subject: no consent, so it is not released; name it with --name {d.track_id}=LABEL", **plain)
+    read_by_run = preview.overrides_dir is not None and Path(preview.overrides_dir) == Path(target).resolve()
+    how = "" if read_by_run or Path(target).resolve() == default_overrides_dir(private_dir).resolve() else f" with --overrides-dir {target}"
+    console.print(f"next: run `anonymizer run` again as before{how}; this clip is refitted and the other clips' fits are reused", **plain)
 
 
 @app.command()
@@ -197,7 +331,9 @@ def demo(
     from anonymizer.demo.job import run_demo
 
     try:
-        with RichProgress(not quiet) as progress:
+        # The demo's private folder, as run_demo chooses it: native lines are kept beside its key.
+        private = private_dir if private_dir is not None else out.with_name(out.name + "-private")
+        with native_stderr_to(private / NATIVE_LOG), make_progress(quiet) as progress:
             outcome = run_demo(out, private_dir, action=action, seconds=seconds, width=width, height=height, pipeline_path=pipeline, progress=progress)
     except AnonymizerError as exc:
         _fail(exc)
@@ -208,7 +344,10 @@ def demo(
     if not acc:
         console.print("[red]no fit to score against the ground truth[/]")
         raise typer.Exit(1)
-    console.print(f"release: {outcome.result.release_dir}\nreport:  {outcome.result.report_path}")
+    _print_outcomes(outcome.result, {}, None)
+    if outcome.html_path is not None:
+        # The report a person reads (the line above is its JSON).
+        console.print(f"html:    {outcome.html_path}", markup=False, highlight=False)
     console.print(
         f"accuracy vs ground truth: PA-MPJPE {acc['pa_mpjpe_mm']:.1f} mm, MPJPE {acc['mpjpe_mm']:.1f} mm, "
         f"height error {acc['height_error_cm']:+.1f} cm (true {acc['true_height_m']:.3f} m, fitted {acc['fitted_height_m']:.3f} m)"
@@ -266,7 +405,8 @@ _PUBLIC_KEY_HELP = "pin the steward's key: its raw Ed25519 key (hex) or SHA256: 
 
 
 def _verify(release: Path, public_key: Optional[str] = None) -> None:
-    from anonymizer.release import verify as verify_release
+    _setup_logging(True)  # mlcroissant's absl warnings on every release say nothing a steward can act on
+    from anonymizer.package.release import verify_release
 
     try:
         problems = verify_release(release, public_key=public_key)
@@ -296,6 +436,51 @@ app.add_typer(release_app, name="release")
 release_app.command("verify")(verify)  # `anonymizer release verify` is `anonymizer verify`
 
 
+@release_app.command("info")
+def info_command(
+    release: Path = typer.Argument(..., help="release folder (OUT/release or one <name>/<version>/)"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+) -> None:
+    """Subjects, sessions, frames, formats, gate, shape mitigation and licence of a release."""
+    from anonymizer.release import open as open_release
+    from anonymizer.release.summary import info_lines
+
+    try:
+        info = open_release(release).info()
+    except AnonymizerError as exc:
+        _fail(exc)
+    if as_json:
+        print(json.dumps(info, indent=2))
+        return
+    for line in info_lines(info):
+        console.print(line, soft_wrap=True, highlight=False)
+
+
+@release_app.command("preview")
+def preview_command(
+    release: Path = typer.Argument(..., help="release folder"),
+    out: Path = typer.Option(..., "--out", "-o", help="preview file: .png (a few frames side by side) or .mp4 (the session)"),
+    session: Optional[str] = typer.Option(None, "--session", help="session id (default: the first)"),
+    frames: int = typer.Option(4, min=1, help=".png: frames shown"),
+    scale: float = typer.Option(0.5, min=0.05, max=2.0, help="image size against the session's camera"),
+) -> None:
+    """Render one session's released mesh from the shards alone (no source, no video)."""
+    from anonymizer.package.preview import render_preview
+    from anonymizer.release import ReleaseError
+    from anonymizer.release import open as open_release
+
+    try:
+        opened = open_release(release)
+        by_id = {s.session_id: s for s in opened.sessions}
+        if session is not None and session not in by_id:
+            raise ReleaseError(f"no session {session}; sessions: {', '.join(sorted(by_id))}", str(release))
+        chosen = by_id[session] if session is not None else opened.sessions[0]
+        render_preview(chosen, out, frames=frames, scale=scale)
+    except AnonymizerError as exc:
+        _fail(exc)
+    console.print(f"preview of {chosen.subject.subject_id}/{chosen.session_id}: {out}")
+
+
 estimator_app = typer.Typer(help="The keypoint estimator of size and age (AionHMR-b-kp).", no_args_is_help=True)
 app.add_typer(estimator_app, name="estimator")
 
@@ -307,11 +492,25 @@ def estimator_train(
     epochs: Optional[int] = typer.Option(None, help="training passes (default: the shipped weights' number)"),
     seed: int = typer.Option(0),
     cache: Optional[Path] = typer.Option(None, help="keep the generated synthetic data here and reuse it"),
+    redetect: Optional[int] = typer.Option(
+        None, help="first render this many synthetic subjects, run the keypoint stage's detector on them and refit the detector map (the shipped map's: 1500)"
+    ),
 ) -> None:
     """Regenerate the synthetic training data and retrain the estimator (seeded, CPU)."""
     from anonymizer.estimate.train import main as train_main
 
     argv = ["--out", str(out), "--seed", str(seed)] + (["--subjects", str(subjects)] if subjects else []) + (["--epochs", str(epochs)] if epochs else [])
+    if redetect:
+        import tempfile
+
+        from anonymizer.demo.detections import main as detections_main
+        from anonymizer.estimate.detector_map import MAP_NAME, RESIDUALS_NAME
+
+        detector_map = out / MAP_NAME
+        pairs = (cache or Path(tempfile.mkdtemp(prefix="anonymizer-pairs-"))) / f"detector-pairs-{redetect}-{seed}.npz"
+        if detections_main(["--out", str(detector_map), "--pairs", str(pairs), "--subjects", str(redetect), "--seed", str(seed)]):
+            raise typer.Exit(1)
+        argv += ["--detector-map", str(detector_map), "--detector-residuals", str(out / RESIDUALS_NAME)]
     raise typer.Exit(train_main(argv + (["--cache", str(cache)] if cache else [])))
 
 
@@ -352,16 +551,93 @@ def schemas(check: bool = typer.Option(False, help="fail when schemas/ differs f
     """Write (or check) the JSON Schemas of every record, manifest and report into schemas/."""
     from anonymizer.pipeline.schemas import write_schemas
 
-    changed = write_schemas(REPO_ROOT / "schemas", check=check)
+    changed = write_schemas(resource_dir("schemas"), check=check)
     if check and changed:
         console.print("[red]schemas out of date:[/] " + ", ".join(changed))
         raise typer.Exit(1)
     console.print(json.dumps({"changed": changed}))
 
 
-from anonymizer.audit.command import audit_command  # noqa: E402 - registered after the helpers it uses
+@app.command("audit")
+def audit_command(
+    pipeline: Path = typer.Argument(..., help="pipeline TOML file (its [audit] section holds adapters, prompts and gates)"),
+    labels: Path = typer.Option(..., "--labels", "-l", help="steward's CSV: source,action,person[,track] (kept private)"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder of the run (reused; missing stages are run)"),
+    private_dir: Path = typer.Option(
+        ..., "--private-dir", help="steward-only folder, outside --out: the pseudonym map, and what the model said about the originals"
+    ),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help="steward secret (else $ANONYMIZER_SECRET)"),
+    describer: Optional[str] = typer.Option(None, "--describer", help="override [audit.action.describer].adapter, e.g. fake-motion"),
+    judge: Optional[str] = typer.Option(None, "--judge", help="override [audit.action.judge].adapter, e.g. embedding-minilm"),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="calibrated camera (default: the one the run of --out used)"),
+    roster: Optional[Path] = typer.Option(None, "--roster", help="roster (default: the one the run of --out used)"),
+    overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="override files (default: the folder the run of --out used)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
+) -> None:
+    """Measure action preservation and re-identification risk; write report/audit.html and audit-full.json."""
+    from anonymizer.audit.review import read_labels
+    from anonymizer.core.pseudonym import load_secret
+    from anonymizer.pipeline.audit import run_audit
+    from anonymizer.pipeline.config import load_pipeline
+    from anonymizer.pipeline.record import read_run_record
 
-app.command("audit")(audit_command)
+    _setup_logging(quiet)
+    # The steward's files the run used (recorded in the private folder): the audit's rerun of
+    # the pipeline must see the same cues, or every fit would be redone without them.
+    record = read_run_record(private_dir, out)
+    if record is not None:
+        camera = camera or record.camera
+        roster = roster or record.roster
+        overrides_dir = overrides_dir or record.overrides_dir
+    try:
+        config = load_pipeline(pipeline)
+        action = config.audit.action
+        if describer:
+            action = action.model_copy(update={"describer": action.describer.model_copy(update={"adapter": describer})})
+        if judge:
+            action = action.model_copy(update={"judge": action.judge.model_copy(update={"adapter": judge})})
+        config = config.model_copy(update={"audit": config.audit.model_copy(update={"action": action})})
+        secret = load_secret(key_file)
+        with native_stderr_to(private_dir / NATIVE_LOG), make_progress(quiet) as progress:
+            from anonymizer.fit.stage import make_fit_cues
+
+            cues = make_fit_cues(camera, roster, overrides_dir)
+            outcome = run_audit(config, read_labels(labels), out, private_dir, secret, progress=progress, fit_cues=cues)
+    except AnonymizerError as exc:
+        _fail(exc)
+    report = outcome.report
+    _print_run(outcome.run)
+    action_result = report.action_preservation
+    if action_result is not None and action_result.overall.normalised_preservation is not None:
+        n = action_result.overall.normalised_preservation
+        console.print(f"  action preservation (normalised): {n.mean:.3f} [{n.low:.3f}, {n.high:.3f}] over {action_result.clips} clips")
+    if report.reidentification is not None:
+        for before, after in zip(report.reidentification.before, report.reidentification.after):
+            console.print(
+                f"  re-identification from {before.features}: top-1 {_pct(before.top1)} -> {_pct(after.top1)} "
+                f"({report.reidentification.mitigation}), chance {_pct(before.chance)}"
+            )
+    for subject in report.subjects:
+        failed = [g.name for g in subject.gates if not g.passed]
+        console.print(f"  subject {subject.subject_id} ({subject.action}): {'pass' if subject.passed else 'FAIL: ' + '; '.join(failed)}")
+    for item in report.missing:
+        console.print(f"  [red]missing:[/] {item}")
+    for flag in report.flags:
+        console.print(f"  [red]flagged:[/] {flag}")
+    for off in report.switched_off:
+        console.print(f"  gate switched off: {off.gate} ({off.reason})")
+    for entry in report.release:
+        why = "released" if entry.released else "not released: " + "; ".join(entry.decided_by)
+        console.print(f"  release {entry.subject_id}: {why}")
+    if report.stand_ins:
+        console.print(f"  [yellow]DRY RUN:[/] {', '.join(report.stand_ins)} stood in for a model; this is no decision")
+    console.print(f"audit: {report.decision}\nreport: {outcome.html_path}\n        {outcome.json_path}")
+    if not report.passed:
+        raise typer.Exit(1)
+
+
+def _pct(value: float | None) -> str:
+    return "n/a" if value is None else f"{100 * value:.0f} %"
 
 
 def main() -> None:

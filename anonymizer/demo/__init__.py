@@ -1,1 +1,1 @@
-"""Demo: synthesise a clip of an anny child with ground truth, for the main job and tests."""
+"""Demo: synthetic clips and multi-person scenes with ground truth, for the main job, tests and benchmarks."""

@@ -2,6 +2,12 @@
 
 The synthetic source video and its ground truth are the steward's material, so they live in the
 private folder, never in the output tree; the privacy scan then proves their names do not leak.
+
+The demo releases its consented child. It runs no vision-language model and has one clip, so the
+action-preservation and re-identification gates cannot be measured; rather than let a fake
+describer score the child (a stand-in can never make a decision pass), the demo switches both
+gates off with the reasons in :data:`DEMO_SWITCHED_OFF`, which the report (``report/audit.json``
+and ``report/audit.html``) and the release's dataset card state.
 """
 
 from __future__ import annotations
@@ -11,12 +17,24 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from anonymizer.audit.config import SwitchableGate
 from anonymizer.core.pseudonym import load_secret
 
 logger = logging.getLogger(__name__)
 
 DEMO_HEIGHT_Z = 1.2  # the demo child's height, in SD of the WHO reference above its age's median
 KEYPOINTS_ONLY_FRAMES = 24
+HTML_REPORT_FILE = "audit.html"
+DEMO_SWITCHED_OFF = {
+    SwitchableGate.ACTION_PRESERVATION: (
+        "the demo runs no vision-language model, so action preservation is not measured "
+        "(the shipped fake describer would only pretend); this demo release is not checked for it"
+    ),
+    SwitchableGate.REIDENTIFICATION: (
+        "the demo has one clip of one synthetic child, so there is no other clip to link it to "
+        "and re-identification cannot be measured"
+    ),
+}
 
 
 @dataclass
@@ -24,6 +42,16 @@ class DemoOutcome:
     result: object  # pipeline.runner.RunResult
     accuracy: dict[str, float]
     truth_path: Path
+    html_path: Path | None = None  # report/audit.html, None when the run wrote no report
+
+
+def demo_config(config):
+    """``config`` with the action-preservation and re-identification gates switched off for the
+    demo (:data:`DEMO_SWITCHED_OFF`); reasons the config already gives are kept."""
+    gates = config.audit.gates
+    switched_off = {**DEMO_SWITCHED_OFF, **gates.switched_off}
+    audit = config.audit.model_copy(update={"gates": gates.model_copy(update={"switched_off": switched_off})})
+    return config.model_copy(update={"audit": type(config.audit).model_validate(audit.model_dump())})
 
 
 def _demo_secret(private_dir: Path) -> bytes:
@@ -75,14 +103,15 @@ def run_demo(
     private_dir = Path(private_dir) if private_dir is not None else out_dir.with_name(out_dir.name + "-private")
     if config is None:
         config = load_pipeline(pipeline_path) if pipeline_path is not None and Path(pipeline_path).is_file() else PipelineConfig()
+    config = demo_config(config)
     secret = _demo_secret(private_dir)
-    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.body.registry import load_body_model
     from anonymizer.demo.synth import who_height_param
 
     # A child off the WHO median for its age (+1.2 SD): the roster's height prior expects the
     # median, so the cued fit has to find the difference and cannot flatter itself.
     spec = SynthSpec(
-        action=action, seconds=seconds, width=width, height=height, height_param=round(who_height_param(AnnyBody(), 6.0, DEMO_HEIGHT_Z), 4)
+        action=action, seconds=seconds, width=width, height=height, height_param=round(who_height_param(load_body_model("anny"), 6.0, DEMO_HEIGHT_Z), 4)
     )
     source_dir = private_dir / "sources"
     source_dir.mkdir(parents=True, exist_ok=True)
@@ -112,7 +141,32 @@ def run_demo(
         fit_dir = store.path("fit", result.keys[clip_ids[0]]["fit"])
         accuracy = evaluate_synthetic(fit_dir, truth)
         accuracy.update(keypoints_only_height(store.path("track", result.keys[clip_ids[0]]["track"]), store.path("ingest", result.keys[clip_ids[0]]["ingest"]), truth, config.fit))
-    return DemoOutcome(result=result, accuracy=accuracy, truth_path=truth_path)
+    html_path = write_demo_html(config, result, video, secret) if result.report is not None else None
+    return DemoOutcome(result=result, accuracy=accuracy, truth_path=truth_path, html_path=html_path)
+
+
+def write_demo_html(config, result, video: Path, secret: bytes) -> Path:
+    """``report/audit.html`` of the demo run: its report, with thumbnails of the mesh video only."""
+    from anonymizer.audit.action import sample_indices
+    from anonymizer.audit.html import write_html_report
+    from anonymizer.audit.privacy import sensitive_tokens
+    from anonymizer.core.artifacts import StageStore
+    from anonymizer.ingest.stage import load_clip
+    from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR
+    from anonymizer.render.stage import VIDEO_FILE
+    from anonymizer.render.video import read_video_frames
+
+    store = StageStore(result.out_dir / WORK_DIR)
+    thumbnails = {}
+    for clip_id, keys in result.keys.items():
+        if "render" not in keys or store.load("render", keys["render"]) is None:
+            continue
+        clip = load_clip(store.path("ingest", keys["ingest"]))
+        wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
+        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(store.path("render", keys["render"]) / VIDEO_FILE)) if i in wanted]
+    path = result.out_dir / REPORT_DIR / HTML_REPORT_FILE
+    write_html_report(result.report, thumbnails, path, sensitive_tokens(video, config.ingest), secret)
+    return path
 
 
 def keypoints_only_height(track_dir: Path, ingest_dir: Path, truth, fit_config) -> dict[str, float]:

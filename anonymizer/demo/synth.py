@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from anonymizer.body.anny_model import POSE_BONES, AnnyBody, age_param_to_years, years_to_age_param
 from anonymizer.body.kernels import rotvec_to_rotmat
+from anonymizer.body.registry import load_body_model
 from anonymizer.core.records import NUM_KEYPOINTS, Camera
 from anonymizer.render.offscreen import SceneLight, SceneRenderer, SurfaceMesh
 from anonymizer.render.video import H264Writer
@@ -327,9 +328,10 @@ def body_colours(body: AnnyBody, phenotype: torch.Tensor, rng: np.random.Generat
     groups = np.array([clothing.get(r, r) for r in body.vertex_regions()], dtype="<U10")
     with torch.no_grad():
         zeros = torch.zeros(1, 3)
-        rest = body.forward(phenotype, zeros, zeros, torch.zeros(1, len(POSE_BONES), 3), vertices=True)
-    verts = rest["vertices"][0].double().numpy()  # (V, 3) anny frame: x left, y back, z up
-    joints = rest["keypoints"][0].double().numpy()
+        rest = body.pose(phenotype, zeros, zeros, torch.zeros(1, len(POSE_BONES), 3), vertices=True)
+    assert rest.vertices is not None
+    verts = rest.vertices[0].double().numpy()  # (V, 3) anny frame: x left, y back, z up
+    joints = rest.keypoints[0].double().numpy()
     shoulder_z, hip_z, ear_z = joints[5:7, 2].mean(), joints[11:13, 2].mean(), joints[3:5, 2].mean()
     waist_z = hip_z + 0.30 * (shoulder_z - hip_z)
     neckline_z = shoulder_z + 0.25 * (ear_z - shoulder_z)
@@ -445,7 +447,7 @@ def who_height_param(body: AnnyBody, age_years: float, z: float = 0.0) -> float:
     from anonymizer.fit.aionhmr import initial_phenotype
     from anonymizer.fit.config import FitConfig
     from anonymizer.fit.cues import SubjectPrior
-    from anonymizer.fit.growth import height_for_age
+    from anonymizer.body.growth import height_for_age
 
     median, sd = height_for_age(age_years * 12)
     pheno = initial_phenotype(body, SubjectPrior(age_months=age_years * 12, height_m=median + z * sd), FitConfig())
@@ -465,7 +467,7 @@ class _Clip:
         rng = np.random.default_rng(spec.seed)
         self.spec = spec
         self.camera = synth_camera(spec)
-        self.body = AnnyBody(device="cpu")
+        self.body = load_body_model("anny")
         self.phenotype = child_phenotype(spec)
         self.faces = self.body.faces.numpy()
         self.colours = body_colours(self.body, self.phenotype, rng)
@@ -473,7 +475,7 @@ class _Clip:
         self.facing = rotvec_to_rotmat(self.body.camera_facing_orient(1).double())[0].numpy()  # upright, facing -z
         with torch.no_grad():
             zeros = torch.zeros(1, 3)
-            rest = self.body.forward(self.phenotype, zeros, zeros, torch.zeros(1, len(POSE_BONES), 3))["keypoints"][0]
+            rest = self.body.pose(self.phenotype, zeros, zeros, torch.zeros(1, len(POSE_BONES), 3)).keypoints[0]
         leg_length = float((rest[11] - rest[15]).norm())  # hip to ankle, metres
         self.motion = _Motion(spec, leg_length, self.camera, rng)
         # Drawn last from the generator, so the truth is the same with or without the room.
@@ -494,15 +496,16 @@ class _Clip:
             transls.append(self.cam_from_world @ (root + np.array([0.0, CAMERA_HEIGHT_M - 0.6, 0.0])))
             poses.append(pose)
         with torch.no_grad():
-            out = self.body.forward(
+            out = self.body.pose(
                 self.phenotype,
                 torch.tensor(np.stack(orients), dtype=torch.float32),
                 torch.tensor(np.stack(transls), dtype=torch.float32),
                 torch.tensor(np.stack(poses), dtype=torch.float32),
                 vertices=True,
             )
-        verts = out["vertices"].double().numpy()  # (B, V, 3) camera frame, metres
-        joints = out["keypoints"].double().numpy()  # (B, 23, 3)
+        assert out.vertices is not None
+        verts = out.vertices.double().numpy()  # (B, V, 3) camera frame, metres
+        joints = out.keypoints.double().numpy()  # (B, 23, 3)
         camera = self.camera
         posed = []
         for k, index in enumerate(indices):

@@ -1,9 +1,11 @@
 """Executors run independent, picklable units of work and report their progress.
 
 A unit is a top-level function and one picklable argument, so it can run in the driver
-(:class:`InlineExecutor`), in a local process pool (:class:`ProcessExecutor`) or, later, on a
-cluster. Units report progress through a callable they receive; in a process pool that callable
-puts counts on a managed queue that the driver drains.
+(:class:`InlineExecutor`), in a local process pool (:class:`ProcessExecutor`) or on a Ray cluster
+(:class:`anonymizer.pipeline.ray_executor.RayExecutor`). Units report progress through a
+callable they receive; in a process pool that callable puts counts on a managed queue that the
+driver drains. Each worker's compute threads follow the CPUs it really has
+(:mod:`anonymizer.core.threads`).
 
 Every process a :class:`ProcessExecutor` starts (the pool's workers and the queue's manager) dies
 with the driver, even when the driver is killed with SIGKILL and cannot shut its pool down: an
@@ -28,6 +30,8 @@ import sys
 import threading
 import time
 from typing import Any, Callable, Iterator, Protocol, Sequence
+
+from anonymizer.core.threads import limit_threads, plan_threads, thread_environment
 
 logger = logging.getLogger(__name__)
 
@@ -118,10 +122,14 @@ def _die_with_driver(driver_pid: int) -> None:
     _watch_driver(driver_pid)
 
 
-def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int) -> Any:
-    import torch
+def _start_worker(driver_pid: int, threads: int) -> None:
+    """Initializer of a pool worker: die with the driver, and size OpenMP/MKL before they load."""
+    _die_with_driver(driver_pid)
+    os.environ.update(thread_environment(threads))
 
-    torch.set_num_threads(threads)
+
+def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int) -> Any:
+    limit_threads(threads)
     return fn(unit, progress)
 
 
@@ -130,20 +138,26 @@ class WorkerDied(Exception):
 
 
 class ProcessExecutor:
-    """Runs units in a pool of fresh ("spawn") worker processes on this machine."""
+    """Runs units in a pool of fresh ("spawn") worker processes on this machine.
 
-    def __init__(self, workers: int = 1, threads_per_worker: int = 1):
+    ``workers`` x ``threads_per_worker`` is fitted to the CPUs the driver may use
+    (:func:`anonymizer.core.threads.plan_threads`) when the pool starts, so a config written for
+    an 8-core workstation does not oversubscribe a 2-core container.
+    """
+
+    def __init__(self, workers: int = 1, threads_per_worker: int | None = 1):
         self.workers = workers
         self.threads_per_worker = threads_per_worker
+        self.plan = plan_threads(workers, threads_per_worker)
 
     def _pool(self, context, workers: int) -> futures.ProcessPoolExecutor:
         return futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, initializer=_die_with_driver, initargs=(os.getpid(),)
+            max_workers=workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(), self.plan.threads)
         )
 
     def _isolated(self, context, channel, fn: UnitFn, unit: Any, index: int) -> tuple[int, Any, BaseException | None]:
         with self._pool(context, 1) as pool:
-            future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.threads_per_worker)
+            future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.plan.threads)
             try:
                 return index, future.result(), None
             except BrokenProcessPool:
@@ -171,9 +185,9 @@ class ProcessExecutor:
             drainer.start()
             try:
                 remaining = list(range(len(units)))
-                with self._pool(context, self.workers) as pool:
+                with self._pool(context, self.plan.workers) as pool:
                     pending = {
-                        pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.threads_per_worker): i
+                        pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.plan.threads): i
                         for i in remaining
                     }
                     broken = False

@@ -1,5 +1,9 @@
 """The runner: every stage, in order, over every input, each unit keyed, cached and resumable.
 
+The stages are :data:`STAGES`, the declarations (:class:`~anonymizer.core.stage.Stage`) of
+:data:`~anonymizer.pipeline.config.STAGE_ORDER`; the runner knows what each reads, whether it
+needs the source, the secret or the clip's cues, and what its progress counts only from them.
+
 For each clip, stage N's key hashes stage N's name, code version and config with the key of
 stage N-1 (the clip's pseudonym for ingest). A unit whose key already has a complete output is
 skipped, so a rerun does no work, a changed config reruns that stage and the ones after it, and a
@@ -8,11 +12,11 @@ the other inputs still finish. An input in which nobody is found is no failure: 
 a :class:`Notice`. Inputs of the same content are processed once, and each is reported. One run at
 a time holds an output folder (:mod:`anonymizer.pipeline.lock`).
 
-Between the fit and the render, one run-level step fixes the shape every track is released with
-(:mod:`anonymizer.audit.mitigation`): ``work/shapes/<key>/`` hashes ``[audit.reid]`` and every
-fit key. The render and package units read it (``inputs["shapes"]``), and their keys also hash
-a digest of their clip's released shapes, so a changed mitigation re-renders and re-packages
-while the fit is reused.
+A run-level stage (``per_run``: the shapes stage, :mod:`anonymizer.shapes.stage`, which fixes the
+shape every track is released with) has one unit over every live clip: its key hashes its config
+and the key of every output it reads. The units that read it get it as an input, and their keys
+hash their clip's part of it (``clip_part``), not its key, so a changed mitigation re-renders and
+re-packages while the fit is reused, and a clip whose part did not change is not redone.
 """
 
 from __future__ import annotations
@@ -21,22 +25,24 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
-from anonymizer.audit import mitigation
-from anonymizer.audit.config import Mitigation
 from anonymizer.audit.privacy import SensitiveToken, scan_outputs, sensitive_tokens
-from anonymizer.audit.records import ReleasedShapes, RunReport
+from anonymizer.audit.records import RunReport
 from anonymizer.core.artifacts import StageStore, write_json_atomic
 from anonymizer.core.errors import AnonymizerError, InputError, StageError
 from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file, stage_key
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
+from anonymizer.core.stage import RUN_UNIT, Opener, Stage, StageOutput, Unit
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
+from anonymizer.audit.report import pipeline_release, released_subjects_of
 from anonymizer.package.assemble import assemble_release
+from anonymizer.package.gate import package_decisions, release_disagreement
 from anonymizer.package.signing import release_signing_key
 from anonymizer.pipeline.executor import Executor, InlineExecutor, ProcessExecutor
 from anonymizer.pipeline.lock import output_lock
-from anonymizer.pipeline.units import UnitSpec, execute_unit, stage_code_version
+from anonymizer.pipeline.units import execute_unit, stage_code_version, stage_module
+from anonymizer.track.roles import confirms_child
 
 if TYPE_CHECKING:
     from anonymizer.fit.stage import FitCues
@@ -47,14 +53,12 @@ WORK_DIR = "work"
 RELEASE_DIR = "release"
 REPORT_DIR = "report"
 REPORT_FILE = "audit.json"
-# Stages whose unit reads the source itself (the audit compares every rendered frame with its
-# source frame to prove no pixel leaked); the others read only stage outputs.
-_READS_SOURCE = {StageName.INGEST, StageName.KEYPOINTS, StageName.AUDIT}
-# Stages whose progress counts frames; the others count units.
-_FRAME_STAGES = {StageName.KEYPOINTS, StageName.TRACK, StageName.RENDER, StageName.AUDIT}
-# Stages that pose the released shapes (anonymizer.audit.mitigation) rather than the fitted ones.
-_RELEASES_SHAPES = {StageName.RENDER, StageName.PACKAGE}
-
+STAGES: tuple[Stage, ...] = tuple(stage_module(s.value).STAGE for s in STAGE_ORDER)
+assert [s.name for s in STAGES] == [s.value for s in STAGE_ORDER]
+# What each stage's progress counts (its units call progress() once per such item).
+PROGRESS_UNITS = {s.name: s.progress_unit for s in STAGES}
+# Stages that search with lower thresholds where the steward confirms a child (track.roles.confirms_child).
+_SEARCHES_HARDER = {StageName.KEYPOINTS, StageName.TRACK}
 
 class ProgressSink(Protocol):
     def start(self, stage: str, total: int) -> None: ...
@@ -103,14 +107,20 @@ class RunResult:
     clips: dict[str, str] = field(default_factory=dict)  # clip id -> source (memory only)
     stages: dict[str, StageStats] = field(default_factory=dict)
     keys: dict[str, dict[str, str]] = field(default_factory=dict)  # clip -> stage -> key
-    shapes_key: str | None = None  # the run-level released-shapes output (work/shapes/<key>)
+    run_keys: dict[str, str] = field(default_factory=dict)  # run-level stage -> key of its one output
     failures: list[Failure] = field(default_factory=list)
     notices: list[Notice] = field(default_factory=list)
     report: RunReport | None = None
+    released: Path | None = None  # the release folder built, None when nobody passed the gate
 
     @property
     def ok(self) -> bool:
         return not self.failures and self.report is not None and self.report.passed
+
+    @property
+    def shapes_key(self) -> str | None:
+        """The run's released-shapes output (``work/shapes/<key>``), once the shapes stage ran."""
+        return self.run_keys.get(StageName.SHAPES.value)
 
     @property
     def release_dir(self) -> Path:
@@ -132,6 +142,10 @@ def source_digest(path: Path) -> str:
 def make_executor(config: PipelineConfig) -> Executor:
     if config.executor.kind == "inline":
         return InlineExecutor()
+    if config.executor.kind == "ray":
+        from anonymizer.pipeline.ray_executor import RayExecutor, unit_resources
+
+        return RayExecutor(config.executor.address, unit_resources, max_retries=config.executor.max_retries)
     return ProcessExecutor(config.executor.workers, config.executor.threads_per_worker)
 
 
@@ -150,7 +164,10 @@ def run_pipeline(
 
     ``fit_cues`` are what the fit knows beyond pixels (a calibrated camera, the roster and a
     clip's override file), for every clip, per clip id, or from a function of the clip id; their
-    content joins the fit's key, so an edited roster or override refits.
+    content joins the fit's key, so an edited roster or override refits. Where they confirm a
+    child, the detector and tracker search harder, if the cues are known before any stage ran
+    (given outright, or :class:`~anonymizer.fit.stage.StewardCues`); a function of the clip id is
+    asked at the fit only, since it may read the tracker's output.
 
     Raises:
         OutputInUse: another run holds ``out_dir``.
@@ -188,82 +205,177 @@ def _run_locked(config, inputs, out_dir: Path, private_dir: Path, secret: bytes,
         sources[clip_id] = path
     result.clips = {c: str(p) for c, p in sources.items()}
     live = list(sources)
-    previous: dict[str, str] = {c: c for c in live}
+    previous: dict[str, str] = {c: c for c in live}  # clip -> the key its next clip-level unit hashes
+    parts: dict[str, dict[str, str]] = {}  # run-level stage -> clip -> its part of that stage's output
 
-    shapes: ReleasedShapes | None = None
-    for stage in STAGE_ORDER:
-        if stage == StageName.RENDER:
-            shapes, live = _release_shapes(config, store, result, live, sources)
-        code_version = stage_code_version(stage.value)
-        stage_config = config.stage_config(stage)
-        stats = StageStats()
-        specs: list[UnitSpec] = []
-        frames_total = 0
-        for clip_id in live:
-            inputs_for = {s.value: result.keys[clip_id][s.value] for s in STAGE_ORDER[: STAGE_ORDER.index(stage)]} if stage != StageName.INGEST else {}
-            upstream = [previous[clip_id]]
-            extras = {}
-            if stage in _RELEASES_SHAPES:
-                assert shapes is not None and result.shapes_key is not None
-                inputs_for[mitigation.STAGE] = result.shapes_key
-                upstream.append("shapes:" + mitigation.clip_shapes_digest(shapes, clip_id))
-            if stage == StageName.FIT:
-                cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
-                if cues is not None:
-                    extras["fit_cues"] = cues
-                    upstream.append("cues:" + sha256_bytes(canonical_json(cues)))
-            key = stage_key(stage.value, code_version, stage_config, upstream)
-            result.keys.setdefault(clip_id, {})[stage.value] = key
-            if store.load(stage.value, key) is not None:
-                stats.cached += 1
-                continue
-            spec = UnitSpec(
-                stage=stage.value,
-                key=key,
-                clip_id=clip_id,
-                code_version=code_version,
-                config=stage_config,
-                pipeline=config,
-                store_root=store.root,
-                inputs=inputs_for,
-                source=sources[clip_id] if stage in _READS_SOURCE else None,
-                secret=secret if stage == StageName.FIT else None,
-                extras=extras,
-            )
-            specs.append(spec)
-            if stage in _FRAME_STAGES:
-                from anonymizer.ingest.stage import load_clip
-
-                frames_total += load_clip(store.path("ingest", result.keys[clip_id]["ingest"])).n_frames
-            else:
-                frames_total += 1
-        progress.start(stage.value, frames_total)
-        started = time.perf_counter()
-        failed: set[str] = set()
-        if specs:
-            for index, _summary, error in executor.run(execute_unit, specs, lambda i, n: progress.advance(stage.value, n)):
-                spec = specs[index]
-                if error is None:
-                    stats.ran += 1
-                    continue
-                stats.failed += 1
-                failed.add(spec.clip_id)
-                result.failures.append(Failure(str(sources[spec.clip_id]), stage.value, _problem(error, sources[spec.clip_id])))
-        progress.finish(stage.value)
-        stats.seconds = time.perf_counter() - started if specs else 0.0
-        stats.frames = frames_total
-        result.stages[stage.value] = stats
+    for stage in STAGES:
+        if stage.per_run:
+            live = _run_per_run(stage, config, store, result, live, sources, progress, parts)
+            continue
+        failed = _run_per_clip(stage, config, store, result, live, sources, previous, parts, secret, fit_cues, executor, progress)
         live = [c for c in live if c not in failed]
-        previous = {c: result.keys[c][stage.value] for c in live}
-        if stage == StageName.FIT:
+        previous = {c: result.keys[c][stage.name] for c in live}
+        if stage.name == StageName.FIT.value:
             result.notices.extend(_nobody_fitted(store, result, live, sources))
 
     _report_duplicates(config, result, sources, duplicates)
     _update_private_map(private_dir, store, result, live, fit_cues)
-    assemble_release(config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret))
+    # The release holds exactly whom the report releases: one list of gates decides both.
+    decisions = package_decisions(store, {c: result.keys[c] for c in live})
+    admitted = released_subjects_of(pipeline_release(config, _clip_audits(store, result, live), decisions))
+    result.released = assemble_release(
+        config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), admitted
+    )
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
-    result.report = _write_report(config, store, result, live, tokens, secret)
+    result.report = _write_report(config, store, result, live, tokens, secret, decisions)
     return result
+
+
+def _opener(store: StageStore, keys: Mapping[str, str]) -> Opener:
+    """The outputs of one clip, by their readers: ``opener(FitOutput)`` is the clip's fit."""
+
+    def open_output(output: type[StageOutput]):
+        return output.open(store.path(output.stage, keys[output.stage]))
+
+    return open_output
+
+
+def _cues_of(fit_cues, clip_id: str):
+    return fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
+
+
+def _known_before_stages(fit_cues) -> bool:
+    """Whether the cues can be asked before any stage ran: given outright, or from a source that
+    says it reads only the steward's files (:class:`~anonymizer.fit.stage.StewardCues`). A
+    steward's own function of the clip id may read what the tracker made: asked at the fit only."""
+    return not callable(fit_cues) or bool(getattr(fit_cues, "known_before_stages", False))
+
+
+def _unit_config(stage: StageName, config, cues):
+    """The config of one clip's unit: the stage's, lowered where the steward confirms a child."""
+    if stage in _SEARCHES_HARDER and cues is not None and confirms_child(cues.roster, cues.overrides):
+        # A child the steward confirms in this session is searched for with lower
+        # thresholds; the lowered config is the unit's, so it has its own key.
+        return config.for_confirmed_child()
+    return config
+
+
+def _run_per_clip(
+    stage: Stage, config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path],
+    previous: dict[str, str], parts: dict[str, dict[str, str]], secret: bytes, fit_cues, executor: Executor, progress: ProgressSink,
+) -> set[str]:
+    """Key every live clip's unit of ``stage``, run those without a sealed output; return the clips that failed."""
+    name = stage.name
+    code_version = stage_code_version(name)
+    stage_config = config.stage_config(StageName(name))
+    stats = StageStats()
+    units: list[Unit] = []
+    frames_total = 0
+    for clip_id in live:
+        keys = result.keys.setdefault(clip_id, {})
+        inputs = {s: k for s, k in keys.items() if s not in parts}  # every earlier clip-level output
+        upstream = [previous[clip_id]]
+        for read in stage.reads:
+            if read.stage in parts:  # a run-level output: the unit hashes its clip's part of it
+                inputs[read.stage] = keys[read.stage]
+                upstream.append(f"{read.stage}:{parts[read.stage][clip_id]}")
+        # Only the stages that use a clip's cues ask for them (a steward's function of the clip id may
+        # read what an earlier stage made); the detector and tracker only cues known before any stage.
+        early = StageName(name) in _SEARCHES_HARDER and _known_before_stages(fit_cues)
+        cues = _cues_of(fit_cues, clip_id) if stage.takes_cues or early else None
+        unit_config = _unit_config(StageName(name), stage_config, cues)
+        unit_cues = cues if stage.takes_cues else None
+        if unit_cues is not None:
+            upstream.append("cues:" + sha256_bytes(canonical_json(unit_cues)))
+        key = stage_key(name, code_version, unit_config, upstream)
+        keys[name] = key
+        if store.load(name, key) is not None:
+            stats.cached += 1
+            continue
+        units.append(Unit(
+            stage=name,
+            key=key,
+            clip_id=clip_id,
+            code_version=code_version,
+            config=unit_config,
+            pipeline=config,
+            store_root=store.root,
+            inputs=inputs,
+            source=sources[clip_id] if stage.reads_source else None,
+            secret=secret if stage.needs_secret else None,
+            cues=unit_cues,
+        ))
+        frames_total += stage.progress_total(_opener(store, keys))
+    progress.start(name, frames_total)
+    started = time.perf_counter()
+    failed: set[str] = set()
+    if units:
+        for index, _summary, error in executor.run(execute_unit, units, lambda i, n: progress.advance(name, n)):
+            unit = units[index]
+            if error is None:
+                stats.ran += 1
+                continue
+            stats.failed += 1
+            failed.add(unit.clip_id)
+            result.failures.append(Failure(str(sources[unit.clip_id]), name, _problem(error, sources[unit.clip_id])))
+    progress.finish(name)
+    stats.seconds = time.perf_counter() - started if units else 0.0
+    stats.frames = frames_total
+    result.stages[name] = stats
+    return failed
+
+
+def _run_per_run(
+    stage: Stage, config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path],
+    progress: ProgressSink, parts: dict[str, dict[str, str]],
+) -> list[str]:
+    """Run (or reuse) a run-level stage's one unit over the live clips; return the clips still live.
+
+    The stage's module checks every clip's input first (``check``): a clip it cannot take fails
+    here, as a unit of a per-clip stage would, and the others go on. Its unit runs in this
+    process (``run(unit, outputs, folder, progress)``): it is one, and reads every clip.
+    """
+    name = stage.name
+    module = stage_module(name)
+    (read,) = stage.reads
+    stage_config = config.stage_config(StageName(name))
+    stats = StageStats()
+    outputs = {c: read.open(store.path(read.stage, result.keys[c][read.stage])) for c in live}
+    problems = module.check(outputs, stage_config)
+    for clip_id, problem in problems.items():
+        result.failures.append(Failure(str(sources[clip_id]), name, problem))
+    stats.failed = len(problems)
+    ok = [c for c in live if c not in problems]
+    code_version = stage_code_version(name)
+    read_keys = sorted(result.keys[c][read.stage] for c in ok)
+    key = stage_key(name, code_version, stage_config, read_keys)
+    result.run_keys[name] = key
+    for clip_id in ok:
+        result.keys[clip_id][name] = key
+    total = 0
+    started = time.perf_counter()
+    if store.load(name, key) is not None:
+        stats.cached = 1
+        progress.start(name, 0)
+    else:
+        total = sum(stage.progress_total(_opener(store, result.keys[c])) for c in ok)
+        progress.start(name, total)
+        unit = Unit(
+            stage=name, key=key, clip_id=RUN_UNIT, code_version=code_version, config=stage_config, pipeline=config,
+            store_root=store.root, inputs={},
+        )
+        with store.writing(
+            name, key, code_version=code_version, unit=RUN_UNIT, inputs=read_keys, config=stage_config.model_dump(mode="json"),
+        ) as writer:
+            writer.summary = module.run(unit, {c: outputs[c] for c in ok}, writer.folder, lambda n: progress.advance(name, n)) or {}
+        stats.ran = 1
+        stats.seconds = time.perf_counter() - started
+    progress.finish(name)
+    stats.frames = total
+    result.stages[name] = stats
+    output = stage.output.open(store.path(name, key))
+    parts[name] = {c: stage.clip_part(output, c) for c in ok}
+    return ok
 
 
 def _problem(error: BaseException, source: Path) -> str:
@@ -278,11 +390,11 @@ def _problem(error: BaseException, source: Path) -> str:
 
 def _nobody_fitted(store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path]) -> list[Notice]:
     """A notice for each live clip whose fit holds no track: nobody found, or nobody fittable."""
-    from anonymizer.fit.stage import load_fit
+    from anonymizer.fit.stage import FitOutput
 
     notices = []
     for clip_id in live:
-        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
+        tracks = _opener(store, result.keys[clip_id])(FitOutput).tracks()
         if tracks:
             continue
         manifest = store.load("track", result.keys[clip_id]["track"])
@@ -322,49 +434,13 @@ def _report_duplicates(config: PipelineConfig, result: RunResult, sources: dict[
                 result.notices.append(Notice(str(path), f"{path}: {same}, processed once"))
 
 
-def _release_shapes(
-    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], sources: dict[str, Path]
-) -> tuple[ReleasedShapes, list[str]]:
-    """Compute (or reuse) the released shape of every fitted track of the live clips.
-
-    A clip whose tracks have no generalisation under the mitigation fails here, as a unit
-    would; the others go on. Returns the shapes and the clips still live.
-    """
-    from anonymizer.fit.stage import load_fit
-
-    reid = config.audit.reid
-    tracks_of = {}
-    for clip_id in live:
-        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
-        try:
-            mitigation.check_generalisable(clip_id, tracks, reid)
-        except StageError as exc:
-            result.failures.append(Failure(str(sources[clip_id]), mitigation.STAGE, exc.problem))
-            continue
-        tracks_of[clip_id] = sorted(tracks, key=lambda t: t.track_id)
-    ok = [c for c in live if c in tracks_of]
-    fit_keys = sorted(result.keys[c]["fit"] for c in ok)
-    key = mitigation.shapes_key(reid, fit_keys)
-    result.shapes_key = key
-    if store.load(mitigation.STAGE, key) is None:
-        # Sorted by clip id: k-anonymous clusters do not depend on the order inputs were given in.
-        pairs = [(c, t) for c in sorted(ok) for t in tracks_of[c]]
-        body = None
-        if reid.mitigation is not Mitigation.NONE and pairs:
-            body = mitigation.height_body(config.fit)  # the fit's body model: heights solved once, exactly
-        released = ReleasedShapes(mitigation=reid, fit_keys=fit_keys, shapes=mitigation.compute_released_shapes(pairs, reid, body))
-        mitigation.write_released_shapes(store, key, released)
-        logger.info("released shapes (%s): %d tracks", reid.mitigation.value, len(released.shapes))
-    return mitigation.load_released_shapes(store.path(mitigation.STAGE, key)), ok
-
-
 def _update_private_map(private_dir: Path, store: StageStore, result: RunResult, live: list[str], fit_cues) -> None:
-    from anonymizer.fit.stage import load_fit
+    from anonymizer.fit.stage import FitOutput
 
     subjects = {}
     for clip_id in live:
-        cues = fit_cues.get(clip_id) if isinstance(fit_cues, dict) else (fit_cues(clip_id) if callable(fit_cues) else fit_cues)
-        _, tracks, _ = load_fit(store.path("fit", result.keys[clip_id]["fit"]))
+        cues = _cues_of(fit_cues, clip_id)
+        tracks = _opener(store, result.keys[clip_id])(FitOutput).tracks()
         for track in tracks:
             entry = {"clip_id": clip_id, "track_id": track.track_id}
             label = cues.label_for(track.track_id) if cues is not None else None
@@ -374,17 +450,26 @@ def _update_private_map(private_dir: Path, store: StageStore, result: RunResult,
     PrivateMap(private_dir).update({c: str(Path(result.clips[c]).resolve()) for c in live}, subjects)
 
 
+def _clip_audits(store: StageStore, result: RunResult, live: list[str]):
+    from anonymizer.audit.stage import AuditOutput
+
+    return [_opener(store, result.keys[c])(AuditOutput).audit() for c in live]
+
+
 def _write_report(
-    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], tokens: list[SensitiveToken], secret: bytes
+    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], tokens: list[SensitiveToken], secret: bytes,
+    decisions=(),
 ) -> RunReport:
     from anonymizer.audit.report import build_run_report
-    from anonymizer.audit.stage import load_audit
 
-    clip_audits = [load_audit(store.path("audit", result.keys[c]["audit"])) for c in live]
+    clip_audits = _clip_audits(store, result, live)
     report_dir = result.out_dir / REPORT_DIR
     report_dir.mkdir(parents=True, exist_ok=True)
     # Scan before the report exists; the report holds no token, only where findings were.
     privacy = scan_outputs(result.out_dir, tokens, secret)
-    report = build_run_report(config, clip_audits, len(result.failures), privacy)
+    report = build_run_report(config, clip_audits, len(result.failures), privacy, decisions)
+    disagreement = release_disagreement(report, result.released)
+    if disagreement:
+        raise StageError("package", "release", "the release disagrees with the report: " + "; ".join(disagreement))
     write_json_atomic(result.report_path, report)
     return report

@@ -16,12 +16,13 @@ SCHEMA_BASE = "https://anonymizer.invalid/schemas"
 
 def registry() -> dict[str, tuple[str, type[BaseModel]]]:
     """Schema name -> (version, model)."""
-    from anonymizer.audit.records import RELEASED_SHAPES_VERSION, REPORT_VERSION, ClipAudit, ReleasedShapes, RunReport
+    from anonymizer.audit.records import REPORT_VERSION, ClipAudit, RunReport
     from anonymizer.core.artifacts import STAGE_MANIFEST_VERSION, StageManifest
     from anonymizer.core import records
     from anonymizer.package import messages
     from anonymizer.package.release import RELEASE_MANIFEST_VERSION, ReleaseManifest
     from anonymizer.pipeline.config import PipelineConfig
+    from anonymizer.shapes.records import RELEASED_SHAPES_VERSION, ReleasedShapes
 
     entries: dict[str, tuple[str, type[BaseModel]]] = {
         "clip-info": ("1.0.0", records.ClipInfo),

@@ -1,25 +1,25 @@
-"""Units of work: one stage on one clip, as a picklable spec and the function that runs it."""
+"""Units of work: the stage modules, and the function that runs one :class:`~anonymizer.core.stage.Unit` of one."""
 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
-
-from pydantic import BaseModel
 
 from anonymizer.core.artifacts import StageStore
 from anonymizer.core.codeversion import code_version
 from anonymizer.core.errors import AnonymizerError, StageError
+from anonymizer.core.stage import Unit
 
-# Stage name -> module with run(spec, folder, progress) -> summary dict. The module is also where
-# the walk that derives the stage's code version starts (anonymizer.core.codeversion).
+# Stage name -> module with its declaration STAGE (anonymizer.core.stage.Stage) and
+# run(unit, folder, progress) -> summary dict (a run-level stage's run also takes every clip's
+# input, see anonymizer.shapes.stage). The module is also where the walk that derives the stage's
+# code version starts (anonymizer.core.codeversion).
 STAGE_MODULES = {
     "ingest": "anonymizer.ingest.stage",
     "keypoints": "anonymizer.keypoints.stage",
     "track": "anonymizer.track.stage",
     "fit": "anonymizer.fit.stage",
+    "shapes": "anonymizer.shapes.stage",
     "render": "anonymizer.render.stage",
     "audit": "anonymizer.audit.stage",
     "package": "anonymizer.package.stage",
@@ -36,28 +36,7 @@ def stage_code_version(stage: str) -> str:
     return code_version(STAGE_MODULES[stage])
 
 
-@dataclass(frozen=True)
-class UnitSpec:
-    """Everything one unit needs. The source path and secret live only in memory: they are
-    never written into the unit's output, its manifest or its key."""
-
-    stage: str
-    key: str
-    clip_id: str
-    code_version: str
-    config: BaseModel
-    pipeline: BaseModel
-    store_root: Path
-    inputs: dict[str, str]  # stage -> key of the outputs read, e.g. "fit"; "shapes" for render and package
-    source: Path | None = field(default=None, repr=False)
-    secret: bytes | None = field(default=None, repr=False)
-    extras: dict[str, Any] = field(default_factory=dict, repr=False)  # in-memory inputs, e.g. scale cues
-
-    def input_dir(self, stage: str) -> Path:
-        return StageStore(self.store_root).path(stage, self.inputs[stage])
-
-
-def execute_unit(spec: UnitSpec, progress) -> dict[str, Any]:
+def execute_unit(spec: Unit, progress) -> dict[str, Any]:
     """Run one unit into ``<key>.incomplete/`` and seal it; return its summary."""
     module = stage_module(spec.stage)
     store = StageStore(spec.store_root)

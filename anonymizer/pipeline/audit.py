@@ -1,0 +1,228 @@
+"""The full audit of a run: action preservation, re-identification, and the reviewer's report.
+
+``run_audit`` reruns the pipeline over the labelled sources (every finished stage is reused, so
+this costs nothing when ``anonymizer run`` already ran), then measures what needs several clips
+at once (:mod:`anonymizer.audit.review`), and writes ``report/audit-full.json`` (valid under
+``schemas/audit-report``) and the self-contained ``report/audit.html``. Both are scanned in
+memory for every source token and the secret before they are written. It lives with the
+pipeline, not the audit, because it runs the pipeline and rebuilds the release.
+
+The linkage attack runs on the fitted shapes ("before") and on the shapes the release holds
+("after"): the run's released-shapes output (:mod:`anonymizer.shapes`), read back, not
+recomputed, so a k-anonymous clustering over every track of the run is measured as released.
+
+The release obeys the full report: after it is built, the release is rebuilt with exactly the
+subjects its release section marks released (:func:`anonymizer.audit.report.release_entries`),
+and the audit fails if the two ever differ.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from anonymizer.audit.action import ActionClip, measure_action_preservation, sample_frames, sample_indices
+from anonymizer.audit.html import render_html
+from anonymizer.audit.privacy import scan_bytes, sensitive_tokens
+from anonymizer.audit.records import ReleasedShape, RunReport
+from anonymizer.audit.reid import TrackFeatures
+from anonymizer.audit.report import build_full_report, released_subjects
+from anonymizer.audit.review import Label, measure_reidentification, reliable_adapters
+from anonymizer.audit.stage import load_audit, source_frames
+from anonymizer.core.errors import PrivacyError, StageError
+from anonymizer.core.sealing import write_text_sealed
+from anonymizer.package.assemble import assemble_release
+from anonymizer.package.gate import package_decisions, release_disagreement
+from anonymizer.package.signing import release_signing_key
+from anonymizer.shapes.stage import ShapesOutput
+
+logger = logging.getLogger(__name__)
+
+FULL_REPORT_FILE = "audit-full.json"
+HTML_REPORT_FILE = "audit.html"
+CACHE_DIR = "audit-cache"
+
+
+@dataclass
+class AuditOutcome:
+    report: RunReport
+    json_path: Path
+    html_path: Path
+    run: object  # pipeline.runner.RunResult
+
+
+def run_audit(
+    config,
+    labels: Sequence[Label],
+    out_dir: Path,
+    private_dir: Path,
+    secret: bytes,
+    *,
+    describer=None,
+    judge=None,
+    body=None,
+    progress=None,
+    executor=None,
+    cache_dir: Path | None = None,
+    private_cache_dir: Path | None = None,
+    fit_cues=None,
+) -> AuditOutcome:
+    """Run (or reuse) the pipeline over the labelled sources and write the full audit report.
+
+    Args:
+        config: the :class:`~anonymizer.pipeline.config.PipelineConfig`.
+        labels: the steward's labels (see the module docstring).
+        describer, judge: adapters to use instead of the configured ones; bare adapters are
+            put behind the response cache, retries and limits of the config.
+        body: the body model for the kinematic cost of mitigation (built from ``config.fit``
+            when None, as the render and package stages build theirs: anny or SMPL-A).
+        cache_dir: the response cache of the mesh videos' descriptions (default ``<out>/work/audit-cache``).
+        private_cache_dir: the response cache of what was said about the originals, text derived
+            from source pixels (default ``<private_dir>/audit-cache``, never in the output tree).
+    """
+    from anonymizer.core.artifacts import StageStore, write_json_atomic
+    from anonymizer.core.records import Camera, TrackedFrame, read_jsonl
+    from anonymizer.fit.stage import CAMERA_FILE, load_fit
+    from anonymizer.ingest.stage import load_clip
+    from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR, run_pipeline
+    from anonymizer.render.stage import VIDEO_FILE
+    from anonymizer.render.video import read_video_frames
+    from anonymizer.track.stage import TRACKS_FILE
+
+    out_dir = Path(out_dir)
+    sources = list(dict.fromkeys(Path(l.source) for l in labels))
+    run = run_pipeline(config, sources, out_dir, private_dir, secret, progress=progress, executor=executor, fit_cues=fit_cues)
+    store = StageStore(out_dir / WORK_DIR)
+    clip_of = {str(Path(p).resolve()): c for c, p in run.clips.items()}
+    failed_sources = {str(Path(f.source).resolve()) for f in run.failures}
+    action_config = config.audit.action
+
+    extra_missing: list[str] = []
+    audits = {}
+    for clip_id, keys in run.keys.items():
+        if "audit" in keys and store.load("audit", keys["audit"]) is not None:
+            audits[clip_id] = load_audit(store.path("audit", keys["audit"]))
+    action_clips: list[ActionClip] = []
+    features: list[TrackFeatures] = []
+    entries = []
+    released: list[ReleasedShape] = []
+    release_shapes = ShapesOutput.open(store.path("shapes", run.shapes_key)).shapes() if run.shapes_key else None
+    thumbnails: dict[str, list[np.ndarray]] = {}
+    labelled: dict[str, tuple[str, str]] = {}
+    for n, label in enumerate(labels, start=1):
+        resolved = str(Path(label.source).resolve())
+        clip_id = clip_of.get(resolved)
+        if clip_id is None or resolved in failed_sources or clip_id not in audits:
+            extra_missing.append(f"labelled clip {n} did not finish the pipeline")  # the steward's terminal names it
+            continue
+        keys = run.keys[clip_id]
+        _, tracks, frames = load_fit(store.path("fit", keys["fit"]))
+        if not tracks:
+            extra_missing.append(f"clip {clip_id}: no fitted track")
+            continue
+        if label.track is not None:
+            track = next((t for t in tracks if t.track_id == label.track), None)
+            if track is None:
+                extra_missing.append(f"clip {clip_id}: labelled track {label.track} was not fitted")
+                continue
+        else:
+            track = max(tracks, key=lambda t: (t.n_frames, -t.track_id))
+        records = [r for r in frames if r.track_id == track.track_id]
+        camera = Camera.model_validate_json((store.path("fit", keys["fit"]) / CAMERA_FILE).read_text(encoding="utf-8"))
+        originals = {
+            f.frame: p.person
+            for f in read_jsonl(store.path("track", keys["track"]) / TRACKS_FILE, TrackedFrame)
+            for p in f.persons
+            if p.track_id == track.track_id
+        }
+        clip = load_clip(store.path("ingest", keys["ingest"]))
+        video = store.path("render", keys["render"]) / VIDEO_FILE
+        indices = sample_indices(clip.n_frames, action_config.frames_per_clip)
+        action_clips.append(
+            ActionClip(
+                clip_id=clip_id,
+                subject_id=track.subject_id,
+                action=label.action,
+                person=label.person,
+                original_frames=sample_frames(source_frames(Path(label.source), config.ingest), indices, action_config.frame_max_side_px),
+                mesh_frames=sample_frames(read_video_frames(video), indices, action_config.frame_max_side_px),
+            )
+        )
+        features.append(
+            TrackFeatures(
+                subject_id=track.subject_id,
+                clip_id=clip_id,
+                person=label.person,
+                phenotype=dict(track.phenotype),
+                height_m=track.height_m,
+                age_years=track.age_years,
+                body_pose=np.array([r.body_pose for r in records]),
+                body_model=track.body_model,
+            )
+        )
+        entries.append((track, records, originals, camera))
+        assert release_shapes is not None  # the clip finished, so the run released its shapes
+        released.append(release_shapes.for_clip(clip_id)[track.track_id])
+        wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
+        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
+        labelled[track.subject_id] = (clip_id, label.action)
+
+    describer, judge = reliable_adapters(
+        config,
+        Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
+        describer,
+        judge,
+        private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
+    )
+    action = measure_action_preservation(action_clips, describer, judge, action_config) if action_clips else None
+
+    reid = None
+    if len(features) >= 2:
+        if body is None:
+            from anonymizer.fit.body import build_body
+
+            body = build_body(config.fit)
+        assert release_shapes is not None
+        reid = measure_reidentification(
+            features, entries, released, release_shapes.mitigation.mitigation.value, body, config.audit.min_keypoint_confidence
+        )
+        if all(r.probes == 0 for r in reid.before):
+            extra_missing.append("re-identification: no child appears in two labelled clips")
+
+    privacy = run.report.privacy
+    packaged = {c: k for c, k in run.keys.items() if "package" in k and store.load("package", k["package"]) is not None}
+    decisions = package_decisions(store, packaged)
+    report = build_full_report(
+        config,
+        [audits[c] for c in sorted(audits)],
+        len(run.failures),
+        privacy,
+        action,
+        reid,
+        labelled,
+        extra_missing,
+        decisions,
+    )
+    # The release obeys this report: rebuilt with exactly the subjects it releases.
+    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report))
+    disagreement = release_disagreement(report, released)
+    if disagreement:
+        raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))
+    html = render_html(report, thumbnails)
+    report_dir = out_dir / REPORT_DIR
+    report_dir.mkdir(parents=True, exist_ok=True)
+    tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
+    findings = scan_bytes(FULL_REPORT_FILE, report.model_dump_json().encode("utf-8"), tokens, secret)
+    findings += scan_bytes(HTML_REPORT_FILE, html.encode("utf-8"), tokens, secret)
+    if findings:
+        raise PrivacyError("the audit report would hold " + ", ".join(sorted({f.what for f in findings})) + "; nothing was written")
+    json_path = report_dir / FULL_REPORT_FILE
+    html_path = report_dir / HTML_REPORT_FILE
+    write_json_atomic(json_path, report)
+    write_text_sealed(html_path, html)
+    logger.info("audit report: %s (%s)", html_path, "pass" if report.passed else "incomplete" if not report.complete else "FAIL")
+    return AuditOutcome(report=report, json_path=json_path, html_path=html_path, run=run)
