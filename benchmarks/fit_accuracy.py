@@ -120,13 +120,13 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.body.registry import load_body_model
     from anonymizer.fit.config import FitConfig
     from anonymizer.detect.config import DetectorKind
     from anonymizer.detect.registry import create_detector
     from anonymizer.keypoints.config import KeypointsConfig
 
-    body = AnnyBody()
+    body = load_body_model("anny")
     config = FitConfig(estimator="none") if args.no_estimator else FitConfig()
     from anonymizer.fit.stage import load_estimator
 
@@ -134,7 +134,7 @@ def main() -> None:
     per_cue: dict[str, dict[str, list[dict]]] = {c: {g: [] for g in SUITE} for c in CUES}
     started = time.perf_counter()
     print(f"{'group':<8} {'pose':<8} {'dist':>5} {'z':>4} {'det':>4}  " + "  ".join(f"{c:>27}" for c in CUES))
-    print("H: signed height error; '!' where the truth lies outside +-2 reported SD")
+    print("H: APHD, the signed height error (true - fitted) / true, so + where the fit is too short; '!' where the truth lies outside +-2 reported SD")
     keypoints_config = KeypointsConfig() if args.detector == "stage" else KeypointsConfig(detector=DetectorKind.MEDIAPIPE_BLAZEPOSE)
     print(f"2D input: {'true keypoints (oracle)' if args.oracle_2d else keypoints_config.detector.value}")
     with create_detector(keypoints_config) as detector:

@@ -128,12 +128,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.body.registry import load_body_model
     from anonymizer.fit.stage import load_estimator
     from anonymizer.pipeline.config import PipelineConfig
 
     config = PipelineConfig()
-    components = (config, AnnyBody(), load_estimator(config.fit))
+    components = (config, load_body_model("anny"), load_estimator(config.fit))
     truth_all = json.loads((args.data / "keypoints_coco17.json").read_text(encoding="utf-8"))
     people = []
     print(f"{'input':<24} {'person':>6} {'found':>5} {'det PCK05/10':>13} {'fit PCK05/10':>13} {'height m':>13} {'range m':>11} {'role':>12}")

@@ -6,12 +6,31 @@ from pathlib import Path
 
 from anonymizer.core.artifacts import write_json_atomic
 from anonymizer.core.records import ClipInfo
+from anonymizer.core.stage import Opener, Stage, StageOutput, Unit
 from anonymizer.ingest.source import probe_source
 
 CLIP_FILE = "clip.json"
 
 
-def run(spec, folder: Path, progress) -> dict:
+class IngestOutput(StageOutput):
+    """``clip.json``: the :class:`ClipInfo` of one source."""
+
+    stage = "ingest"
+
+    def clip(self) -> ClipInfo:
+        return ClipInfo.model_validate_json((self.folder / CLIP_FILE).read_text(encoding="utf-8"))
+
+    @staticmethod
+    def write(folder: Path, clip: ClipInfo) -> None:
+        write_json_atomic(Path(folder) / CLIP_FILE, clip)
+
+
+def clip_frames(inputs: Opener) -> int:
+    """The frame count of a unit's clip: the progress total of the stages that count frames."""
+    return inputs(IngestOutput).clip().n_frames
+
+
+def run(spec: Unit, folder: Path, progress) -> dict:
     probe = probe_source(spec.source, spec.config)
     clip = ClipInfo(
         clip_id=spec.clip_id,
@@ -22,10 +41,14 @@ def run(spec, folder: Path, progress) -> dict:
         n_frames=probe.n_frames,
         duration_s=probe.duration_s,
     )
-    write_json_atomic(folder / CLIP_FILE, clip)
+    IngestOutput.write(folder, clip)
     progress(1)
     return {"n_frames": clip.n_frames, "source_had_audio": probe.has_audio}
 
 
+# Probing counts one item per clip; the unit reads the source itself.
+STAGE = Stage(name="ingest", output=IngestOutput, reads_source=True, progress_unit="clips")
+
+
 def load_clip(folder: Path) -> ClipInfo:
-    return ClipInfo.model_validate_json((folder / CLIP_FILE).read_text(encoding="utf-8"))
+    return IngestOutput(folder).clip()

@@ -18,7 +18,3 @@ def ahd_m(fitted: np.ndarray, true: np.ndarray) -> float:
 def aphd_pct(fitted: np.ndarray, true: np.ndarray) -> float:
     fitted, true = np.asarray(fitted, dtype=np.float64), np.asarray(true, dtype=np.float64)
     return float(100.0 * np.mean((true - fitted) / true))
-
-
-def mean_height_m(heights: np.ndarray) -> float:
-    return float(np.mean(np.asarray(heights, dtype=np.float64)))
