@@ -5,9 +5,8 @@ and the HTML report opened in headless Chromium."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import jsonschema
@@ -19,13 +18,17 @@ from anonymizer.audit.adapters import MotionDescriber
 from anonymizer.audit.adapters.embedding import EmbeddingJudge
 from anonymizer.audit.pixels import check_pixel_leak
 from anonymizer.audit.records import REPORT_VERSION, Scenario
-from anonymizer.audit.review import read_labels, run_audit
+from anonymizer.audit.review import read_labels
+from anonymizer.audit import stage as audit_stage
 from anonymizer.audit.stage import background_rgb8, source_frames
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
-from anonymizer.pipeline import runner
-from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig, StageName
+from anonymizer.pipeline.audit import run_audit
+from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
 from anonymizer.render.stage import mesh_colours
 from anonymizer.render.video import read_video_frames
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
+from chromium import chromium  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 SECRET = b"audit-integration-secret-0123456789"
@@ -53,11 +56,10 @@ def audited(tmp_path_factory):
     labels.write_text("\n".join(rows) + "\n")
     config = PipelineConfig(executor=ExecutorConfig(kind="inline"))
     out = root / "out"
-    with pytest.MonkeyPatch.context() as mp:
-        # The audit stage compares rendered frames with their source: the runner must hand it the source.
-        mp.setattr(runner, "_READS_SOURCE", runner._READS_SOURCE | {StageName.AUDIT})
-        outcome = run_audit(config, read_labels(labels), out, private, SECRET, describer=MotionDescriber(), judge=EmbeddingJudge())
-        again = run_audit(config, read_labels(labels), out, private, SECRET, describer=MotionDescriber(), judge=EmbeddingJudge())
+    # The audit stage compares rendered frames with their source: it declares that it reads it.
+    assert audit_stage.STAGE.reads_source
+    outcome = run_audit(config, read_labels(labels), out, private, SECRET, describer=MotionDescriber(), judge=EmbeddingJudge())
+    again = run_audit(config, read_labels(labels), out, private, SECRET, describer=MotionDescriber(), judge=EmbeddingJudge())
     return {"root": root, "out": out, "private": private, "config": config, "outcome": outcome, "again": again}
 
 
@@ -68,7 +70,12 @@ def test_full_report_is_complete_and_valid(audited):
     assert list(jsonschema.Draft202012Validator(schema).iter_errors(payload)) == []
     assert report.scope.value == "full" and report.missing == [] and report.complete
     assert len(report.subjects) == 4 and {s.action for s in report.subjects} == {"wave", "walk"}
-    assert all(g.value is not None for s in report.subjects for g in s.gates)
+    # The describer is the shipped fake: its scores are no measurement, so each subject's action
+    # gate holds none, the report is a dry run and releases nobody; every other gate was measured.
+    assert report.decision == "DRY RUN" and report.stand_ins == ["fake-motion/frame-differences-v1"] and not report.passed
+    assert all(g.value is not None for s in report.subjects for g in s.gates if "stand-in" not in g.name)
+    assert all(any("stand-in" in g.name and g.value is None for g in s.gates) for s in report.subjects)
+    assert [e.released for e in report.release] == [False] * len(report.release) and len(report.release) >= 4
 
 
 def test_every_rendered_frame_was_checked_against_its_source(audited):
@@ -141,17 +148,8 @@ def test_a_deliberately_leaking_render_fails_the_pixel_check(audited):
     assert not result.passed and result.failing_frame_count == len(renders)
 
 
-def _chromium() -> str:
-    found = shutil.which("chromium") or shutil.which("chromium-browser")
-    if found is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium is not installed (apt-get install chromium)")
-        pytest.skip("chromium is not installed (apt-get install chromium)")
-    return found
-
-
 def test_the_html_report_renders_with_its_plots_in_headless_chromium(audited, tmp_path):
-    browser = _chromium()
+    browser = chromium()
     html = audited["outcome"].html_path
     flags = [
         "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",

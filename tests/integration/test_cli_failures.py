@@ -78,7 +78,9 @@ def assert_no_crash(result) -> None:
 
 def line_starting(output: str, text: str) -> str:
     """The one line of the output that begins (after its indent) with ``text``."""
-    (line,) = [l.strip() for l in output.splitlines() if l.strip().startswith(text)]
+    lines = [l.strip() for l in output.splitlines() if l.strip().startswith(text)]
+    assert len(lines) == 1, (text, output)
+    (line,) = lines
     return line
 
 
@@ -105,7 +107,9 @@ def test_nobody_loops_empty_folders_repeats_and_a_one_pixel_video_each_get_their
     for empty in (empty_a, empty_b):
         line = line_starting(output, f"{empty} (ingest)")
         assert "folder holds no images" in line and "symbolic link" not in line
-    assert line_starting(output, f"{blank}: ") == f"{blank}: same content as {blank}, processed once: no person found in {blank}"
+    # Each input ends with its line: the first blank clip its own, the repeat says it was the same.
+    assert line_starting(output, f"{blank}: same") == f"{blank}: same content as {blank}, processed once: no person found in {blank}"
+    assert line_starting(output, f"{blank}: no") == f"{blank}: no person found"
     assert "ingest     ran 2, cached 0, failed 1" in output  # the blank clip and the one-pixel one
     assert "package    ran 2, cached 0, failed 0" in output
     assert json.loads((steward["out"] / "report" / "audit.json").read_text())["failed_inputs"] == 3

@@ -11,7 +11,7 @@ import pytest
 from anonymizer.core.artifacts import MANIFEST_NAME
 from anonymizer.core.records import FitFrame, FrameDetections, TrackedFrame
 from anonymizer.metrics.evaluate import evaluate_synthetic
-from anonymizer.demo.job import write_demo_roster
+from anonymizer.demo.job import demo_config, write_demo_roster
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
 from anonymizer.package.release import verify_release
 from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
@@ -34,7 +34,9 @@ def workspace(tmp_path_factory):
     source.parent.mkdir(parents=True)
     spec = SynthSpec(action="wave", seconds=0.8, fps=25, width=480, height=360)
     truth = synthesize_clip(spec, source, private / "truth.json")
-    config = PipelineConfig(executor=ExecutorConfig(kind="inline"))
+    # As the demo: no vision-language model and one clip, so action preservation and
+    # re-identification are switched off with its reasons, and the child is released.
+    config = demo_config(PipelineConfig(executor=ExecutorConfig(kind="inline")))
     out = root / "out"
     cues = write_demo_roster(private, source, SECRET, spec)
     result = run_pipeline(config, [source], out, private, SECRET, fit_cues=cues)
@@ -112,7 +114,7 @@ def test_deleting_one_stage_reruns_it_and_later_stages_only(workspace):
     shutil.rmtree(out / WORK_DIR / "render" / keys["render"])
     again = run_pipeline(workspace["config"], [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
     ran = {stage: stats.ran for stage, stats in again.stages.items()}
-    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 1, "audit": 0, "package": 0}
+    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "shapes": 0, "render": 1, "audit": 0, "package": 0}
     # Audit and package are keyed on the render's key, which did not change: their outputs stand.
     assert verify_release(out / "release") == []
 
@@ -123,7 +125,7 @@ def test_changing_one_stage_config_reruns_that_stage_and_later(workspace, tmp_pa
     config = workspace["config"].model_copy(update={"audit": workspace["config"].audit.model_copy(update={"min_pck_010": 0.5})})
     again = run_pipeline(config, [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
     ran = {stage: stats.ran for stage, stats in again.stages.items()}
-    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 0, "audit": 1, "package": 1}
+    assert ran == {"ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "shapes": 0, "render": 0, "audit": 1, "package": 1}
 
 
 def test_no_output_holds_the_source_name_path_or_secret(workspace):

@@ -1,6 +1,6 @@
 """Only the released people reach a release, and a release never shares a file with the work area.
 
-One short synthetic clip (anonymizer.detect.synthetic): a consented 6-year-old stands on the left,
+One short synthetic clip (anonymizer.demo.scene): a consented 6-year-old stands on the left,
 an adult without consent on the right. The whole pipeline runs with real components; the roster
 says the child has consent and the adult has not, so the gate releases the child alone. Then:
 
@@ -25,6 +25,7 @@ from anonymizer.core.artifacts import MANIFEST_NAME, StageManifest, StageStore
 from anonymizer.core.hashing import sha256_file
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.release import verify_release
+from anonymizer.audit.config import AuditConfig, GateConfig, SwitchableGate
 from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
 from anonymizer.pipeline.runner import WORK_DIR, run_pipeline
 from anonymizer.render.video import read_video_frames
@@ -56,7 +57,7 @@ def _mesh_pixels(frame: np.ndarray, box, background: np.ndarray) -> int:
 
 
 def _scene(private: Path) -> tuple[Path, list[list[tuple[float, float, float, float]]]]:
-    from anonymizer.detect.synthetic import SceneSynth, Walker
+    from anonymizer.demo.scene import SceneSynth, Walker
     from anonymizer.render.video import H264Writer
 
     walkers = [
@@ -111,7 +112,13 @@ def run(tmp_path_factory):
     private.mkdir()
     out = root / "out"
     source, boxes = _scene(private)
-    config = PipelineConfig(executor=ExecutorConfig(kind="inline"), package=PackageConfig(usd=False, bvh=False, gltf=False))
+    gates = GateConfig(switched_off={
+        SwitchableGate.ACTION_PRESERVATION: "this test checks who reaches the release; no model describes the clip",
+        SwitchableGate.REIDENTIFICATION: "one clip: nobody to link across clips",
+    })
+    config = PipelineConfig(
+        executor=ExecutorConfig(kind="inline"), audit=AuditConfig(gates=gates), package=PackageConfig(usd=False, bvh=False, gltf=False)
+    )
     cues = _roster_cues(private, out)
     result = run_pipeline(config, [source], out, private, SECRET, fit_cues=cues)
     assert result.failures == [], result.failures
@@ -191,7 +198,7 @@ def test_release_files_are_copies_and_damaged_work_outputs_are_rebuilt(run, capl
         again = run_pipeline(run["config"], [run["source"]], out, run["private"], SECRET, fit_cues=run["cues"])
     assert again.failures == []
     assert {stage: stats.ran for stage, stats in again.stages.items()} == {
-        "ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "render": 1, "audit": 0, "package": 1,
+        "ingest": 0, "keypoints": 0, "track": 0, "fit": 0, "shapes": 0, "render": 1, "audit": 0, "package": 1,
     }
     for stage, path in zip(("render", "package"), damaged):
         folder = store.path(stage, keys[stage])

@@ -10,8 +10,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from anonymizer.audit.config import AuditConfig, Mitigation, ReidConfig
-from anonymizer.audit.mitigation import load_released_shapes, released_frames
+from anonymizer.audit.config import AuditConfig, GateConfig, Mitigation, ReidConfig, SwitchableGate
+from anonymizer.shapes.mitigation import released_frames
+from anonymizer.shapes.stage import ShapesOutput
 from anonymizer.body.anny_model import AnnyBody
 from anonymizer.demo.job import write_demo_roster
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
@@ -37,7 +38,16 @@ def _config(mitigation: Mitigation) -> PipelineConfig:
     # USD is left out to keep the run short; MCAP, Parquet, BVH and glTF are written.
     return PipelineConfig(
         executor=ExecutorConfig(kind="inline"),
-        audit=AuditConfig(reid=ReidConfig(mitigation=mitigation)),
+        audit=AuditConfig(
+            reid=ReidConfig(mitigation=mitigation),
+            # One clip and no model: the shapes are under test, not the two gates that need more.
+            # The clip has 10 frames: joint-angle r over so few is noise (the fitted shape's fell
+            # under the default 0.3, the age band's above), and the shapes are under test here.
+            gates=GateConfig(min_angle_correlation=0.0, switched_off={
+                SwitchableGate.ACTION_PRESERVATION: "no model describes the clip in this test",
+                SwitchableGate.REIDENTIFICATION: "one clip: nobody to link across clips",
+            }),
+        ),
         package=PackageConfig(usd=False),
     )
 
@@ -61,7 +71,7 @@ def runs(tmp_path_factory):
         results[name] = {
             "keys": dict(result.keys[clip_id]),
             "stages": result.stages,
-            "shapes": load_released_shapes(out / WORK_DIR / "shapes" / result.shapes_key),
+            "shapes": ShapesOutput.open(out / WORK_DIR / "shapes" / result.shapes_key).shapes(),
             "release": anonymizer.release.open(release_dir),
             "manifest": json.loads((release_dir / "manifest.json").read_text()),
             "card": (release_dir / "README.md").read_text(),

@@ -1,6 +1,6 @@
 """Two anny children cross paths in front of an adult: detection and tracking against ground truth.
 
-The clip (4 s, 25 fps, 640 x 480) is rendered with :mod:`anonymizer.detect.synthetic`: a
+The clip (4 s, 25 fps, 640 x 480) is rendered with :mod:`anonymizer.demo.scene`: a
 6-year-old walks right in front, an 8-year-old walks left behind, and they cross mid-clip; the
 6-year-old then passes in front of an adult who shuffles left at the back. Frames go through the
 default MediaPipe multi-person detector and the tracker, then are scored with ``motmetrics``,
@@ -26,18 +26,16 @@ import numpy as np
 import pytest
 
 from anonymizer.core.records import FrameDetections
-from anonymizer.detect.similarity import box_iou, oks
+from anonymizer.detect.similarity import box_iou
 from anonymizer.track.clip import TrackFlag, track_clip, tracked_frames
 from anonymizer.track.config import TrackConfig
+from anonymizer.track.evaluation import COUNTED_VISIBLE, FOUND_VISIBLE, MIN_OKS, mot_accumulator, oks_to_truth
 
 pytestmark = pytest.mark.slow
 
 N_FRAMES = 100
-MIN_OKS = 0.5
-# A true person counts (can be missed) when this much of them shows; "found" is scored where
-# more than half shows.
-COUNTED_VISIBLE = 0.2
-FOUND_VISIBLE = 0.5
+# MIN_OKS, COUNTED_VISIBLE and FOUND_VISIBLE: how a tracked person matches a true one, and when a
+# true person counts, as benchmarks/tracking.py scores them (anonymizer.track.evaluation).
 
 
 # Per scene: (x, z) start of each walker and clothing / gait-phase seeds.
@@ -67,8 +65,8 @@ with open(sys.argv[3], "wb") as out:
 
 
 def render_scene(scene: str) -> list:
-    """The scene's frames (:class:`~anonymizer.detect.synthetic.SceneFrame`), in this process."""
-    from anonymizer.detect.synthetic import SceneSynth, Walker
+    """The scene's frames (:class:`~anonymizer.demo.scene.SceneFrame`), in this process."""
+    from anonymizer.demo.scene import SceneSynth, Walker
 
     starts, seeds = SCENES[scene]["starts"], SCENES[scene]["seeds"]
     walkers = [
@@ -133,20 +131,7 @@ def clip(request, tmp_path_factory):
 
 
 def _accumulate(clip):
-    import motmetrics
-
-    accumulator = motmetrics.MOTAccumulator(auto_id=False)
-    for people, tracked in zip(clip["truth"], clip["tracked"]):
-        shown = [p for p in people if p.visible_fraction > COUNTED_VISIBLE]
-        truth_points = np.array([np.column_stack([p.keypoints_px, np.ones(23)]) for p in shown]).reshape(-1, 23, 3)
-        area = np.array([(p.box[2] - p.box[0]) * (p.box[3] - p.box[1]) for p in shown])
-        found_points = np.array([t.person.keypoints for t in tracked.persons]).reshape(-1, 23, 3)
-        distance = np.full((len(shown), len(tracked.persons)), np.nan)
-        if len(shown) and len(tracked.persons):
-            distance = 1.0 - oks(truth_points, found_points, area)
-            distance[distance > 1.0 - MIN_OKS] = np.nan
-        accumulator.update([p.person for p in shown], [t.track_id for t in tracked.persons], distance, frameid=tracked.frame)
-    return accumulator
+    return mot_accumulator(clip["truth"], clip["tracked"])
 
 
 def test_no_identity_switch_and_everyone_found(clip):
@@ -175,7 +160,7 @@ def test_no_identity_switch_and_everyone_found(clip):
 def test_what_the_fit_gets_is_right_and_the_crossing_is_flagged(clip):
     """Observations written for the fit are the right person's; those of the crossing are flagged."""
     summary = clip["result"].summary
-    people_tracks = [t for t in summary.tracks if not t.is_fragment]
+    people_tracks = [t for t in summary.tracks if not t.is_fragment and t.rejected is None]
     assert len(people_tracks) == 3 and all(t.first_frame <= 1 and t.last_frame == N_FRAMES - 1 for t in people_tracks)
     # Which true person each track is: the one its observations match most often.
     owner = {}
@@ -207,6 +192,4 @@ def test_what_the_fit_gets_is_right_and_the_crossing_is_flagged(clip):
 
 def _oks_to_truth(people, person) -> np.ndarray:
     """(3,) OKS of one detection against each true person of its frame."""
-    truth = np.array([np.column_stack([p.keypoints_px, np.ones(23)]) for p in people])
-    area = np.array([(p.box[2] - p.box[0]) * (p.box[3] - p.box[1]) for p in people])
-    return oks(truth, np.array([person.keypoints]), area)[:, 0]
+    return oks_to_truth(people, np.asarray(person.keypoints))

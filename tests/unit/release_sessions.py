@@ -12,7 +12,7 @@ from anonymizer.package.assemble import packaged_sessions
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.release import PackagedSession
 from anonymizer.package.stage import write_session
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session, with_ids
 from anonymizer.render.video import H264Writer
 
 SECRET = b"steward-secret-of-the-tests-0123456789"
@@ -20,7 +20,7 @@ OTHER_SECRET = b"somebody-else-entirely-9876543210"
 CONFIG = PackageConfig(dataset_name="kids-motion", version="1.0.0")
 SESSIONS = (("s0000000000000aaa", "c00000000000000a1", 24), ("s0000000000000bbb", "c00000000000000b1", 18))
 # Every kind of file a release holds.
-KINDS = (".mcap", ".usdz", ".bvh", ".glb", ".parquet", "subject.json", "croissant.json", "README.md", "LICENSE.md", ".schema.json", ".mp4")
+KINDS = (".mcap", ".npz", ".usdz", ".bvh", ".glb", ".parquet", "subject.json", "croissant.json", "README.md", "LICENSE.md", ".schema.json", ".mp4")
 
 
 def write_packages(work: Path) -> list[PackagedSession]:
@@ -42,3 +42,14 @@ def write_packages(work: Path) -> list[PackagedSession]:
                 writer.write(np.full((24, 32, 3), (frame * 9 + 40 * k) % 256, np.uint8))
         sessions.extend(packaged_sessions(folder, {}))
     return sessions
+
+
+def build_signed_release(root: Path) -> Path:
+    """The two sessions packaged under ``root / "work"`` and released (signed with SECRET) under
+    ``root / "release"``; returns the release folder."""
+    from anonymizer.package.release import build_release
+    from anonymizer.package.signing import release_signing_key
+
+    release = build_release(CONFIG, write_packages(root / "work"), root / "release", build="b1", signing_key=release_signing_key(SECRET))
+    assert release is not None
+    return release

@@ -13,7 +13,7 @@ import pytest
 from anonymizer.audit.privacy import SensitiveToken, scan_bytes, scan_outputs, sensitive_tokens
 from anonymizer.ingest.config import IngestConfig
 from anonymizer.package.mcap_shard import SessionMcapWriter
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session
 from anonymizer.render.video import H264Writer
 
 REPO = Path(__file__).resolve().parents[2]

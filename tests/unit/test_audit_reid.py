@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from anonymizer.audit.config import Mitigation, ReidConfig
-from anonymizer.audit.reid import (
+from anonymizer.audit.reid import TrackFeatures, linkage_attack
+from anonymizer.shapes.generalise import (
     SMPLA_ALPHA_RANGE,
-    TrackFeatures,
     age_band_template,
     generalise_shapes,
-    linkage_attack,
     mdav_clusters,
     shape_order,
     shape_vectors,

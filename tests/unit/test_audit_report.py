@@ -1,5 +1,6 @@
-"""Reports: gates, completeness, per-subject decisions, the JSON schema and the HTML page;
-and the kinematic-fidelity helpers behind them."""
+"""Reports: gates, completeness, per-subject decisions, the release section, the JSON schema and
+the HTML page (also in headless Chromium, desktop and phone width); and the mesh-video agreement
+helpers behind them."""
 
 from __future__ import annotations
 
@@ -24,8 +25,11 @@ from anonymizer.audit.records import (
     Scenario,
     TrackAudit,
 )
-from anonymizer.audit.report import build_full_report, build_run_report
+from anonymizer.audit.config import AuditConfig, GateConfig, SwitchableGate
+from anonymizer.audit.report import AGREEMENT_GATE, ANGLE_GATE, build_full_report, build_run_report, released_subjects
 from anonymizer.core.records import NUM_KEYPOINTS, Person2D
+from anonymizer.package.config import GateCheck
+from anonymizer.package.gate import GateDecision
 from anonymizer.pipeline.config import PipelineConfig
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
@@ -40,6 +44,19 @@ def validate_record(name: str, payload: dict, folder: Path) -> list[str]:
     schema = json.loads((folder / f"{name}-{REPORT_VERSION}.schema.json").read_text(encoding="utf-8"))
     return [e.message for e in jsonschema.Draft202012Validator(schema).iter_errors(payload)]
 CONFIG = PipelineConfig()
+RUN_ONLY = PipelineConfig(audit=AuditConfig(gates=GateConfig(switched_off={
+    SwitchableGate.ACTION_PRESERVATION: "tested elsewhere", SwitchableGate.REIDENTIFICATION: "one clip"
+})))
+
+
+def _admitted(*subjects, refused=()):
+    """(clip id, package gate decision) per subject: clip c<n> for subject s<n>."""
+    out = [(f"c{s[1:]}", GateDecision(track_id=0, subject_id=s, released=True, failed=[], waived=[], reasons=[])) for s in subjects]
+    out += [
+        (f"c{s[1:]}", GateDecision(track_id=0, subject_id=s, released=False, failed=[GateCheck.CONSENT], waived=[], reasons=["no consent record"]))
+        for s in refused
+    ]
+    return out
 
 
 def _leak(compared=True, passed=True):
@@ -67,12 +84,14 @@ def _iv(m):
     return Interval(mean=m, low=m - 3, high=m + 3, n=4)
 
 
-def _action(same=None):
+def _action(same=None, real=True):
+    """Scores as a real describer and judge gave them (``real=False``: as the shipped fakes did)."""
     scen = {Scenario.FLOOR: _iv(43.3), Scenario.SAME_ACTION_OTHER_CHILD: _iv(55.0), Scenario.SAME_CHILD: _iv(60.0), Scenario.CEILING: _iv(75.6)}
     scores = ActionScores(scenarios=scen, normalised_preservation=Interval(mean=0.517, low=0.4, high=0.6, n=4))
+    names = ("openai-chat/Qwen/Qwen2.5-VL-7B-Instruct", "embedding-minilm/all-MiniLM-L6-v2") if real else ("fake-motion/frame-differences-v1", "fake-overlap/jaccard-words-v1")
     return ActionPreservation(
-        describer="fake-motion/v1", judge="fake-overlap/v1", clips=2, overall=scores, per_action={"wave": scores},
-        per_clip_same_child=same or {"c1": 70.0, "c2": 45.0}, failures=[], complete=True,
+        describer=names[0], judge=names[1], clips=2, overall=scores, per_action={"wave": scores},
+        per_clip_same_child=same or {"c1": 70.0, "c2": 45.0}, failures=[], complete=True, stand_ins=[] if real else list(names),
     )
 
 
@@ -86,22 +105,54 @@ def _reid(top1_after=0.5):
 
 
 def test_pipeline_report_is_incomplete_without_the_source_comparison():
-    report = build_run_report(CONFIG, [_clip("c1", "s1", compared=False)], 0, PRIVACY)
+    report = build_run_report(RUN_ONLY, [_clip("c1", "s1", compared=False)], 0, PRIVACY, _admitted("s1"))
     assert not report.complete and not report.passed
     assert report.missing == ["clip c1: rendered frames not compared with the source"]
-    ok = build_run_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY)
-    assert ok.complete and ok.passed
-    assert not build_run_report(CONFIG, [], 0, PRIVACY).passed
+    ok = build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1"))
+    assert ok.complete and ok.passed and released_subjects(ok) == {"s1"}
+    assert not build_run_report(RUN_ONLY, [], 0, PRIVACY).passed
+
+
+def test_a_report_that_releases_nobody_does_not_pass():
+    nobody = build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, PRIVACY, _admitted(refused=["s1"]))
+    assert nobody.complete and not nobody.passed and released_subjects(nobody) == set()
+    (entry,) = nobody.release
+    assert not entry.released and entry.decided_by == ["release gate: no consent record"]
+    assert not build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, PRIVACY).passed  # no decision at all
+
+
+def test_a_run_with_the_action_and_reid_gates_on_releases_nobody_and_says_why():
+    report = build_run_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1"))
+    assert not report.passed and not report.complete and released_subjects(report) == set()
+    (entry,) = report.release
+    assert any(d.startswith("normalised action preservation") for d in entry.decided_by)
+    assert any(d.startswith("re-identification") for d in entry.decided_by)
+    assert any("anonymizer audit" in m for m in report.missing)
+    one_off = PipelineConfig(audit=AuditConfig(gates=GateConfig(switched_off={SwitchableGate.ACTION_PRESERVATION: "no model here"})))
+    (entry,) = build_run_report(one_off, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1")).release
+    assert not entry.released and [d for d in entry.decided_by if "action" in d] == []
+    assert build_run_report(one_off, [_clip("c1", "s1")], 0, PRIVACY).switched_off[0].reason == "no model here"
+
+
+def test_switching_a_gate_off_needs_a_reason():
+    with pytest.raises(ValueError, match="need a reason"):
+        GateConfig(switched_off={SwitchableGate.REIDENTIFICATION: "  "})
 
 
 def test_full_report_decides_per_subject():
     clips = [_clip("c1", "s1"), _clip("c2", "s2", pck=0.5)]
-    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action(), _reid(), {"s1": ("c1", "wave"), "s2": ("c2", "wave")})
+    report = build_full_report(
+        CONFIG, clips, 0, PRIVACY, _action(), _reid(), {"s1": ("c1", "wave"), "s2": ("c2", "wave")}, decisions=_admitted("s1", "s2")
+    )
     by_subject = {s.subject_id: s for s in report.subjects}
     assert by_subject["s1"].passed
     failed = {g.name for g in by_subject["s2"].gates if not g.passed}
-    # s2: PCK 0.5 < 0.7, and (45 - 43.3) / (75.6 - 43.3) = 0.05 < 0.5
-    assert failed == {"PCK@0.1 of re-detected keypoints", "normalised action preservation"}
+    # s2: agreement 0.5 < 0.7, and (45 - 43.3) / (75.6 - 43.3) = 0.05 < 0.5
+    assert failed == {AGREEMENT_GATE, "normalised action preservation"}
+    # The release section: s1 released, s2 kept out by exactly its failed gates.
+    release = {e.subject_id: e for e in report.release}
+    assert release["s1"].released and release["s1"].decided_by == []
+    assert not release["s2"].released and set(release["s2"].decided_by) == failed
     preservation = next(g for g in by_subject["s1"].gates if g.name == "normalised action preservation")
     assert preservation.value == pytest.approx((70 - 43.3) / (75.6 - 43.3))
     assert report.complete and not report.passed
@@ -110,9 +161,10 @@ def test_full_report_decides_per_subject():
 def test_full_report_fails_on_re_identification_above_chance_and_on_missing_scores():
     clips = [_clip("c1", "s1")]
     labelled = {"s1": ("c1", "wave")}
-    assert build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(0.5), labelled).passed
-    linked = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(1.0), labelled)
+    assert build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(0.5), labelled, decisions=_admitted("s1")).passed
+    linked = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(1.0), labelled, decisions=_admitted("s1"))
     assert not linked.passed and any(not g.passed and "re-identification" in g.name for g in linked.gates)
+    assert released_subjects(linked) == set()  # the re-identification gate keeps the subject out of the release
     incomplete = build_full_report(CONFIG, clips, 0, PRIVACY, None, _reid(), labelled)
     assert not incomplete.complete and not incomplete.passed and "action preservation" in incomplete.missing
 
@@ -128,7 +180,9 @@ def test_reports_validate_under_the_committed_schema():
 
 
 def test_html_is_self_contained_with_plots_and_mesh_thumbnails():
-    report = build_full_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")})
+    report = build_full_report(
+        CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}, real=True), _reid(), {"s1": ("c1", "wave")}, decisions=_admitted("s1")
+    )
     mesh_frame = np.full((90, 160, 3), 235, dtype=np.uint8)
     html = render_html(report, {"c1": [mesh_frame, mesh_frame]})
     images = re.findall(r'<img [^>]*src="([^"]+)"', html)

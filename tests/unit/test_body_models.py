@@ -17,7 +17,8 @@ import scipy.sparse
 import torch
 from scipy.spatial.transform import Rotation
 
-from anonymizer.body.interface import KEYPOINT_NAMES, BodyModel, BodyOutput, load_body_model
+from anonymizer.body.interface import KEYPOINT_NAMES, BodyModel, BodyOutput
+from anonymizer.body.registry import BODY_MODELS, load_body_model
 from anonymizer.body.smpl import KEYPOINT_JOINTS, SMPL_KEYPOINT_VERTEX_IDS, SMPLABody, read_smpl_model
 from anonymizer.core.errors import ConfigError, ModelFileError
 
@@ -547,6 +548,19 @@ def test_factory_builds_smpl_a_on_an_smpl_sized_mesh_with_the_standard_vertex_id
     assert torch.equal(out.keypoints[:, KEYPOINT_NAMES.index("right_wrist")], out.joints[:, 21])
 
 
+def test_registry_is_the_one_way_to_build_a_body_model():
+    from anonymizer.fit.body import build_body
+    from anonymizer.fit.config import FitConfig
+
+    assert set(BODY_MODELS) == {"anny", "smpl-a"}
+    anny = load_body_model("anny", dtype=F64)
+    assert anny.name == "anny" and isinstance(anny, BodyModel) and anny.dtype == F64
+    # The fit, the render, the audit and the package build theirs from a fit config, through it.
+    assert type(build_body(FitConfig())) is type(anny)
+    with pytest.raises(ConfigError, match="choose 'anny' or 'smpl-a'"):
+        load_body_model("smplx")  # type: ignore[arg-type]
+
+
 # --- one conformance suite for every backend --------------------------------------------------
 
 
@@ -562,6 +576,8 @@ class BodyModelConformance:
     def test_is_a_body_model(self, body):
         assert isinstance(body, BodyModel)
         assert body.initial_shape().shape == (1, len(body.shape_labels))
+        # pose() is the one way to pose it: no second, untyped call that returns a dictionary.
+        assert not callable(body) and not hasattr(body, "forward")
 
     def test_output_shapes_dtype_and_device(self, body):
         out = body.pose(*self.inputs(body), vertices=True)
@@ -650,9 +666,6 @@ def test_anny_protocol_forward_matches_annys_own_forward(anny64):
     pose[1, body.pose_bones.index("lowerleg01.L"), 0] = 0.8
     pose[1, body.pose_bones.index("upperarm01.R"), 2] = -0.6
     out = body.pose(shape, orient, transl, pose, vertices=True)
-    legacy = body(shape, orient, transl, pose, vertices=True)
-    assert torch.equal(out.vertices, legacy["vertices"]) and torch.equal(out.keypoints, legacy["keypoints"])
-    assert torch.equal(body.pose(shape, orient, transl, pose).keypoints, body(shape, orient, transl, pose)["keypoints"])
 
     # anny's own forward (its own skinning) on the same per-bone transforms.
     model = body._model

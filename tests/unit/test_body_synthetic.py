@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from anonymizer.body.interface import load_body_model
+from anonymizer.body.registry import load_body_model
 from anonymizer.body.smpl import SMPL_KEYPOINT_VERTEX_IDS, SMPL_VERTEX_COUNT, read_smpl_model
-from anonymizer.body.synthetic import ADULT_HEIGHT_M, write_synthetic_smpl
+from synthetic_smpl import ADULT_HEIGHT_M, write_synthetic_smpl
 from anonymizer.core.records import KEYPOINT_NAMES
 
 F64 = torch.float64

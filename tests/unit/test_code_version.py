@@ -68,7 +68,7 @@ def test_a_lower_layer_and_package_data_count(checkout):
     code_digest.cache_clear()
     after_body = code_digest(FIT, checkout)
     assert after_body != before
-    _append(checkout / "anonymizer" / "fit" / "data" / "who_height_for_age.csv", "\n")
+    _append(checkout / "anonymizer" / "body" / "data" / "who_height_for_age.csv", "\n")
     code_digest.cache_clear()
     assert code_digest(FIT, checkout) != after_body
 
@@ -134,8 +134,8 @@ def test_the_walk_follows_lazy_and_named_imports_and_skips_type_checking(tmp_pat
 
 
 def test_stage_versions_are_readable_and_feed_the_keys(monkeypatch):
-    from anonymizer.audit import mitigation
-    from anonymizer.audit.config import ReidConfig
+    from anonymizer.shapes import stage as mitigation
+    from anonymizer.shapes.config import ReidConfig
 
     versions = {stage: stage_code_version(stage) for stage in STAGE_MODULES}
     assert all(v.startswith(f"{__version__}/") for v in versions.values())

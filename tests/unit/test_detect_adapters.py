@@ -3,19 +3,19 @@
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from anonymizer.core.errors import ConfigError, InputError
-from anonymizer.core.records import ClipInfo, FrameDetections, Person2D, SourceKind, read_jsonl
+from anonymizer.core.records import ClipInfo, FrameDetections, Person2D, SourceKind
+from anonymizer.core.stage import Unit
 from anonymizer.detect.base import FakeDetector, PoseDetector
 from anonymizer.detect.config import DetectorKind, ImportConfig, OnnxTopDownConfig
 from anonymizer.detect.importers import write_anonymizer
 from anonymizer.detect.layouts import person_from_points
 from anonymizer.detect.registry import create_detector
-from anonymizer.ingest.stage import CLIP_FILE
+from anonymizer.ingest.stage import IngestOutput
 from anonymizer.keypoints import stage as keypoints_stage
 from anonymizer.keypoints.config import KeypointsConfig
 from test_detect_onnx import build_detector, build_heatmap_pose, scene
@@ -104,11 +104,15 @@ def test_config_needs_the_onnx_section_and_import_has_no_frame_detector():
 
 
 def _spec(tmp_path, source, config, n_frames=4):
-    ingest = tmp_path / "ingest"
-    ingest.mkdir(exist_ok=True)
-    clip = ClipInfo(clip_id="clip", kind=SourceKind.VIDEO, fps=25.0, width=W, height=H, n_frames=n_frames, duration_s=n_frames / 25)
-    (ingest / CLIP_FILE).write_text(clip.model_dump_json())
-    return SimpleNamespace(config=config, source=source, input_dir=lambda stage: ingest, pipeline=None)
+    from anonymizer.pipeline.config import PipelineConfig
+
+    ingest = tmp_path / "work" / "ingest" / "ingest-key"
+    ingest.mkdir(parents=True, exist_ok=True)
+    IngestOutput.write(ingest, ClipInfo(clip_id="clip", kind=SourceKind.VIDEO, fps=25.0, width=W, height=H, n_frames=n_frames, duration_s=n_frames / 25))
+    return Unit(
+        stage="keypoints", key="keypoints-key", clip_id="clip", code_version="test", config=config,
+        pipeline=PipelineConfig(keypoints=config), store_root=tmp_path / "work", inputs={"ingest": "ingest-key"}, source=source,
+    )
 
 
 def test_stage_imports_keypoints_beside_the_source(tmp_path):
@@ -120,7 +124,7 @@ def test_stage_imports_keypoints_beside_the_source(tmp_path):
     out.mkdir()
     ticks = []
     summary = keypoints_stage.run(_spec(tmp_path, source, KeypointsConfig(detector="import")), out, ticks.append)
-    records = list(read_jsonl(out / keypoints_stage.DETECTIONS_FILE, FrameDetections))
+    records = list(keypoints_stage.KeypointsOutput(out).detections())
     assert [r.frame for r in records] == [0, 1, 2, 3] and records[1].persons == [person] and records[0].persons == []
     assert summary["frames"] == 4 and summary["frames_with_person"] == 1 and len(ticks) == 4
     coco = tmp_path / "other.mp4"

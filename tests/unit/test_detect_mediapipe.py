@@ -102,7 +102,7 @@ def _matches(people, frame, min_oks=0.5):
 
 def test_finds_every_person_of_a_rendered_group(detector):
     """Two children and an adult, 3.5-5.5 m away: the whole frame alone misses some, the tiles do not."""
-    from anonymizer.detect.synthetic import SceneSynth, Walker
+    from anonymizer.demo.scene import SceneSynth, Walker
 
     walkers = [
         Walker(age_years=5.0, start=(-1.3, 3.6), yaw_deg=20, seed=1),
@@ -149,7 +149,7 @@ def test_a_left_right_swapped_repeat_of_a_person_is_a_duplicate(detector):
 
 def test_one_person_standing_is_reported_once(detector):
     """An adult standing alone, followed over frames: one detection a frame, never a mirrored repeat."""
-    from anonymizer.detect.synthetic import SceneSynth, Walker
+    from anonymizer.demo.scene import SceneSynth, Walker
 
     with SceneSynth([Walker(age_years=30.0, start=(0.0, 3.5), velocity=(0.0, 0.0), yaw_deg=0, seed=4)], 640, 480) as synth:
         frames = synth.frames(7)

@@ -41,8 +41,11 @@ def test_geman_mcclure_and_projection():
     pts = torch.tensor([[[0.5, -0.25, 2.0]]])
     uv = project(pts, 100.0, 100.0, 50.0, 40.0)
     assert torch.allclose(uv, torch.tensor([[[75.0, 27.5]]]))
-    loss = reprojection_loss(uv, uv + 3.0, torch.ones(1, 1), sigma=100.0)
+    loss = reprojection_loss(uv, uv + 3.0, torch.ones(1, 1), lambda r2: geman_mcclure(r2, 100.0))
     assert loss.item() == pytest.approx(10000 * 18 / (10000 + 18))
+    # Summed over frames and keypoints, each weighted by its confidence.
+    two = reprojection_loss(uv.repeat(2, 2, 1), uv.repeat(2, 2, 1) + 3.0, torch.tensor([[1.0, 0.5], [0.0, 0.25]]), lambda r2: r2)
+    assert two.item() == pytest.approx(18 * (1.0 + 0.5 + 0.0 + 0.25))
 
 
 def test_age_mapping_matches_anny_anchors():
@@ -62,13 +65,13 @@ def test_sparse_keypoints_match_full_mesh(body):
     transl = torch.tensor([[0.0, 0.0, 3.0], [0.1, 0.2, 2.5]])
     pose = torch.zeros(2, len(POSE_BONES), 3)
     pose[1, POSE_BONES.index("lowerleg01.L"), 0] = 0.8
-    full = body(pheno, orient, transl, pose, vertices=True)
-    fast = body(pheno, orient, transl, pose)
-    assert full["vertices"].shape[1] > 10_000
-    assert (full["keypoints"] - fast["keypoints"]).norm(dim=-1).max() < 5e-4  # metres
+    full = body.pose(pheno, orient, transl, pose, vertices=True)
+    fast = body.pose(pheno, orient, transl, pose)
+    assert full.vertices.shape[1] > 10_000
+    assert (full.keypoints - fast.keypoints).norm(dim=-1).max() < 5e-4  # metres
     assert body.n_regressor_vertices < 2_000
     # The body stands upright facing the camera: head above the ankles (smaller y), nose nearer.
-    kp = fast["keypoints"][0]
+    kp = fast.keypoints[0]
     assert kp[0, 1] < kp[15, 1] and kp[0, 2] < kp[11, 2]
 
 
@@ -83,7 +86,7 @@ def test_fit_recovers_a_known_pose(body):
     pose = torch.zeros(frames, len(POSE_BONES), 3)
     pose[:, POSE_BONES.index("lowerleg01.R"), 0] = torch.linspace(0.0, 0.9, frames)
     with torch.no_grad():
-        joints = body(pheno, orient, transl, pose)["keypoints"]
+        joints = body.pose(pheno, orient, transl, pose).keypoints
     uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
     observed = torch.cat([uv + torch.randn_like(uv), torch.full((frames, 23, 1), 0.9)], dim=-1).numpy()
     result = fit_track(body, camera, observed, config)

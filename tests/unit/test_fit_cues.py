@@ -13,7 +13,7 @@ from anonymizer.core.errors import ConfigError
 from anonymizer.fit.aionhmr import fit_sequence, fit_track
 from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import CalibratedCamera, ScaleCue, SubjectPrior, combine_sd, load_calibration
-from anonymizer.fit.growth import height_for_age
+from anonymizer.body.growth import height_for_age
 from anonymizer.fit.losses import bisquare, project
 from anonymizer.fit.priors import joint_limit_penalty
 
@@ -77,13 +77,13 @@ def _scene(body, age_years, frames, calibration):
     pose = torch.zeros(frames, len(POSE_BONES), 3)
     pose[:, POSE_BONES.index("upperarm01.R"), 1] = torch.linspace(0.0, 1.0, frames)
     with torch.no_grad():
-        out = body(pheno, orient, torch.zeros(frames, 3), pose, vertices=True)
-        heights = out["vertices"] @ torch.as_tensor(n, dtype=torch.float32) + d
+        out = body.pose(pheno, orient, torch.zeros(frames, 3), pose, vertices=True)
+        heights = out.vertices @ torch.as_tensor(n, dtype=torch.float32) + d
         lift = -heights.min(1).values  # put the lowest vertex on the floor
         transl = torch.as_tensor(n, dtype=torch.float32)[None] * lift[:, None] + torch.tensor([0.2, 0.0, 3.0]) * torch.tensor([1.0, 0.0, 1.0])
         # Keep the body on the floor while moving it to 3 m: slide along the floor plane.
-        joints = body(pheno, orient, transl, pose)["keypoints"]
-        verts = body(pheno, orient, transl, pose, vertices=True)["vertices"]
+        joints = body.pose(pheno, orient, transl, pose).keypoints
+        verts = body.pose(pheno, orient, transl, pose, vertices=True).vertices
         assert float((verts @ torch.as_tensor(n, dtype=torch.float32) + d).min()) == pytest.approx(0.0, abs=0.02)
     uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
     observed = torch.cat([uv, torch.full((frames, 23, 1), 0.9)], dim=-1).numpy()
@@ -127,27 +127,60 @@ def test_windows_cover_every_frame_once_without_a_jump(body):
     assert math.isfinite(pieces[0].height_sd_m)
 
 
+@pytest.mark.parametrize("window", [6, 0])
+def test_the_fit_counts_frames_during_a_window_and_ends_at_the_total(body, window):
+    calib = CalibratedCamera(fx=600, fy=600, cx=320, cy=240, rotation=((1, 0, 0), (0, 0, -1), (0, 1, 0)), translation=(0.0, 1.0, 0.0))
+    camera, _, observed, _ = _scene(body, 6.0, 14, calib)
+    config = FitConfig(window_frames=window, window_overlap=2, shape_frames=4, stage1_iterations=10, stage2_iterations=20)
+    events: list = []
+    pieces = []
+    for piece in fit_sequence(body, camera, observed, config, progress=lambda n: events.append(n)):
+        pieces.append(piece)
+        events.append(("piece", len(piece.frames)))
+    counts = [e for e in events if not isinstance(e, tuple)]
+    assert all(isinstance(n, int) and n > 0 for n in counts)
+    assert sum(counts) == 14  # ends exactly at the total
+    done, final = 0, 0
+    for event in events:
+        if isinstance(event, tuple):
+            final += event[1]
+            assert done == final  # a piece's frames are all counted by the time it is yielded
+        else:
+            done += event
+            assert done <= 14
+    # The counter moves inside each window, before its piece is done: more counts than pieces,
+    # and the first count comes before the first piece's frames are all fitted.
+    assert len(counts) >= 2 * len(pieces)
+    assert counts[0] < pieces[0].frames.size
+    # Progress only: the same fit, bit for bit, with or without it.
+    quiet = list(fit_sequence(body, camera, observed, config))
+    assert len(quiet) == len(pieces)
+    for a, b in zip(quiet, pieces):
+        for name in ("frames", "global_orient", "transl", "body_pose", "joints3d", "error_px", "phenotype"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_floor_terms_hold_the_lowest_sole_and_forbid_only_real_penetration():
-    from anonymizer.fit.aionhmr import _SOLE_POINTS, floor_terms
+    from anonymizer.fit.problem import SOLE_POINTS as _SOLE_POINTS, floor_terms
 
     config = FitConfig()
     offsets = torch.tensor([0.02, 0.02, 0.025, 0.025, 0.03, 0.03])  # toes lower than heels at rest
     heights = torch.full((1, 23), 0.5)
     heights[0, list(_SOLE_POINTS)] = offsets
-    contact, below = floor_terms(heights, offsets, config)
+    contact, below = floor_terms(heights, offsets, config.floor_contact_scale_m)
     assert float(contact) == pytest.approx(0.0, abs=1e-9) and float(below) == 0.0
     # A walker's toe rolling off the floor, 3 mm up (under half its rest height): no penetration
     # cost, and contact is about where the floor is, whatever the other points do.
     toe_off = heights.clone()
     toe_off[0, _SOLE_POINTS[0]] = 0.003
     toe_off[0, list(_SOLE_POINTS[1:])] += 0.1  # the rest of that foot and the other foot lifted
-    contact, below = floor_terms(toe_off, offsets, config)
+    contact, below = floor_terms(toe_off, offsets, config.floor_contact_scale_m)
     assert float(below) == 0.0
     assert 0.1 < float(contact) < 0.5  # 1.7 cm under its rest height: within the robust scale
     # A point 1 cm below the floor costs one unit per cm^2; the feet lifted 10 cm cost contact.
     sunk = heights.clone()
     sunk[0, 0] = -0.01
-    assert float(floor_terms(sunk, offsets, config)[1]) == pytest.approx(1.0, rel=1e-5)
+    assert float(floor_terms(sunk, offsets, config.floor_contact_scale_m)[1]) == pytest.approx(1.0, rel=1e-5)
     lifted = heights.clone()
     lifted[0, list(_SOLE_POINTS)] = offsets + 0.1
-    assert float(floor_terms(lifted, offsets, config)[0]) > 0.9
+    assert float(floor_terms(lifted, offsets, config.floor_contact_scale_m)[0]) > 0.9

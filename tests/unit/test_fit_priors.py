@@ -13,12 +13,15 @@ import torch
 
 from anonymizer.body.anny_model import POSE_BONES, AnnyBody, years_to_age_param
 from anonymizer.body.smpl import SMPL_JOINT_NAMES
+from anonymizer.core.errors import ConfigError
+from anonymizer.core.hashing import canonical_json, stage_key
 from anonymizer.fit.aionhmr import default_camera, fit_track
 from anonymizer.fit.body import build_pose_prior
-from anonymizer.fit.config import FitConfig
+from anonymizer.fit.config import POSE_WEIGHT_DEFAULTS, FitConfig
 from anonymizer.fit.losses import project
 from anonymizer.fit.priors import BODY_PARTS, START_POSES, L2LimitsPrior, body_parts, neutral_pose, start_pose
 from anonymizer.metrics.pose import pa_mpjpe_mm
+from anonymizer.pipeline.config import load_pipeline
 from fit_scenes import turned
 
 MODES = ("seated", "all_fours", "arms_raised")
@@ -99,8 +102,24 @@ def test_the_mixture_is_differentiable_and_pulls_towards_the_nearest_centre(scal
 
 
 def test_pose_weight_defaults_per_prior(tmp_path):
-    assert FitConfig().pose_weight == 0.5
-    assert FitConfig(weight_pose=0.04).pose_weight == 0.04
+    assert FitConfig().weight_pose == POSE_WEIGHT_DEFAULTS["l2_limits"] == 0.5
+    assert FitConfig(weight_pose=0.04).weight_pose == 0.04
+    assert FitConfig.model_validate({"weight_pose": None}).weight_pose == 0.5
+    # The stage key holds the weight the fit uses: a default and the same weight written out are
+    # the same work, and another weight is not.
+    assert canonical_json(FitConfig()) == canonical_json(FitConfig(weight_pose=0.5))
+    assert stage_key("fit", "1", FitConfig(), []) == stage_key("fit", "1", FitConfig(weight_pose=0.5), [])
+    assert stage_key("fit", "1", FitConfig(), []) != stage_key("fit", "1", FitConfig(weight_pose=0.04), [])
+    assert b'"weight_pose":0.5' in canonical_json(FitConfig())
+    # Stage 2's smoothness weight follows weight_smooth the same way.
+    assert FitConfig(weight_smooth=3.0).weight_smooth_stage2 == 3.0 and FitConfig(weight_smooth_stage2=5.0).weight_smooth_stage2 == 5.0
+    assert stage_key("fit", "1", FitConfig(), []) == stage_key("fit", "1", FitConfig(weight_smooth_stage2=1.0), [])
+    # A field another's default follows, wrong: one issue, that field's (not one per follower).
+    (tmp_path / "bad.toml").write_text('[fit]\npose_prior = "gmm"\nweight_smooth = -1\n')
+    with pytest.raises(ConfigError) as info:
+        load_pipeline(tmp_path / "bad.toml")
+    assert "fit.pose_prior" in str(info.value) and "fit.weight_smooth:" in str(info.value)
+    assert "weight_pose" not in str(info.value) and "weight_smooth_stage2" not in str(info.value)
     assert FitConfig().pose_prior_modes == MODES
     assert set(MODES) <= set(START_POSES)
     body = AnnyBody()
@@ -114,7 +133,7 @@ def _child_truth(body, pose: torch.Tensor, yaw: float, frames: int = 3):
     pheno = torch.tensor([[0.5, float(years_to_age_param(torch.tensor(5.0))), 0.5, 0.5, 0.5, 0.5]])
     transl = torch.tensor([[0.0, 0.2, 3.0]]).repeat(frames, 1)
     with torch.no_grad():
-        joints = body(pheno, turned(body, yaw, frames), transl, pose.repeat(frames, 1, 1))["keypoints"]
+        joints = body.pose(pheno, turned(body, yaw, frames), transl, pose.repeat(frames, 1, 1)).keypoints
     return joints
 
 

@@ -11,11 +11,10 @@ import pytest
 import torch
 
 from anonymizer.body.smpl import SMPL_JOINT_NAMES, SMPLABody
-from anonymizer.body.synthetic import write_synthetic_smpl
-from anonymizer.core.artifacts import StageStore, write_json_atomic
+from synthetic_smpl import write_synthetic_smpl
 from anonymizer.core.errors import ConfigError, ModelFileError
 from anonymizer.core.hashing import canonical_json, stage_key
-from anonymizer.core.records import ClipInfo, FitTrack, Person2D, TrackedFrame, TrackedPerson, write_jsonl
+from anonymizer.core.records import ClipInfo, FitTrack, Person2D, TrackedFrame, TrackedPerson
 from anonymizer.fit.aionhmr import default_camera, fit_track
 from anonymizer.fit.body import build_body
 from anonymizer.fit.config import FitConfig
@@ -64,7 +63,7 @@ def walking(body: SMPLABody, frames: int) -> tuple[torch.Tensor, torch.Tensor, t
 def observe(body, camera, shape, orient, transl, pose, noise_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """((T, 23, 3) noisy (x, y, confidence) keypoints, (T, 23, 3) true 3D keypoints)."""
     with torch.no_grad():
-        joints = body(shape, orient, transl, pose)["keypoints"]
+        joints = body.pose(shape, orient, transl, pose).keypoints
     uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
     observed = torch.cat([uv + noise_px * torch.randn_like(uv), torch.full((len(uv), 23, 1), 0.9)], dim=-1)
     return observed.numpy(), joints.numpy()
@@ -146,7 +145,7 @@ def test_camera_and_floor_fix_an_smpla_childs_size_through_alpha(body, files):
     pose[:, body.pose_bones.index("right_shoulder"), 2] = torch.linspace(0.0, 1.0, frames)
     up = torch.as_tensor(n, dtype=torch.float32)
     with torch.no_grad():
-        rest = body(shape, orient, torch.zeros(frames, 3), pose, vertices=True)["vertices"]
+        rest = body.pose(shape, orient, torch.zeros(frames, 3), pose, vertices=True).vertices
         transl = up[None] * (-(rest @ up + d).min(1).values)[:, None] + torch.tensor([0.2, 0.0, 3.0])  # soles on the floor
     observed, _ = observe(body, camera, shape, orient, transl, pose, noise_px=0.0)
     result = fit_track(body, camera, observed, smpla_config(files), floor=(n, d))
@@ -198,26 +197,20 @@ def test_stage_key_follows_model_content_not_its_path(files, tmp_path):
 # --- the fit stage --------------------------------------------------------------------------
 
 
-class _Spec:
-    """What the fit stage reads from a unit spec (anonymizer.pipeline.units.UnitSpec)."""
+def _unit(pipeline: PipelineConfig, root: Path, inputs: dict[str, str]):
+    """A fit unit as the runner makes it (anonymizer.core.stage.Unit)."""
+    from anonymizer.core.stage import Unit
 
-    def __init__(self, pipeline: PipelineConfig, root: Path, inputs: dict[str, str]):
-        self.config = pipeline.fit
-        self.pipeline = pipeline
-        self.store_root = root
-        self.inputs = inputs
-        self.clip_id = "c0000000000000001"
-        self.secret = b"s" * 32
-        self.extras: dict = {}
-
-    def input_dir(self, stage: str) -> Path:
-        return StageStore(self.store_root).path(stage, self.inputs[stage])
+    return Unit(
+        stage="fit", key="fit-key", clip_id="c0000000000000001", code_version="test", config=pipeline.fit, pipeline=pipeline,
+        store_root=root, inputs=inputs, secret=b"s" * 32,
+    )
 
 
 def test_fit_stage_runs_smpla_from_config(body, files, tmp_path):
     from anonymizer.fit import stage as fit_stage
-    from anonymizer.ingest.stage import CLIP_FILE
-    from anonymizer.track.stage import TRACKS_FILE
+    from anonymizer.ingest.stage import IngestOutput
+    from anonymizer.track.stage import TrackOutput
 
     torch.manual_seed(2)
     frames = 4
@@ -229,18 +222,22 @@ def test_fit_stage_runs_smpla_from_config(body, files, tmp_path):
     inputs = {"ingest": "ingest-key", "track": "track-key"}
     for stage, key in inputs.items():
         (root / stage / key).mkdir(parents=True)
-    write_json_atomic(root / "ingest" / "ingest-key" / CLIP_FILE, ClipInfo(clip_id="c0000000000000001", kind="video", fps=30.0, width=640, height=480, n_frames=frames, duration_s=frames / 30))
+    IngestOutput.write(root / "ingest" / "ingest-key", ClipInfo(clip_id="c0000000000000001", kind="video", fps=30.0, width=640, height=480, n_frames=frames, duration_s=frames / 30))
     camera = default_camera(640, 480, pipeline.fit)
     observed, _ = observe(body, camera, *walking(body, frames))
     tracked = [
         TrackedFrame(frame=i, persons=[TrackedPerson(track_id=1, person=Person2D(box=(200.0, 100.0, 400.0, 400.0), score=0.9, keypoints=[tuple(p) for p in observed[i]]))])
         for i in range(frames)
     ]
-    write_jsonl(root / "track" / "track-key" / TRACKS_FILE, tracked)
+    TrackOutput.write_frames(root / "track" / "track-key", tracked)
     out = tmp_path / "out"
     out.mkdir()
-    summary = fit_stage.run(_Spec(pipeline, root, inputs), out, lambda n: None)
+    counts: list[int] = []
+    summary = fit_stage.run(_unit(pipeline, root, inputs), out, counts.append)
     assert summary["tracks"] == 1 and summary["mean_reprojection_error_px"] < 5.0
+    # Progress: the fit's own counts as its stages finish, each frame once, ending at the total.
+    # (The stage's first count is the track's unusable frames: none here.)
+    assert sum(counts) == frames and len([n for n in counts if n]) >= 2 and all(n >= 0 for n in counts)
     _, tracks, records = fit_stage.load_fit(out)
     track: FitTrack = tracks[0]
     assert track.body_model == "smpl-a"

@@ -27,7 +27,7 @@ def body():
 
 def _observe(body, camera, pheno, orient, transl, pose, noise_px: float = 0.5):
     with torch.no_grad():
-        joints = body(pheno, orient, transl, pose)["keypoints"]
+        joints = body.pose(pheno, orient, transl, pose).keypoints
     uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
     observed = torch.cat([uv + noise_px * torch.randn_like(uv), torch.full((len(uv), 23, 1), 0.9)], dim=-1)
     return observed, joints

@@ -16,11 +16,11 @@ import pytest
 import torch
 
 from anonymizer.body.smpl import SMPLABody
-from anonymizer.body.synthetic import write_synthetic_smpl
+from synthetic_smpl import write_synthetic_smpl
 from anonymizer.core.errors import ConfigError, ModelFileError
 from anonymizer.fit.aionhmr import default_camera, fit_track
 from anonymizer.fit.body import build_pose_prior
-from anonymizer.fit.config import FitConfig
+from anonymizer.fit.config import POSE_WEIGHT_DEFAULTS, FitConfig
 from anonymizer.fit.losses import project
 from anonymizer.fit.priors import L2LimitsPrior, VPoserPrior
 from anonymizer.fit.vposer import read_vposer
@@ -212,6 +212,7 @@ def test_vposer_prior_is_differentiable(checkpoints):
     assert torch.autograd.gradcheck(lambda p: sum(prior.terms(p)), (pose,))
     mu = vposer.latent_mean(pose[:, :21].detach())
     assert float(prior.terms(pose.detach())[0]) == pytest.approx(0.04 * float((mu ** 2).sum()))
+    assert len(prior.term_names) == len(prior.terms(pose.detach())) and prior.term_names[0] == "pose_prior"
 
 
 def test_malformed_files_name_the_file_and_the_problem(checkpoints, tmp_path):
@@ -259,12 +260,25 @@ def test_fit_with_vposer_runs_on_smpla(checkpoints, tmp_path):
     pose = torch.zeros(frames, 23, 3)
     pose[:, body.pose_bones.index("left_knee"), 0] = torch.linspace(0.1, 0.6, frames)
     with torch.no_grad():
-        joints = body(body.initial_shape(), body.camera_facing_orient(frames), torch.tensor([[0.0, 0.1, 3.0]]).repeat(frames, 1), pose)["keypoints"]
+        joints = body.pose(body.initial_shape(), body.camera_facing_orient(frames), torch.tensor([[0.0, 0.1, 3.0]]).repeat(frames, 1), pose).keypoints
     uv = project(joints, camera.fx, camera.fy, camera.cx, camera.cy)
     observed = torch.cat([uv, torch.full((frames, 23, 1), 0.9)], dim=-1).numpy()
     result = fit_track(body, camera, observed, config)
     assert np.isfinite(result.body_pose).all()
     assert result.error_px.mean() < 10.0
+
+
+def test_cli_vposer_takes_its_own_pose_weight_unless_one_is_given(checkpoints, tmp_path):
+    from anonymizer.cli import _with_model_files
+    from anonymizer.pipeline.config import PipelineConfig
+
+    _, lightning, _ = checkpoints
+    files = write_synthetic_smpl(tmp_path / "smpl")
+    default = _with_model_files(PipelineConfig(), files.model_path, files.kid_template_path, lightning)
+    assert default.fit.pose_prior == "vposer" and default.fit.weight_pose == POSE_WEIGHT_DEFAULTS["vposer"] == 0.04
+    given = PipelineConfig.model_validate({"fit": {"weight_pose": 0.3, "weight_smooth": 2.0}})
+    chosen = _with_model_files(given, files.model_path, files.kid_template_path, lightning)
+    assert chosen.fit.weight_pose == 0.3 and chosen.fit.weight_smooth_stage2 == 2.0
 
 
 def test_vposer_is_refused_for_anny(checkpoints):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from anonymizer.core.records import KEYPOINT_NAMES, NUM_KEYPOINTS, Person2D
-from anonymizer.keypoints.blazepose import (
+from anonymizer.detect.blazepose import (
     BLAZEPOSE33_TO_KEYPOINTS,
     BOX_PADDING,
     BlazePoseDetector,
@@ -86,7 +86,7 @@ def test_landmarks_to_person_box_is_padded_and_clipped():
 
 
 def test_importing_does_not_load_mediapipe():
-    code = "import sys, anonymizer.keypoints.blazepose; print('mediapipe' in sys.modules)"
+    code = "import sys, anonymizer.detect.blazepose; print('mediapipe' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -102,7 +102,7 @@ def test_config_is_frozen_and_strict():
 
 @pytest.fixture(scope="module")
 def detector():
-    with BlazePoseDetector(KeypointsConfig()) as blazepose:
+    with BlazePoseDetector() as blazepose:
         yield blazepose
 
 
@@ -139,15 +139,15 @@ def render_anny_child() -> tuple[np.ndarray, np.ndarray]:
     body = AnnyBody()
     phenotype = torch.tensor([[0.5, 0.27, 0.5, 0.5, 0.5, 0.5]])  # age 0.27: about 6 years
     with torch.no_grad():
-        out = body.forward(
+        out = body.pose(
             phenotype,
             body.camera_facing_orient(1),
             torch.tensor([[0.0, 0.0, 3.0]]),
             torch.zeros(1, len(body.pose_bones), 3),
             vertices=True,
         )
-    verts = out["vertices"][0].double().numpy()  # (V, 3) metres, OpenCV camera frame
-    keypoints = out["keypoints"][0].double().numpy()  # (23, 3) metres, OpenCV camera frame
+    verts = out.vertices[0].double().numpy()  # (V, 3) metres, OpenCV camera frame
+    keypoints = out.keypoints[0].double().numpy()  # (23, 3) metres, OpenCV camera frame
     # Centre the body vertically in the frame.
     middle = np.array([0.0, (verts[:, 1].max() + verts[:, 1].min()) / 2, 0.0])
     verts, keypoints = verts - middle, keypoints - middle

@@ -46,7 +46,7 @@ def test_body_joints_are_the_twelve_limb_joints():
 
 
 def test_height_metrics_hand_computed():
-    from anonymizer.metrics.height import ahd_m, aphd_pct, mean_height_m
+    from anonymizer.metrics.height import ahd_m, aphd_pct
 
     true = np.array([1.0, 2.0])
     fitted = np.array([0.9, 2.2])
@@ -54,4 +54,3 @@ def test_height_metrics_hand_computed():
     # (1.0 - 0.9)/1.0 = +10 %, (2.0 - 2.2)/2.0 = -10 %: signed mean 0.
     assert aphd_pct(fitted, true) == pytest.approx(0.0)
     assert aphd_pct(np.array([0.9]), np.array([1.0])) == pytest.approx(10.0)
-    assert mean_height_m(fitted) == pytest.approx(1.55)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from anonymizer.audit.config import Mitigation, ReidConfig
-from anonymizer.audit.mitigation import (
+from anonymizer.shapes.mitigation import (
     FOOT_KEYPOINTS,
     check_generalisable,
     clip_shapes_digest,
@@ -19,7 +19,7 @@ from anonymizer.audit.mitigation import (
     released_frames,
     released_track,
 )
-from anonymizer.audit.records import ReleasedShapes
+from anonymizer.shapes.records import ReleasedShapes
 from anonymizer.body.anny_model import PHENOTYPE_LABELS, POSE_BONES, AnnyBody, years_to_age_param
 from anonymizer.core.errors import StageError
 from anonymizer.core.records import KEYPOINT_NAMES, Camera, FitFrame, FitTrack, Person2D
@@ -36,7 +36,7 @@ def body():
 
 def _phenotype(body, age_years, target_m, **fixed):
     """A fitted-looking phenotype of the given age whose height parameter makes it ``target_m`` tall."""
-    from anonymizer.audit.reid import solve_height_param
+    from anonymizer.shapes.generalise import solve_height_param
 
     pheno = {"gender": 0.5, "age": 0.5, "muscle": 0.5, "weight": 0.5, "height": 0.5, "proportions": 0.5, **fixed}
     pheno["age"] = float(years_to_age_param(torch.tensor(age_years, dtype=torch.float64)))
@@ -60,7 +60,7 @@ def _frames(body, track, n=4, seed=0):
     pose = torch.tensor(rng.normal(0, 0.2, (n, len(body.pose_bones), 3)), dtype=torch.float64)
     shape = torch.tensor([[track.phenotype[k] for k in body.shape_labels]], dtype=torch.float64)
     with torch.no_grad():
-        joints = body(shape, orient, transl, pose)["keypoints"].numpy()
+        joints = body.pose(shape, orient, transl, pose).keypoints.numpy()
     return [
         FitFrame(
             track_id=track.track_id, frame=i, global_orient=tuple(orient[i].tolist()), transl=tuple(transl[i].tolist()),
@@ -105,7 +105,7 @@ def test_released_joints_are_the_released_shape_posed_with_the_feet_kept(body):
     pose = torch.tensor([r.body_pose for r in released], dtype=torch.float64).reshape(len(released), -1, 3)
     pheno = torch.tensor([[shape.phenotype[k] for k in PHENOTYPE_LABELS]], dtype=torch.float64)
     with torch.no_grad():
-        expected = body(pheno, orient, transl, pose)["keypoints"].numpy()
+        expected = body.pose(pheno, orient, transl, pose).keypoints.numpy()
     joints = np.array([r.joints3d for r in released])
     fitted = np.array([r.joints3d for r in records])
     np.testing.assert_allclose(joints, expected, atol=1e-9)
@@ -155,7 +155,7 @@ def test_a_body_model_without_a_generalisation_is_refused_unless_mitigation_is_n
 
 @pytest.fixture(scope="module")
 def smpla_files(tmp_path_factory):
-    from anonymizer.body.synthetic import write_synthetic_smpl
+    from synthetic_smpl import write_synthetic_smpl
 
     return write_synthetic_smpl(tmp_path_factory.mktemp("smpl"))
 
@@ -171,7 +171,7 @@ def smpla(smpla_files):
 
 def _smpla_track(body, track_id, betas, height_m):
     """A fitted-looking SMPL-A track: the given betas, alpha solved so it stands ``height_m`` tall."""
-    from anonymizer.audit.reid import solve_alpha
+    from anonymizer.shapes.generalise import solve_alpha
 
     shape = solve_alpha({f"beta{i}": float(b) for i, b in enumerate(betas)}, height_m, height_function(body))
     return FitTrack(
@@ -182,7 +182,7 @@ def _smpla_track(body, track_id, betas, height_m):
 
 
 def test_the_shape_orders_are_the_body_models_own_labels(smpla):
-    from anonymizer.audit.reid import SHAPE_ORDERS
+    from anonymizer.shapes.generalise import SHAPE_ORDERS
 
     assert smpla.name == "smpl-a" and smpla.dtype == torch.float64 and smpla.device.type == "cpu"
     assert SHAPE_ORDERS == {"anny": PHENOTYPE_LABELS, "smpl-a": smpla.shape_labels}
@@ -229,7 +229,7 @@ def test_smpla_released_joints_are_the_released_shape_posed_with_the_feet_kept(s
     pose = torch.tensor([r.body_pose for r in released], dtype=torch.float64).reshape(len(released), -1, 3)
     params = torch.tensor([[shape.phenotype[k] for k in smpla.shape_labels]], dtype=torch.float64)
     with torch.no_grad():
-        expected = smpla(params, orient, transl, pose)["keypoints"].numpy()
+        expected = smpla.pose(params, orient, transl, pose).keypoints.numpy()
     joints = np.array([r.joints3d for r in released])
     fitted = np.array([r.joints3d for r in records])
     np.testing.assert_allclose(joints, expected, atol=1e-9)

@@ -27,6 +27,7 @@ from anonymizer.package.mcap_shard import (
     TOPIC_CAMERA,
     TOPIC_JOINTS_3D,
     TOPIC_KEYPOINTS_2D,
+    TOPIC_MESH,
     TOPIC_SCENE,
     TOPIC_SCHEMAS,
     TOPIC_SUBJECT,
@@ -46,7 +47,7 @@ from anonymizer.package.messages import (
 )
 from anonymizer.package.parquet_shard import PARQUET_SCHEMA_VERSION, TableLayout, frame_schema
 from anonymizer.package.session import FrameBatch
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session
 
 GOLDEN = Path(__file__).resolve().parents[1] / "golden"
 UPDATE_GOLDEN = os.environ.get("ANONYMIZER_UPDATE_GOLDEN") == "1"
@@ -109,6 +110,8 @@ def test_mcap_round_trip(tmp_path, info):
     for name in ("global_orient", "transl", "body_pose", "joints3d", "reprojection_error_px"):
         np.testing.assert_array_equal(getattr(arrays, name), expected[name].astype(np.float32), err_msg=name)
     np.testing.assert_array_equal(arrays.observed, expected["observed"])
+    np.testing.assert_array_equal(arrays.joints_observed, expected["joints_observed"])
+    assert not expected["joints_observed"][:, 13:].all()  # the legs left the view in some frames
     np.testing.assert_array_equal(arrays.has_keypoints, expected["has_keypoints"])
     np.testing.assert_array_equal(arrays.keypoints2d, expected["keypoints2d"].astype(np.float32))  # NaN where absent
     assert arrays.camera_k[0].tolist() == [600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0]
@@ -142,7 +145,7 @@ def test_mcap_is_protobuf_with_embedded_schemas_and_zstd_chunks(tmp_path, info):
 
     assert summary.chunk_indexes and {c.compression for c in summary.chunk_indexes} == {"zstd"}
     channels = {c.topic: c for c in summary.channels.values()}
-    assert set(channels) == set(TOPIC_SCHEMAS)
+    assert set(channels) == set(TOPIC_SCHEMAS) - {TOPIC_MESH}  # written without a rig: no mesh
     for topic, channel in channels.items():
         schema = summary.schemas[channel.schema_id]
         assert (channel.message_encoding, schema.encoding, schema.name) == ("protobuf", "protobuf", TOPIC_SCHEMAS[topic])
@@ -163,6 +166,27 @@ def test_mcap_scene_draws_the_skeleton_in_the_camera_frame(tmp_path, info):
     points = np.array([[p.x, p.y, p.z] for p in line.points])
     np.testing.assert_allclose(points, expected["joints3d"][4].astype(np.float32), atol=1e-6)
     assert len(line.indices) % 2 == 0 and max(line.indices) < len(info.keypoint_names)
+
+
+def test_mcap_annotates_the_2d_keypoints_for_foxglove_image_panels(tmp_path, info):
+    from anonymizer.package.mcap_shard import TOPIC_ANNOTATIONS, skeleton_edges
+
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    expected = _expected(info)
+    decoded = [(raw, m) for raw, m in iter_decoded(path) if raw.topic == TOPIC_ANNOTATIONS]
+    assert {raw.schema_name for raw, _ in decoded} == {"foxglove.ImageAnnotations"}
+    assert len(decoded) == int(expected["has_keypoints"].sum())  # one per frame with a detection
+    raw, message = decoded[3]
+    frame = int(np.flatnonzero(expected["has_keypoints"])[3])
+    dots, lines = message.points
+    keypoints = expected["keypoints2d"][frame]
+    np.testing.assert_allclose([[p.x, p.y] for p in dots.points], keypoints[:, :2], atol=1e-3)
+    edges = skeleton_edges(info.keypoint_names)
+    assert len(lines.points) == len(edges)
+    names = list(info.keypoint_names)
+    pairs = {(names[a], names[b]) for a, b in zip(edges[0::2], edges[1::2])}
+    assert {("left_ear", "left_shoulder"), ("right_ear", "right_shoulder")} <= pairs  # the face is joined to the body
 
 
 def test_mcap_is_deterministic(tmp_path, info):
@@ -265,7 +289,7 @@ def test_golden_shard_descriptor():
 def test_golden_frame_table_schema():
     from anonymizer.body.anny_model import POSE_BONES
     from anonymizer.core.records import KEYPOINT_NAMES
-    from anonymizer.package.synthetic import DEFAULT_PHENOTYPE
+    from anonymizer.demo.sessions import DEFAULT_PHENOTYPE
 
     text = frame_schema(TableLayout(POSE_BONES, KEYPOINT_NAMES, tuple(DEFAULT_PHENOTYPE))).to_string(show_field_metadata=True) + "\n"
     assert text == _golden_text(f"frame-table-{PARQUET_SCHEMA_VERSION}.schema.txt", text), (

@@ -21,7 +21,7 @@ from anonymizer.package.gltf import SessionGltfWriter, verify_glb
 from anonymizer.package.parquet_shard import SessionParquetWriter, reshard, shard_name, verify_parquet
 from anonymizer.package.rig import CV_TO_Y_UP, SkeletonRig
 from anonymizer.package.session import FrameBatch
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session, with_ids
 from anonymizer.package.usd_shard import SessionUsdWriter, skinned_points, validate_usd
 
 from format_reference import bvh_joint_positions, gltf_accessor, gltf_skinned_points
@@ -54,7 +54,7 @@ def _anny(body, info, frames, index: int) -> dict[str, np.ndarray]:
     """anny's own vertices and bone poses of one frame (OpenCV camera frame)."""
     pheno = torch.tensor([[info.phenotype[k] for k in PHENOTYPE_LABELS]], dtype=torch.float64)
     args = [torch.tensor(getattr(frames, n)[index:index + 1]) for n in ("global_orient", "transl", "body_pose")]
-    verts = body(pheno, *args, vertices=True)["vertices"][0].numpy()
+    verts = body.pose(pheno, *args, vertices=True).vertices[0].numpy()
     deltas = body._delta_transforms(*args)
     _, poses = body._model.get_bone_transforms(deltas, body._rest(pheno)["rest_bone_poses"])
     return {"vertices": verts, "poses": poses[0].numpy()}
@@ -230,6 +230,9 @@ def test_parquet_shards_load_with_datasets(tmp_path):
     assert list(rows["subject_id"]) == ["s1"] * 5
     np.testing.assert_array_equal(rows["body_pose"], expected.body_pose.astype(np.float32))
     np.testing.assert_array_equal(rows["frame"], expected.frame)
+    # Which keypoints the fit saw, per frame: the synthetic legs are out of view now and then.
+    np.testing.assert_array_equal(rows["joints_observed"], expected.joints_observed)
+    assert expected.joints_observed.any() and not expected.joints_observed.all()
 
 
 def test_parquet_page_checksums_catch_a_flipped_byte(tmp_path):

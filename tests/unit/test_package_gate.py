@@ -9,9 +9,12 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from anonymizer.audit.records import ClipAudit, TrackAudit
-from anonymizer.core.artifacts import StageStore, write_json_atomic
+from anonymizer.audit.config import GateConfig, SwitchableGate
+from anonymizer.audit.records import ClipAudit, PixelLeakAudit, PrivacyAudit, TrackAudit
+from anonymizer.audit.report import build_run_report, released_subjects
+from anonymizer.core.artifacts import StageStore
 from anonymizer.core.errors import StageError
+from anonymizer.core.stage import Unit
 from anonymizer.core.records import (
     KEYPOINT_NAMES,
     ClipInfo,
@@ -23,16 +26,15 @@ from anonymizer.core.records import (
     TrackedFrame,
     TrackedPerson,
     TrackRole,
-    write_jsonl,
 )
 from anonymizer.audit.config import AuditConfig
 from anonymizer.package import stage as package_stage
 from anonymizer.package.assemble import assemble_release
 from anonymizer.package.config import GateCheck, PackageConfig
-from anonymizer.package.gate import ROLES_FILE, decide, load_roles
+from anonymizer.package.gate import ROLES_FILE, decide, load_roles, package_decisions, release_disagreement
 from anonymizer.package.release import verify_release
 from anonymizer.package.signing import release_signing_key
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session
 
 CHILD, ADULT = 1, 2
 KEY = release_signing_key(b"steward-secret-of-the-tests-0123456789")
@@ -52,13 +54,24 @@ def _role(track: FitTrack, role=Role.CHILD, confirmed=True, consented=True) -> T
     return TrackRole(track_id=track.track_id, subject_id=track.subject_id, role=role, basis=basis, confirmed=confirmed, consented=consented)
 
 
-def _audit(*tracks: FitTrack, passed=True) -> ClipAudit:
-    """An audit holding what the gate reads (the audit's other fields belong to the audit stage)."""
+def _audit(*tracks: FitTrack, passed=True, leak_passed=True) -> ClipAudit:
+    """A clip audit whose tracks all pass (or all fail) the mesh-video agreement."""
+    pck = 0.95 if passed else 0.2
     audits = [
-        TrackAudit.model_construct(track_id=t.track_id, subject_id=t.subject_id, pck_010=0.95 if passed else 0.2, passed=passed)
+        TrackAudit(
+            track_id=t.track_id, subject_id=t.subject_id, frames_compared=12, redetected_fraction=1.0, pck_005=pck, pck_010=pck,
+            angle_correlation={"right_elbow": 0.9}, passed=passed,
+        )
         for t in tracks
     ]
-    return ClipAudit.model_construct(clip_id="c1", tracks=audits, passed=passed)
+    leak = PixelLeakAudit(
+        frames_checked=12, source_compared=True, worst_unexplained_fraction=0.0 if leak_passed else 0.2,
+        worst_unexplained_region_px=0, worst_source_similarity=0.0, failing_frames=[], failing_frame_count=0, passed=leak_passed,
+    )
+    return ClipAudit(
+        clip_id="c0000000000000001", frames=12, tracks=audits, mesh_video_audio_streams=0, mesh_video_codec="h264",
+        pixel_leak=leak, passed=passed and leak_passed,
+    )
 
 
 # --- decisions ------------------------------------------------------------------------------
@@ -84,6 +97,13 @@ def test_each_failed_check_refuses_the_subject(role, audit_passed, failed):
     track = _track(CHILD)
     decision = decide(track, _role(track, **role), _audit(track, passed=audit_passed))
     assert not decision.released and decision.failed == failed and len(decision.reasons) == len(failed)
+
+
+def test_a_clip_that_leaks_pixels_refuses_its_subjects():
+    track = _track(CHILD)
+    decision = decide(track, _role(track), _audit(track, leak_passed=False))
+    assert not decision.released and decision.failed == [GateCheck.AUDIT]
+    assert decision.reasons == ["the clip's mesh video failed the pixel-leak check"]
 
 
 def test_missing_roles_and_audit_fail_closed():
@@ -132,24 +152,23 @@ def test_roles_file(tmp_path):
 # --- the package stage under the gate -------------------------------------------------------
 
 
-@dataclass
-class _Spec:
-    """What a stage unit reads from its spec (see anonymizer.pipeline.units.UnitSpec)."""
+def _unit(config: PackageConfig, store_root: Path, inputs: dict[str, str]) -> Unit:
+    """A package unit as the runner makes it."""
+    from anonymizer.pipeline.config import PipelineConfig
 
-    config: PackageConfig
-    store_root: Path
-    inputs: dict[str, str]
-    clip_id: str = "c0000000000000001"
-
-    def input_dir(self, stage: str) -> Path:
-        return StageStore(self.store_root).path(stage, self.inputs[stage])
+    return Unit(
+        stage="package", key="pkg", clip_id="c0000000000000001", code_version="test", config=config,
+        pipeline=PipelineConfig(package=config), store_root=store_root, inputs=inputs,
+    )
 
 
 def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> dict[str, str]:
-    """Fit, track, ingest and audit outputs of one clip with a child (track 1) and an adult (2)."""
-    from anonymizer.fit.stage import CAMERA_FILE, FRAMES_FILE, TRACKS_JSON
-    from anonymizer.ingest.stage import CLIP_FILE
-    from anonymizer.track.stage import TRACKS_FILE
+    """Fit, track, ingest and audit outputs of one clip with a child (track 1) and an adult (2),
+    written by each stage's own writers."""
+    from anonymizer.audit.stage import AuditOutput
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.ingest.stage import IngestOutput
+    from anonymizer.track.stage import TrackOutput
 
     keys = {stage: f"{stage}-key" for stage in ("ingest", "track", "fit", "audit", "render")}
     folders = {stage: root / stage / key for stage, key in keys.items()}
@@ -158,10 +177,10 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
     n = 12
     tracks = [_track(CHILD, n), _track(ADULT, n)]
     clip = ClipInfo(clip_id="c0000000000000001", kind="video", fps=30.0, width=640, height=480, n_frames=n, duration_s=n / 30)
-    write_json_atomic(folders["ingest"] / CLIP_FILE, clip)
+    IngestOutput.write(folders["ingest"], clip)
     info = synthetic_session(n)
-    write_json_atomic(folders["fit"] / CAMERA_FILE, info.camera)
-    write_json_atomic(folders["fit"] / TRACKS_JSON, {"tracks": [t.model_dump(mode="json") for t in tracks]})
+    FitOutput.write_camera(folders["fit"], info.camera)
+    FitOutput.write_tracks(folders["fit"], tracks)
     batch = next(synthetic_batches(info, batch_size=n))
     records, tracked = [], []
     for i in range(n):
@@ -176,28 +195,30 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
                 person = Person2D(box=(0.0, 0.0, 10.0, 10.0), score=0.9, keypoints=[tuple(p) for p in batch.keypoints2d[i]])
                 persons.append(TrackedPerson(track_id=t.track_id, person=person))
         tracked.append(TrackedFrame(frame=i, persons=persons))
-    write_jsonl(folders["fit"] / FRAMES_FILE, records)
-    write_jsonl(folders["track"] / TRACKS_FILE, tracked)
+    FitOutput.write_frames(folders["fit"], records)
+    TrackOutput.write_frames(folders["track"], tracked)
     if roles is not None:
-        (folders["fit"] / ROLES_FILE).write_text(json.dumps({"roles": [r.model_dump(mode="json") for r in roles]}))
+        FitOutput.write_roles(folders["fit"], roles)
+    if audit is not None:
+        AuditOutput.write(folders["audit"], audit)
     assert len(KEYPOINT_NAMES) == info.n_keypoints
-    # The run's released shapes (anonymizer.audit.mitigation): the fitted ones, mitigation none.
-    from anonymizer.audit.config import Mitigation, ReidConfig
-    from anonymizer.audit.mitigation import SHAPES_FILE, compute_released_shapes
-    from anonymizer.audit.records import ReleasedShapes
+    # The run's released shapes (the shapes stage, through its writer): the fitted ones, mitigation none.
+    from anonymizer.shapes.config import Mitigation, ReidConfig
+    from anonymizer.shapes.mitigation import compute_released_shapes
+    from anonymizer.shapes.records import ReleasedShapes
+    from anonymizer.shapes.stage import ShapesOutput
 
     none = ReidConfig(mitigation=Mitigation.NONE)
     keys["shapes"] = "shapes-key"
     (root / "shapes" / "shapes-key").mkdir(parents=True)
     shapes = compute_released_shapes([(clip.clip_id, t) for t in tracks], none, None)
-    write_json_atomic(root / "shapes" / "shapes-key" / SHAPES_FILE, ReleasedShapes(mitigation=none, fit_keys=[keys["fit"]], shapes=shapes))
+    ShapesOutput.write(root / "shapes" / "shapes-key", ReleasedShapes(mitigation=none, fit_keys=[keys["fit"]], shapes=shapes))
     return keys
 
 
 def _run_stage(tmp_path: Path, config: PackageConfig, roles, audit, monkeypatch) -> tuple[Path, dict]:
     keys = _upstream(tmp_path / "work", roles, audit)
-    monkeypatch.setattr(package_stage, "_load_audit", lambda folder: audit)
-    spec = _Spec(config=config, store_root=tmp_path / "work", inputs=keys)
+    spec = _unit(config, tmp_path / "work", keys)
     store = StageStore(tmp_path / "work")
     with store.writing("package", "pkg", code_version="test", unit=spec.clip_id, inputs=[], config={}) as writer:
         writer.summary = package_stage.run(spec, writer.folder, lambda n: None)
@@ -213,7 +234,7 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     decisions = json.loads((folder / "gate.json").read_text())["decisions"]
     assert [(d["subject_id"], d["released"]) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
     formats = sorted(p.suffix for p in (folder / "subjects" / child.subject_id).iterdir())
-    assert formats == [".bvh", ".glb", ".mcap", ".usdz"]
+    assert formats == [".bvh", ".glb", ".mcap", ".npz", ".usdz"]
 
     release = assemble_release(_PipelineStub(PackageConfig(include_mesh_video=False)), StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}, tmp_path / "release", KEY)
     manifest = json.loads((release / "manifest.json").read_text())
@@ -248,7 +269,114 @@ def test_stage_without_roles_refuses_everyone_unless_overridden(tmp_path, monkey
 
 @dataclass
 class _PipelineStub:
-    """The part of the pipeline config assemble_release reads."""
+    """The part of the pipeline config assemble_release and the report read."""
 
     package: PackageConfig
     audit: AuditConfig = AuditConfig()
+    name: str = "test"
+
+
+PRIVACY = PrivacyAudit(scanned_files=1, scanned_bytes=1, findings=[], audio_streams_in_outputs=0, passed=True)
+NO_MODEL = AuditConfig(gates=GateConfig(switched_off={
+    SwitchableGate.ACTION_PRESERVATION: "no vision-language model in this test",
+    SwitchableGate.REIDENTIFICATION: "one clip: nobody to link",
+}))
+
+
+def test_the_release_holds_exactly_whom_the_report_releases(tmp_path, monkeypatch):
+    """One list of gates decides both: the report's release section and the release's subjects
+    agree whichever gates are on, and a release built past the report is caught."""
+    child, adult = _track(CHILD), _track(ADULT)
+    audit = _audit(child, adult)
+    package = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    _run_stage(tmp_path, package, [_role(child), _role(adult, role=Role.ADULT)], audit, monkeypatch)
+    store = StageStore(tmp_path / "work")
+    keys = {"c0000000000000001": {"package": "pkg"}}
+    decisions = package_decisions(store, keys)
+    assert [(c, d.subject_id, d.released) for c, d in decisions] == [
+        ("c0000000000000001", child.subject_id, True), ("c0000000000000001", adult.subject_id, False)
+    ]
+
+    # Gates switched off with reasons: the child alone is released, and the card says why.
+    stub = _PipelineStub(package, audit=NO_MODEL)
+    report = build_run_report(stub, [audit], 0, PRIVACY, decisions)
+    assert released_subjects(report) == {child.subject_id} and report.passed
+    release = assemble_release(stub, store, keys, tmp_path / "off", KEY, released_subjects(report))
+    assert release_disagreement(report, release) == []
+    assert json.loads((release / "manifest.json").read_text())["subjects"] == [child.subject_id]
+    card = (release / "README.md").read_text()
+    assert "action preservation: no vision-language model in this test" in card and "reidentification: one clip" in card
+    assert verify_release(release) == []
+
+    # Every gate on: a plain run cannot measure action preservation, so it releases nobody.
+    strict = _PipelineStub(package)
+    report = build_run_report(strict, [audit], 0, PRIVACY, decisions)
+    assert released_subjects(report) == set() and not report.passed
+    assert assemble_release(strict, store, keys, tmp_path / "off", KEY, released_subjects(report)) is None
+    assert list((tmp_path / "off").glob("*/*/manifest.json")) == []  # the earlier release is withdrawn
+    assert release_disagreement(report, None) == []
+    # A release of every packaged session, past the report, is caught.
+    rogue = assemble_release(strict, store, keys, tmp_path / "rogue", KEY)
+    assert release_disagreement(report, rogue) == [f"subject {child.subject_id} is in the release, but the report does not release it"]
+
+
+def test_the_steward_is_told_whom_the_report_releases(tmp_path, monkeypatch):
+    """The per-input line counts the report's release, not the package gate's admissions."""
+    from types import SimpleNamespace
+
+    from anonymizer.pipeline import outcome as outcomes
+
+    child, adult = _track(CHILD), _track(ADULT)
+    audit = _audit(child, adult)
+    package = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    _run_stage(tmp_path, package, [_role(child), _role(adult, role=Role.ADULT)], audit, monkeypatch)
+    monkeypatch.setattr(outcomes, "_summary", lambda store, stage, key: {"tracks": 2})
+    clip = "c0000000000000001"
+    decisions = package_decisions(StageStore(tmp_path / "work"), {clip: {"package": "pkg"}})
+    for audit_config, released in ((AuditConfig(), 0), (NO_MODEL, 1)):
+        report = build_run_report(_PipelineStub(package, audit=audit_config), [audit], 0, PRIVACY, decisions)
+        result = SimpleNamespace(out_dir=tmp_path, clips={clip: "child.mp4"}, keys={clip: {"track": "t", "fit": "f", "package": "pkg"}}, report=report)
+        (line,) = outcomes.input_outcomes(result)
+        assert (line.released, line.refused) == (released, 2 - released)
+        assert any("action preservation" in r for r in line.reasons) == (released == 0)
+
+
+def test_the_next_step_follows_the_reason_each_subject_was_kept_out(tmp_path, monkeypatch):
+    """Kept out by a gate a run cannot measure: `anonymizer audit` or the gate switched off, not a
+    review; a review only where the gate did not know who the track is; a confirmed adult needs nothing."""
+    from types import SimpleNamespace
+
+    from anonymizer.pipeline import outcome as outcomes
+
+    child, adult = _track(CHILD), _track(ADULT)
+    audit = _audit(child, adult)
+    package = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    monkeypatch.setattr(outcomes, "_summary", lambda store, stage, key: {"tracks": 2})
+    clip = "c0000000000000001"
+
+    def steps(root, child_role, audit_config):
+        _run_stage(root, package, [child_role, _role(adult, role=Role.ADULT)], audit, monkeypatch)
+        decisions = package_decisions(StageStore(root / "work"), {clip: {"package": "pkg"}})
+        report = build_run_report(_PipelineStub(package, audit=audit_config), [audit], 0, PRIVACY, decisions)
+        result = SimpleNamespace(out_dir=root, clips={clip: "child.mp4"}, keys={clip: {"track": "t", "fit": "f", "package": "pkg"}}, report=report)
+        (line,) = outcomes.input_outcomes(result)
+        return line.released, line.next_steps()
+
+    # Every gate on: the consented, confirmed child is kept out by the unmeasured gates alone.
+    released, (step,) = steps(tmp_path / "on", _role(child), AuditConfig())
+    assert released == 0
+    assert "`anonymizer audit " in step and "[audit.gates.switched_off]" in step and "anonymizer review" not in step
+    assert "action preservation and re-identification risk" in step
+    assert 'action_preservation = "why"' in step and 'reidentification = "why"' in step
+    # Only the action gate on: only it is named.
+    action_only = AuditConfig(gates=GateConfig(switched_off={SwitchableGate.REIDENTIFICATION: "one clip: nobody to link"}))
+    _, (step,) = steps(tmp_path / "action", _role(child), action_only)
+    assert "action preservation" in step and "re-identification" not in step and "reidentification" not in step
+    # Gates switched off: the child is released and the confirmed adult needs nothing.
+    assert steps(tmp_path / "off", _role(child), NO_MODEL) == (1, [])
+    # A child nobody named (unconfirmed, no consent): the review, and nothing about gates that are off.
+    released, (step,) = steps(tmp_path / "unnamed", _role(child, confirmed=False, consented=False), NO_MODEL)
+    assert released == 0 and "`anonymizer review child.mp4 --private-dir" in step
+    # Unnamed and every gate on: both steps, the review first.
+    _, (review, measure) = steps(tmp_path / "both", _role(child, confirmed=False, consented=False), AuditConfig())
+    assert "anonymizer review" in review and "anonymizer audit" in measure

@@ -16,14 +16,14 @@ import torch
 from pxr import Usd, UsdGeom, UsdSkel
 from scipy.spatial.transform import Rotation
 
-from anonymizer.body.interface import load_body_model
+from anonymizer.body.registry import load_body_model
 from anonymizer.body.smpl import SMPL_JOINT_NAMES
-from anonymizer.body.synthetic import write_synthetic_smpl
+from synthetic_smpl import write_synthetic_smpl
 from anonymizer.core.errors import StageError
 from anonymizer.package.bvh import SessionBvhWriter, read_bvh, verify_bvh
 from anonymizer.package.gltf import SessionGltfWriter, verify_glb
 from anonymizer.package.rig import CV_TO_Y_UP, SMPL_POSE_FEATURES, SkeletonRig
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session
 from anonymizer.package.usd_shard import SessionUsdWriter, skinned_points, validate_usd
 
 from format_reference import bvh_joint_positions, gltf_skinned_points

@@ -17,11 +17,12 @@ import anonymizer.release
 from anonymizer.package.assemble import packaged_sessions
 from anonymizer.package.card import ReleaseStats, render_card
 from anonymizer.package.config import PackageConfig
+from anonymizer.package.mcap_shard import read_session_mcap
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.release import build_release, verify_release
 from anonymizer.package.signing import release_signing_key
 from anonymizer.package.stage import write_session
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session, with_ids
 from anonymizer.pipeline.schemas import validate_record
 
 REPO = Path(__file__).resolve().parents[2]
@@ -125,8 +126,16 @@ def test_croissant_validates_with_mlcroissant_and_reads_records(built):
     metadata = dataset.metadata
     assert metadata.data_collection and metadata.data_biases and metadata.data_limitations
     assert metadata.personal_sensitive_information
-    shards = {d["contentUrl"]: d["sha256"] for d in document["distribution"] if d["@type"] == "cr:FileObject"}
-    assert set(shards) == {f"data/train-0000{k}-of-00002.parquet" for k in range(2)}
+    files = {d["contentUrl"]: d for d in document["distribution"] if d["@type"] == "cr:FileObject"}
+    # Every data file of the release (all but the documents at its root), each with its digest from the manifest.
+    listed = {e["path"]: e["sha256"] for e in _manifest(built)["files"] if "/" in e["path"]}
+    assert any(p.endswith("subject.json") for p in listed) and any(p.startswith("schemas/") for p in listed)
+    assert {path: d["sha256"] for path, d in files.items()} == listed
+    assert {d["encodingFormat"] for d in files.values()} >= {"application/x-parquet", "application/x-mcap", "model/vnd.usdz+zip",
+                                                            "model/gltf-binary", "application/x-bvh", "application/x-npz", "application/json"}
+    assert {f"data/train-0000{k}-of-00002.parquet" for k in range(2)} <= set(files)
+    assert "url" not in document and "huggingface.co" not in json.dumps(document)  # no invented address
+    assert "datePublished" not in document  # none configured: none invented
     records = list(itertools.islice(dataset.records("frames"), 3))
     assert len(records) == 3 and len(records[0]["frames/body_pose"]) == 16
 
@@ -225,12 +234,12 @@ def test_open_gives_subjects_sessions_and_arrays(built):
         np.testing.assert_array_equal(arrays["frame"], expected.frame)
         np.testing.assert_array_equal(arrays["body_pose"], expected.body_pose.astype(np.float32))
         np.testing.assert_array_equal(arrays["has_keypoints"], expected.has_keypoints)
-        mcap = session.read_mcap()
+        mcap = read_session_mcap(session.file("mcap"))
         np.testing.assert_array_equal(mcap.body_pose, arrays["body_pose"])
         np.testing.assert_array_equal(mcap.keypoints2d, arrays["keypoints2d"])
     frames = list(release.subjects[SESSIONS[1][0]].sessions[SESSIONS[1][1]].frames())
     assert len(frames) == 25 and frames[0].frame == 5 and frames[0].body_pose.shape == (16, 3)
-    assert release.verify() == [] and anonymizer.release.verify(built) == []
+    assert verify_release(release.path) == []
 
 
 def test_open_refuses_what_is_not_one_release(built, tmp_path):
@@ -268,8 +277,8 @@ def test_meshes_are_regenerated_with_the_body_model(built):
     arrays = session.arrays()
     body = AnnyBody()
     pheno = torch.tensor([[session.phenotype[k] for k in PHENOTYPE_LABELS]])
-    expected = body(pheno, torch.from_numpy(arrays["global_orient"][3:6]), torch.from_numpy(arrays["transl"][3:6]),
-                    torch.from_numpy(arrays["body_pose"][3:6]), vertices=True)["vertices"].numpy()
+    expected = body.pose(pheno, torch.from_numpy(arrays["global_orient"][3:6]), torch.from_numpy(arrays["transl"][3:6]),
+                         torch.from_numpy(arrays["body_pose"][3:6]), vertices=True).vertices.numpy()
     assert vertices.shape == (3, 13718, 3)
     np.testing.assert_allclose(vertices, expected, atol=1e-5)
     assert session.faces.shape[1] == 3 and session.faces.max() == vertices.shape[1] - 1
@@ -311,3 +320,118 @@ def test_the_readme_loading_example_runs(built):
     assert blocks, "README.md must show how to load a release with anonymizer.release.open"
     scope = _run_example(blocks[0], built)
     assert "motion" in scope or "release" in scope
+
+
+# --- the forms people already use -------------------------------------------------------------
+
+
+def test_each_session_has_an_amass_like_npz_beside_its_shards(built):
+    import zipfile
+
+    release = anonymizer.release.open(built)
+    for session in release.sessions:
+        path = session.file("npz")
+        assert path.parent == session.file("mcap").parent and path.name == f"{session.session_id}.npz"
+        with np.load(path, allow_pickle=False) as npz:  # no object arrays: loads without pickles
+            arrays = session.arrays()
+            for key in ("global_orient", "body_pose", "transl", "joints3d", "frame", "observed"):
+                np.testing.assert_array_equal(npz[key], arrays[key])
+            np.testing.assert_array_equal(npz["keypoints2d"], arrays["keypoints2d"])  # NaN where undetected, equal_nan
+            assert list(npz["phenotype_labels"]) == list(session.phenotype)
+            np.testing.assert_allclose(npz["phenotype"], list(session.phenotype.values()), rtol=1e-6)
+            assert float(npz["fps"]) == session.fps == float(npz["mocap_framerate"])
+            assert list(npz["pose_bones"]) == list(session.subject.pose_bones)
+            np.testing.assert_array_equal(npz["intrinsics"], session.camera.intrinsics)
+            assert str(npz["gender"]) == "neutral" and str(npz["body_model"]) == "anny"
+            assert "camera" in str(npz["coordinate_frame"]) and float(npz["height_m"]) == pytest.approx(session.document.height_m)
+        assert session.motion()["body_pose"].shape == (session.n_frames, 16, 3)
+        # No build time in the zip: every entry carries the format's earliest date.
+        with zipfile.ZipFile(path) as archive:
+            assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+
+
+def test_a_damaged_npz_is_reported_by_verify(release):
+    path = next(release.glob("subjects/*/*.npz"))
+    from anonymizer.package.npz import write_npz
+
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays["body_pose"] = arrays["body_pose"][:-1]
+    write_npz(path, arrays)
+    problems = verify_release(release)
+    assert any(p.startswith(path.relative_to(release).as_posix()) and "per-frame arrays" in p for p in problems), problems
+
+
+def test_frames_and_loader_items_carry_shape_and_intrinsics(built):
+    release = anonymizer.release.open(built)
+    session = release.sessions[0]
+    frame = next(session.frames())
+    np.testing.assert_allclose(frame.phenotype, list(session.phenotype.values()), rtol=1e-6)
+    cam = session.camera
+    assert frame.intrinsics[0, 0] == cam.fx and frame.intrinsics[1, 2] == cam.cy and frame.intrinsics[2, 2] == 1
+    item = release.torch_dataset(window=10)[0]
+    assert item["phenotype"].shape == (len(session.phenotype),) and item["intrinsics"].shape == (3, 3)
+    torch.testing.assert_close(item["intrinsics"], torch.from_numpy(cam.intrinsics))
+    assert item["image_size"].tolist() == [cam.width, cam.height]
+    assert "OpenCV" in session.coordinate_frame and "not gravity-aligned" in session.coordinate_frame
+
+
+def test_info_summarises_the_release_without_reading_frames(built):
+    info = anonymizer.release.open(built).info()
+    assert (info["subjects"], info["sessions"], info["frames"]) == (2, 3, 95)
+    assert info["formats"] == ["parquet", "bvh", "gltf", "mcap", "npz", "usd"]
+    assert info["license"] == CONFIG.license and info["license_file"] == "LICENSE.md"
+    assert info["signed"] and info["gate"]["waived"] == {} and info["shape_mitigation"] == "not recorded"
+    assert info["per_subject"]["s0000000000000aaa"] == {"sessions": 2, "frames": 65}
+    json.dumps(info)  # JSON-able, for --json
+
+
+def test_croissant_states_the_configured_date_and_homepage(tmp_path):
+    import datetime
+
+    config = CONFIG.model_copy(update={"date_published": datetime.date(2026, 11, 30), "homepage": "https://example.org/kids-motion"})
+    built = _build(tmp_path, config)
+    document = json.loads((built / "croissant.json").read_text())
+    assert document["datePublished"] == "2026-11-30" and document["url"] == "https://example.org/kids-motion"
+    assert verify_release(built) == []
+
+
+def test_the_card_is_huggingface_hubs_with_task_categories_and_a_gated_access_form(built):
+    from huggingface_hub import DatasetCard
+
+    card = DatasetCard.load(built / "README.md")
+    data = card.data.to_dict()
+    assert data["task_categories"] == ["keypoint-detection", "other"] and data["license"] == "other"
+    assert data["configs"][0]["data_files"][0]["path"] == "data/train-*.parquet"
+    assert "identify" in data["extra_gated_prompt"]
+    assert set(data["extra_gated_fields"].values()) == {"text", "checkbox"} and "Affiliation" in data["extra_gated_fields"]
+    assert card.text.lstrip().startswith("# kids-motion (version 1.2.0)") and "Access to this dataset is gated" in card.text
+    assert "pip install anonymizer-reader" in card.text and "no gravity-aligned world frame" in card.text
+
+
+def test_an_ungated_card_has_no_access_form():
+    from huggingface_hub import DatasetCard
+
+    stats = ReleaseStats(
+        body_model="anny", n_subjects=1, n_sessions=1, n_frames=10, seconds=1.0, fps=(10.0,), ages=(),
+        pose_bones=("a",), keypoint_names=("k",), phenotype_labels=("age",), formats=(), waived={}, override_reason=None,
+    )
+    card = DatasetCard(render_card(PackageConfig(gated=False, license="cc-by-4.0"), stats))
+    data = card.data.to_dict()
+    assert "is not gated" in card.text and "extra_gated_fields" not in data and "license_link" not in data and data["license"] == "cc-by-4.0"
+
+
+def test_phenotype_parameters_are_named_columns_of_the_frame_table(built, tmp_path):
+    import datasets
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(str(next((built / "data").glob("*.parquet"))))
+    release = anonymizer.release.open(built)
+    labels = release.sessions[0].phenotype_labels
+    assert labels and all(f"phenotype_{label}" in table.column_names for label in labels)
+    stacked = np.stack([table.column(f"phenotype_{label}").to_numpy() for label in labels], 1)
+    np.testing.assert_array_equal(stacked, np.stack(table.column("phenotype").to_numpy(zero_copy_only=False)))
+    loaded = datasets.load_dataset("parquet", data_dir=str(built / "data"), cache_dir=str(tmp_path / "hf"))["train"]
+    assert loaded.features["phenotype_age"].dtype == "float32"
+    fields = {f["name"] for f in json.loads((built / "croissant.json").read_text())["recordSet"][0]["field"]}
+    assert {f"phenotype_{label}" for label in labels} <= fields

@@ -27,15 +27,12 @@ from anonymizer.package.signing import (
     release_signing_key,
     sign_manifest,
 )
-from release_sessions import CONFIG, KINDS, OTHER_SECRET, SECRET, write_packages
+from release_sessions import CONFIG, KINDS, OTHER_SECRET, SECRET, build_signed_release, write_packages
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("signed")
-    release = build_release(CONFIG, write_packages(root / "work"), root / "release", build="b1", signing_key=release_signing_key(SECRET))
-    assert release is not None
-    return release
+    return build_signed_release(tmp_path_factory.mktemp("signed"))
 
 
 @pytest.fixture

@@ -15,7 +15,6 @@ from anonymizer.track.roles import (
     load_clip_overrides,
     load_overrides,
     load_roster,
-    needs_steward,
     override_template,
     releasable,
 )
@@ -81,7 +80,6 @@ def test_without_roster_roles_are_proposed_and_unconfirmed():
     assert [r.basis for r in roles] == [RoleBasis.PROPOSED] * 3 + [RoleBasis.NONE]
     assert not any(r.confirmed or r.consented for r in roles)
     assert not any(releasable(r) for r in roles)
-    assert needs_steward(roles) == roles
     tall = assign_roles([TrackEvidence(0, "s", height_m=1.75)], CONFIG)[0].role
     assert tall.role == Role.ADULT and tall.apparent_age_years is None
 

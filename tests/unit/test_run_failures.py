@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from anonymizer.audit.config import Mitigation, ReidConfig
-from anonymizer.audit.mitigation import compute_released_shapes
+from anonymizer.shapes.mitigation import compute_released_shapes
 from anonymizer.core.errors import ConfigError, InputError
 from anonymizer.fit.cues import load_calibration
 from anonymizer.ingest.config import IngestConfig

@@ -58,12 +58,12 @@ def test_truth_reprojects_and_is_reproduced_by_the_body_model(wave_clip):
     cam = truth.camera
     body = AnnyBody()
     frames = truth.frames
-    out = body.forward(
+    out = body.pose(
         torch.tensor([truth.phenotype]),
         torch.tensor([f.global_orient for f in frames]),
         torch.tensor([f.transl for f in frames]),
         torch.tensor([f.body_pose for f in frames]).reshape(len(frames), -1, 3),
-    )["keypoints"]
+    ).keypoints
     joints = np.array([f.joints3d for f in frames])  # (N, 23, 3)
     assert np.abs(out.numpy() - joints).max() < 2e-3
     uv = np.array([f.keypoints2d for f in frames])

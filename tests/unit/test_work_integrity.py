@@ -22,7 +22,7 @@ from anonymizer.package.config import PackageConfig
 from anonymizer.package.release import build_release, verify_release
 from anonymizer.package.signing import release_signing_key
 from anonymizer.package.stage import CLIPS_DIR, write_session
-from anonymizer.package.synthetic import synthetic_batches, synthetic_session, with_ids
+from anonymizer.demo.sessions import synthetic_batches, synthetic_session, with_ids
 from anonymizer.render.video import H264Writer
 
 CONFIG = PackageConfig(dataset_name="kids-motion", version="1.0.0", usd=False, bvh=False, gltf=False)

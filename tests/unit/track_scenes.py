@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from anonymizer.core.records import Person2D
@@ -15,8 +17,41 @@ STICK_FIGURE = np.array(
 )  # fmt: skip
 
 
+@dataclass
+class Truth:
+    """One true person in one frame, as the tracking scores read it
+    (:class:`anonymizer.track.evaluation.TruePerson`)."""
+
+    person: int
+    keypoints_px: np.ndarray
+    box: tuple[float, float, float, float]
+    visible_fraction: float = 1.0
+
+
 def stick_person(box, score: float = 0.9, confidence: float = 0.9) -> Person2D:
     """A detection of the stick figure filling ``box`` (x0, y0, x1, y1 pixels)."""
     x0, y0, x1, y1 = map(float, box)
     points = [(x0 + u * (x1 - x0), y0 + v * (y1 - y0), confidence) for u, v in STICK_FIGURE]
     return Person2D(box=(x0, y0, x1, y1), score=score, keypoints=points)
+
+
+def figure_points(box, confidence: float = 0.9, turn_deg: float = 0.0) -> np.ndarray:
+    """(23, 3) stick-figure keypoints filling ``box``, turned by ``turn_deg`` about its centre
+    (90 or 270: lying on its side of the image; 180: upside down)."""
+    x0, y0, x1, y1 = map(float, box)
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    # Laid out upright in a box of the turned one's size, then turned into place.
+    upright_w, upright_h = (y1 - y0, x1 - x0) if turn_deg % 180 == 90 else (x1 - x0, y1 - y0)
+    xy = (STICK_FIGURE - 0.5) * (upright_w, upright_h)
+    angle = np.radians(-turn_deg)
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    xy = xy @ rotation.T + centre
+    return np.column_stack([xy, np.full(len(xy), confidence)])
+
+
+def person_from(points: np.ndarray, box=None, score: float = 0.9) -> Person2D:
+    """A detection of ``points`` ((23, 3) px and confidence), boxed by ``box`` or by their span."""
+    points = np.asarray(points, dtype=np.float64)
+    if box is None:
+        box = (*points[:, :2].min(0), *points[:, :2].max(0))
+    return Person2D(box=tuple(map(float, box)), score=score, keypoints=[tuple(map(float, p)) for p in points])

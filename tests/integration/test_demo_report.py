@@ -1,0 +1,38 @@
+"""The demo job end to end on a short clip: it releases its consented child, writes the HTML report
+the README promises, and says in report and card which gates it switched off and why."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from anonymizer.audit.config import SwitchableGate
+from anonymizer.audit.report import released_subjects
+from anonymizer.demo.job import DEMO_SWITCHED_OFF, run_demo
+from anonymizer.package.release import verify_release
+from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
+
+pytestmark = pytest.mark.slow
+
+
+def test_the_demo_releases_its_child_and_writes_the_html_report(tmp_path):
+    config = PipelineConfig(executor=ExecutorConfig(kind="inline"))
+    outcome = run_demo(tmp_path / "out", tmp_path / "private", seconds=0.8, width=480, height=360, config=config)
+    report = outcome.result.report
+    assert outcome.result.ok and report.decision == "PASS" and not report.stand_ins
+    (entry,) = report.release
+    assert entry.released and released_subjects(report) == {entry.subject_id}
+    assert {s.gate: s.reason for s in report.switched_off} == {g.value: r for g, r in DEMO_SWITCHED_OFF.items()}
+
+    html = outcome.html_path.read_text(encoding="utf-8")
+    assert outcome.html_path == tmp_path / "out" / "report" / "audit.html"
+    assert "Gates switched off" in html and DEMO_SWITCHED_OFF[SwitchableGate.ACTION_PRESERVATION] in html
+    assert f"<td data-label=\"subject\">{entry.subject_id}</td>" in html and ">released<" in html
+    assert "demo-child" not in html and str(tmp_path / "private") not in html  # the source's name stays private
+
+    (release,) = (tmp_path / "out" / "release").glob("*/*")
+    assert json.loads((release / "manifest.json").read_text())["subjects"] == [entry.subject_id]
+    card = (release / "README.md").read_text(encoding="utf-8")
+    assert "Release gates switched off" in card and DEMO_SWITCHED_OFF[SwitchableGate.REIDENTIFICATION] in card
+    assert verify_release(release) == []

@@ -1,0 +1,353 @@
+"""What an ethics reviewer reads is what was measured: a fake adapter never passes, the report's
+release section and the release decide alike, the mesh-video agreement is not called accuracy,
+and nothing unmeasured looks measured. The HTML page is checked in headless Chromium at desktop
+and phone width, with screenshots."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from anonymizer.audit.action import ActionClip, measure_action_preservation
+from anonymizer.audit.adapters import CallPolicy, FunctionDescriber, ReliableDescriber, ReliableJudge
+from anonymizer.audit.adapters.base import Judgement, is_stand_in
+from anonymizer.audit.adapters.fake import OverlapJudge, content_words
+from anonymizer.audit.adapters.registry import load_describer, load_judge
+from anonymizer.audit.config import ActionConfig, AdapterConfig, AuditConfig, GateConfig, SwitchableGate
+from anonymizer.audit.html import NOT_MEASURED, action_figures, kinematic_figures, reid_figures, render_html
+from anonymizer.audit.records import (
+    ActionPreservation,
+    ActionScores,
+    ClipAudit,
+    Interval,
+    LinkageResult,
+    PixelLeakAudit,
+    PrivacyAudit,
+    ReidAudit,
+    Scenario,
+    TrackAudit,
+)
+from anonymizer.audit.report import (
+    AGREEMENT_GATE,
+    ANGLE_GATE,
+    REID_RISE_GATE,
+    build_full_report,
+    build_run_report,
+    released_subjects,
+    track_gates,
+)
+from anonymizer.package.config import GateCheck
+from anonymizer.package.gate import GateDecision
+from anonymizer.pipeline.config import PipelineConfig, load_pipeline
+from chromium import chromium
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIG = PipelineConfig()
+PRIVACY = PrivacyAudit(scanned_files=3, scanned_bytes=100, findings=[], audio_streams_in_outputs=0, passed=True)
+QWEN = "Qwen/Qwen2.5-VL-7B-Instruct"
+
+
+def _leak():
+    return PixelLeakAudit(
+        frames_checked=10, source_compared=True, worst_unexplained_fraction=0.001, worst_unexplained_region_px=12,
+        worst_source_similarity=0.1, failing_frames=[], failing_frame_count=0, problems=[], passed=True,
+    )
+
+
+def _clip(clip_id, subject, pck=0.9, angles=None, groups=None):
+    angles = {"left_elbow": 0.9, "right_knee": None} if angles is None else angles
+    track = TrackAudit(
+        track_id=0, subject_id=subject, frames_compared=10, redetected_fraction=1.0, pck_005=max(pck - 0.1, 0.0), pck_010=pck,
+        pck_010_by_group={"elbows": 0.8, "knees": None} if groups is None else groups, angle_correlation=angles, passed=pck >= 0.7,
+    )
+    return ClipAudit(clip_id=clip_id, frames=10, tracks=[track], mesh_video_audio_streams=0, mesh_video_codec="h264", pixel_leak=_leak(), passed=track.passed)
+
+
+def _iv(m):
+    return Interval(mean=m, low=m - 3, high=m + 3, n=4)
+
+
+def _action(same, stand_ins=(), missing=None):
+    scen = {Scenario.FLOOR: _iv(43.3), Scenario.SAME_ACTION_OTHER_CHILD: _iv(55.0), Scenario.SAME_CHILD: _iv(60.0), Scenario.CEILING: _iv(75.6)}
+    if missing is not None:
+        scen[missing] = None
+    scores = ActionScores(scenarios=scen, normalised_preservation=Interval(mean=0.6, low=0.5, high=0.7, n=4))
+    describer = stand_ins[0] if stand_ins else "openai-chat/" + QWEN
+    return ActionPreservation(
+        describer=describer, judge="embedding-minilm/all-MiniLM-L6-v2", clips=len(same), overall=scores,
+        per_action={"wave": scores}, per_clip_same_child=same, failures=[], complete=missing is None, stand_ins=list(stand_ins),
+    )
+
+
+def _reid(before=1.0, after=0.5, chance=0.5, motion=None):
+    rows_before = [LinkageResult(features="shape", probes=4, top1=before, chance=chance)]
+    rows_after = [LinkageResult(features="shape", probes=4, top1=after, chance=chance)]
+    if motion is not None:
+        rows_before.append(LinkageResult(features="motion", probes=4, top1=motion, chance=chance))
+        rows_after.append(LinkageResult(features="motion", probes=4, top1=motion, chance=chance))
+    return ReidAudit(mitigation="age_band", before=rows_before, after=rows_after, kinematic_cost_mpjpe_mm=12.0, kinematic_cost_pck_010=-0.02, reidentified_subjects=[])
+
+
+def _decision(subject, released=True):
+    if released:
+        return GateDecision(track_id=0, subject_id=subject, released=True, failed=[], waived=[], reasons=[])
+    return GateDecision(track_id=0, subject_id=subject, released=False, failed=[GateCheck.CONSENT], waived=[], reasons=["no consent record"])
+
+
+def _full(action, reid, subjects=("s1",), config=CONFIG, pck=None, admitted=None):
+    clips = [_clip(f"c{s[1:]}", s, pck=(pck or {}).get(s, 0.9)) for s in subjects]
+    labelled = {s: (f"c{s[1:]}", "wave") for s in subjects}
+    admitted = set(subjects) if admitted is None else admitted
+    decisions = [(f"c{s[1:]}", _decision(s, s in admitted)) for s in subjects]
+    return build_full_report(config, clips, 0, PRIVACY, action, reid, labelled, decisions=decisions)
+
+
+# --- no fake passes as real -----------------------------------------------------------------------
+
+
+def test_a_fake_adapter_names_its_own_model_and_is_a_stand_in():
+    describer = load_describer(AdapterConfig(adapter="fake-motion", model=QWEN))
+    judge = load_judge(AdapterConfig(adapter="fake-overlap", model="gpt-4o"))
+    assert describer.model == "frame-differences-v1" and judge.model == "jaccard-words-v1"
+    assert is_stand_in(describer) and is_stand_in(judge) and is_stand_in(ReliableDescriber(describer, CallPolicy()))
+    assert is_stand_in(FunctionDescriber(lambda f, p: "x"))
+    assert not is_stand_in(_RealLookingJudge())
+
+
+class _RealLookingJudge:
+    """A judge that does not say it is a fake (as a lab's model adapter would not)."""
+
+    name = "lab-judge"
+    model = "lab-v1"
+
+    def judge(self, first: str, second: str, prompt: str) -> Judgement:
+        a, b = content_words(first), content_words(second)
+        return Judgement(100.0 * len(a & b) / max(len(a | b), 1), "overlap")
+
+
+def _texts(frames, prompt):
+    clip, kind = frames[0].decode().split("-")
+    action = {"c1": "wave", "c2": "walk", "c3": "wave", "c4": "walk"}[clip]
+    words = {"wave": "stands raises right arm waves hand side", "walk": "walks forward legs swing arms step"}[action]
+    return f"The figure {words}{' slightly stiff' if kind == 'mesh' else ''}."
+
+
+def test_scores_from_a_stand_in_never_make_the_decision_pass():
+    specs = [("c1", "wave", "P1"), ("c2", "walk", "P1"), ("c3", "wave", "P2"), ("c4", "walk", "P2")]
+    clips = [ActionClip(c, f"s{c[1:]}", a, p, [c.encode() + b"-orig"], [c.encode() + b"-mesh"]) for c, a, p in specs]
+    config = ActionConfig(repeats=2, bootstrap_samples=200)
+    judge = ReliableJudge(_RealLookingJudge(), CallPolicy())
+    fake = measure_action_preservation(clips, ReliableDescriber(FunctionDescriber(_texts), CallPolicy()), judge, config)
+    assert fake.complete and fake.stand_ins == ["function/function"]
+    subjects = ("s1", "s2", "s3", "s4")
+    real = fake.model_copy(update={"stand_ins": []})
+    reid = _reid(before=0.5, after=0.5, chance=0.5)
+    assert _full(real, reid, subjects).decision == "PASS"  # the same scores from a model would pass
+    report = _full(fake, reid, subjects)
+    assert report.decision == "DRY RUN" and not report.passed and report.stand_ins == ["function/function"]
+    assert released_subjects(report) == set()  # no subject is released on a stand-in's score
+    for subject in report.subjects:
+        (action_gate,) = [g for g in subject.gates if g.name.startswith("normalised action preservation")]
+        assert not action_gate.passed and action_gate.value is None and "stand-in" in action_gate.name
+    html = render_html(report, {})
+    assert html.count('class="banner"') == 2 and "<title>DRY RUN" in html
+    assert re.search(r'class="decision dryrun">DRY RUN<', html) and not re.search(r'class="decision[^"]*">PASS<', html)
+
+
+# --- the report says who is released, and the release obeys it -----------------------------------
+
+
+@pytest.mark.parametrize("off", [frozenset(), frozenset({SwitchableGate.ACTION_PRESERVATION}), frozenset(SwitchableGate)])
+def test_the_release_section_follows_every_gate_and_the_package_gate(off):
+    config = PipelineConfig(audit=AuditConfig(gates=GateConfig(switched_off={g: "tested here" for g in off})))
+    for admitted, pck, same, top1 in product((True, False), (0.9, 0.5), (70.0, 45.0), (0.5, 1.0)):
+        report = _full(_action({"c1": same}), _reid(after=top1), ("s1",), config, {"s1": pck}, {"s1"} if admitted else set())
+        (entry,) = report.release
+        (subject,) = report.subjects
+        action_ok = same == 70.0 or SwitchableGate.ACTION_PRESERVATION in off
+        reid_ok = top1 == 0.5 or SwitchableGate.REIDENTIFICATION in off
+        expected = admitted and pck == 0.9 and action_ok and reid_ok
+        assert entry.released == expected, (admitted, pck, same, top1, entry)
+        assert entry.released == (admitted and subject.passed)
+        assert set(entry.decided_by) >= {g.name for g in subject.gates if not g.passed}
+        assert report.passed == expected  # a PASS always releases someone, and a FAIL subject never is
+        assert [s.gate for s in report.switched_off] == sorted(g.value for g in off)
+
+
+def test_an_unlabelled_fitted_subject_is_released_only_with_the_action_gate_off():
+    clips = [_clip("c1", "s1")]
+    decisions = [("c1", _decision("s1")), ("c1", _decision("s9"))]
+    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")}, decisions=decisions)
+    assert released_subjects(report) == {"s1"}
+    off = PipelineConfig(audit=AuditConfig(gates=GateConfig(switched_off={SwitchableGate.ACTION_PRESERVATION: "not labelled"})))
+    clips = [ClipAudit.model_validate({**clips[0].model_dump(), "tracks": [clips[0].tracks[0].model_dump(), {**clips[0].tracks[0].model_dump(), "track_id": 1, "subject_id": "s9"}]})]
+    report = build_full_report(off, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")}, decisions=decisions)
+    assert released_subjects(report) == {"s1", "s9"}
+
+
+# --- name what is measured ------------------------------------------------------------------------
+
+
+def test_the_reviewer_reads_agreement_with_the_fit_not_accuracy():
+    report = _full(_action({"c1": 70.0}), _reid())
+    names = [g.name for g in report.subjects[0].gates]
+    assert AGREEMENT_GATE in names and ANGLE_GATE in names
+    assert all("not accuracy" in n for n in names if "agreement" in n)
+    html = render_html(report, {})
+    assert "Mesh-video agreement with the fit (not accuracy)" in html and "<b>not accuracy</b>" in html
+    assert "Kinematic fidelity" not in html and "PCK@0.1 of re-detected keypoints" not in html
+    titles = [fig.axes[0].get_title() for _, fig in kinematic_figures(report)]
+    assert all("not accuracy" in t for t in titles)
+    card = (REPO / "release" / "README.md.tmpl").read_text()
+    assert "this is not accuracy" in card and "kinematic-fidelity" not in card
+    assert "not accuracy" in TrackAudit.model_fields["pck_010"].description
+
+
+# --- nothing looks measured when it is not ------------------------------------------------------
+
+
+def _texts_of(fig) -> list[str]:
+    return [t.get_text() for ax in fig.axes for t in ax.texts]
+
+
+def test_plots_say_not_measured_and_tell_r_0_from_no_correlation():
+    clips = [_clip("c1", "s1", angles={"left_knee": 0.0, "right_knee": None}, groups={"knees": 0.0, "elbows": None})]
+    report = build_run_report(CONFIG, clips, 0, PRIVACY)
+    (_, agreement), (_, angles) = kinematic_figures(report)
+    assert _texts_of(angles).count(NOT_MEASURED) == 1 and _texts_of(agreement).count(NOT_MEASURED) == 1
+    # r = 0 is drawn (a dot on the zero line), no correlation is not.
+    dots = np.concatenate([c.get_offsets() for c in angles.axes[0].collections])
+    assert len(dots) == 1 and dots[0][1] == 0.0
+    empty = build_run_report(CONFIG, [_clip("c1", "s1", angles={}, groups={})], 0, PRIVACY)
+    assert all(_texts_of(fig) == [NOT_MEASURED] for _, fig in kinematic_figures(empty))
+    action = _action({"c1": 70.0}, missing=Scenario.SAME_ACTION_OTHER_CHILD)
+    (_, scenarios), _ = action_figures(_full(action, _reid()))
+    assert _texts_of(scenarios) == [NOT_MEASURED]
+    unmeasured = _reid().model_copy(update={"after": [LinkageResult(features="shape", probes=0, top1=None, chance=None)]})
+    ((_, linkage),) = reid_figures(_full(_action({"c1": 70.0}), unmeasured))
+    assert NOT_MEASURED in _texts_of(linkage)
+
+
+def test_a_limb_with_r_0_fails_the_default_gate_and_no_correlation_is_not_r_0():
+    assert GateConfig().min_angle_correlation == 0.3
+    assert load_pipeline(REPO / "pipelines" / "default.toml").audit.gates.min_angle_correlation == 0.3
+    audit = AuditConfig()
+    knee_at_zero = _clip("c1", "s1", angles={"left_knee": 0.0}).tracks[0]
+    (zero,) = [g for g in track_gates(knee_at_zero, audit) if g.name == ANGLE_GATE]
+    assert zero.value == 0.0 and not zero.passed
+    still = _clip("c1", "s1", angles={"left_knee": None}).tracks[0]
+    assert [g.name for g in track_gates(still, audit)] == [AGREEMENT_GATE]  # nothing measured: no r, no pass on r
+    html = render_html(build_run_report(CONFIG, [_clip("c1", "s1", angles={"left_knee": None})], 0, PRIVACY), {})
+    assert '<span class="nm">not measured</span>' in html
+
+
+def test_a_mitigation_that_raises_re_identification_is_flagged_and_fails():
+    # age band moved shape top-1 from 0.25 to 0.50, chance 0.33: within 0.25 of chance, yet worse.
+    reid = _reid(before=0.25, after=0.50, chance=1 / 3, motion=0.25)
+    report = _full(_action({"c1": 70.0}), reid)
+    gates = {g.name: g for g in report.subjects[0].gates}
+    assert gates["re-identification after mitigation: top-1 above chance (shape)"].passed  # the old gate alone passed it
+    assert not gates[f"{REID_RISE_GATE} (shape)"].passed and gates[f"{REID_RISE_GATE} (motion)"].passed
+    assert report.flags == ["the age_band mitigation raised re-identification from shape: top-1 0.25 -> 0.50, chance 0.33"]
+    assert not report.passed and released_subjects(report) == set()
+    assert "Flagged: the age_band mitigation raised" in render_html(report, {})
+    lowered = _full(_action({"c1": 70.0}), _reid(before=0.5, after=0.25, chance=1 / 3))
+    assert lowered.flags == [] and lowered.passed
+
+
+# --- the page in headless Chromium ------------------------------------------------------------------
+
+
+# Headless Chromium's window is at least 500 px wide, so the phone is an iframe of 390 CSS px
+# (an iPhone 12-15) in a wrapper page that reads the frame's layout (same origin under
+# --allow-file-access-from-files) onto its own <body>.
+_PHONE = """<!DOCTYPE html><html><body style="margin:0">
+<iframe id="page" src="PAGE" style="width:390px;height:2400px;border:0"></iframe>
+<script>
+document.getElementById("page").addEventListener("load", function () {
+  var doc = this.contentDocument;
+  setTimeout(function () {
+    var right = 0, tables = doc.querySelectorAll("table");
+    for (var i = 0; i < tables.length; i++) { right = Math.max(right, Math.ceil(tables[i].getBoundingClientRect().right)); }
+    var out = document.body;
+    out.setAttribute("data-images-expected", doc.body.getAttribute("data-images-expected"));
+    out.setAttribute("data-images-loaded", doc.body.getAttribute("data-images-loaded"));
+    out.setAttribute("data-viewport-width", String(doc.documentElement.clientWidth));
+    out.setAttribute("data-scroll-width", String(doc.documentElement.scrollWidth));
+    out.setAttribute("data-tables-right", String(right));
+  }, 200);
+});
+</script></body></html>
+"""
+
+
+def _browse(page: Path, tmp_path: Path, width: int | None) -> tuple[dict[str, int], np.ndarray]:
+    """(numbers on the page's <body> after load, screenshot pixels) of ``page`` on a desktop
+    window 1200 px wide (``width`` None) or a phone ``width`` CSS px wide."""
+    browser = chromium()
+    if width is not None:
+        wrapper = page.with_name(f"phone-{width}.html")
+        wrapper.write_text(_PHONE.replace("PAGE", page.name).replace("390px", f"{width}px"), encoding="utf-8")
+        page = wrapper
+    flags = [
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+        "--disable-sync", "--no-first-run", "--hide-scrollbars", "--allow-file-access-from-files",
+        f"--user-data-dir={tmp_path / f'profile-{width}'}", "--virtual-time-budget=5000",
+        f"--window-size={1200 if width is None else 500},2400",
+    ]
+    dom = subprocess.run([browser, *flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    body = re.search(r"<body([^>]*)>", dom.stdout).group(1)
+    numbers = {k: int(v) for k, v in re.findall(r'data-([a-z-]+)="(\d+)"', body)}
+    shot = tmp_path / f"{page.stem}.png"
+    run = subprocess.run([browser, *flags, f"--screenshot={shot}", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and shot.is_file(), run.stderr[-2000:]
+    return numbers, np.asarray(Image.open(shot).convert("RGB"))
+
+
+def _filled_rows(pixels: np.ndarray, rgb: tuple[int, int, int]) -> np.ndarray:
+    """Rows where ``rgb`` covers a third of the width."""
+    fill = np.all(np.abs(pixels.astype(int) - rgb) <= 3, axis=-1)
+    return np.nonzero(fill.mean(axis=1) > 0.33)[0]
+
+
+def _banner_rows(pixels: np.ndarray) -> np.ndarray:
+    return _filled_rows(pixels, (255, 243, 205))  # the dry-run banner's fill, #fff3cd
+
+
+def _crowded_report():
+    """Six subjects with real-length pseudonyms (s + 16 hex digits), failed gates, a refusal, a
+    raised re-identification, and a stand-in describer."""
+    subjects = tuple(f"s{n:016x}" for n in (0x3F2A9C, 0x7D11E0, 0xA04B5F, 0x19C7D2, 0xE5B318, 0x6A0F44))
+    action = _action({f"c{s[1:]}": 70.0 for s in subjects}, stand_ins=["fake-motion/frame-differences-v1"])
+    return _full(action, _reid(before=0.25, after=0.5, chance=1 / 3), subjects, pck={subjects[1]: 0.5}, admitted=set(subjects) - {subjects[2]})
+
+
+def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path):
+    frame = np.full((90, 160, 3), 235, dtype=np.uint8)
+    frame[20:70, 60:100] = (200, 120, 90)
+    page = tmp_path / "audit.html"
+    report = _crowded_report()
+    page.write_text(render_html(report, {report.clips[0].clip_id: [frame, frame]}), encoding="utf-8")
+
+    for width in (390, 360):
+        phone, pixels = _browse(page, tmp_path, width)
+        assert phone["images-loaded"] == phone["images-expected"] >= 5
+        assert phone["viewport-width"] == width
+        assert phone["scroll-width"] <= width and phone["tables-right"] <= width  # nothing runs off a phone's screen
+        rows = _banner_rows(pixels[:, :width])
+        assert len(rows) > 20 and rows.min() < 60  # the banner opens the page
+
+    desktop, pixels = _browse(page, tmp_path, None)
+    assert desktop["images-loaded"] == desktop["images-expected"]
+    banner = _banner_rows(pixels)
+    assert banner.min() < 60
+    flag = _filled_rows(pixels, (253, 231, 234))  # the raised re-identification, flagged (#fde7ea)
+    assert len(flag) > 10 and banner[banner < 200].max() < flag.min() < 400  # below the top banner
+    assert len(np.unique(pixels.reshape(-1, 3)[::7], axis=0)) > 200  # plots, not a blank page
