@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from anonymizer.core.records import NUM_KEYPOINTS, Camera
+from anonymizer.core.sealing import sealed
 
 logger = logging.getLogger(__name__)
 
@@ -169,10 +170,9 @@ def harvest(path: Path, subjects: int, seed: int, progress: Callable[[int, int],
         with np.load(path, allow_pickle=False) as data:
             return DetectionPairs(**{k: data[k] for k in data.files})
     pairs = harvest_pairs(subjects, seed=seed, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **pairs.arrays())
-    tmp.replace(path)
+    # An open file, not the staging name: np.savez would add ".npz" to a name without it.
+    with sealed(path) as staging, open(staging, "wb") as out:
+        np.savez(out, **pairs.arrays())
     logger.info("wrote %s: %d frames, the detector found %d", path, len(pairs.found), int(pairs.found.sum()))
     return pairs
 

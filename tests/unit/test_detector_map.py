@@ -213,3 +213,34 @@ def test_training_windows_take_real_residuals(body):
     expected = MAPPED_SHARE * RESIDUAL_SHARE
     # Drawn noise hides feet in 20 % of the windows too (detectors without foot points).
     assert expected - 0.1 < float(toes_missing) < expected + 0.2 + 0.1, float(toes_missing)
+
+
+def test_harvested_pairs_are_written_whole_and_read_back(tmp_path, monkeypatch):
+    """The pairs file is sealed (no staging left, no half file if the write fails) and a second
+    call reads it instead of harvesting again."""
+    from anonymizer.demo import detections
+
+    rng = np.random.default_rng(3)
+    detected = rng.normal(size=(5, 23, 3))
+    detected[2] = np.nan
+    pairs = detections.DetectionPairs(true2d=rng.normal(size=(5, 23, 2)), detected=detected, age_years=rng.uniform(0, 80, 5), posture=np.arange(5))
+    calls = []
+    monkeypatch.setattr(detections, "harvest_pairs", lambda subjects, seed, progress=None: calls.append(subjects) or pairs)
+    path = tmp_path / "pairs.npz"
+    first = detections.harvest(path, 5, seed=0)
+    again = detections.harvest(path, 5, seed=0)
+    assert calls == [5]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.npz"]
+    for got in (first, again):
+        for key, value in pairs.arrays().items():
+            np.testing.assert_array_equal(getattr(got, key), value)
+
+    def broken(out, **arrays):
+        out.write(b"PK-partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(detections.np, "savez", broken)
+    other = tmp_path / "other.npz"
+    with pytest.raises(OSError, match="disk full"):
+        detections.harvest(other, 5, seed=0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.npz"]
