@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from anonymizer.core.records import NUM_KEYPOINTS
+from anonymizer.core.sealing import sealed, write_text_sealed
 
 MAP_FORMAT_VERSION = 1
 MAP_NAME = "detector-map-mediapipe.json"
@@ -90,9 +91,7 @@ class DetectorMap:
 
     def save(self, path: Path) -> None:
         body = {"format_version": MAP_FORMAT_VERSION, "meta": self.meta, "weights": np.round(self.weights, 6).tolist()}
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        write_text_sealed(path, json.dumps(body, indent=1, sort_keys=True) + "\n")
 
     @classmethod
     def load(cls, path: Path) -> "DetectorMap":
@@ -239,9 +238,9 @@ class DetectorResiduals:
         return cls(offsets=offsets.numpy().astype(np.float32), confidence=detected[found][..., 2].astype(np.float32), posture=posture[found].astype(np.int16))
 
     def save(self, path: Path) -> None:
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, offsets=self.offsets, confidence=self.confidence, posture=self.posture)
-        tmp.replace(path)
+        # An open file, not the staging name: np.savez would add ".npz" to a name without it.
+        with sealed(path) as staging, open(staging, "wb") as out:
+            np.savez(out, offsets=self.offsets, confidence=self.confidence, posture=self.posture)
 
     @classmethod
     def load(cls, path: Path) -> "DetectorResiduals":

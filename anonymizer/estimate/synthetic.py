@@ -346,9 +346,9 @@ def generate(
     camera is fixed, as in consecutive frames of a track.
     """
     if body is None:
-        from anonymizer.body.anny_model import AnnyBody
+        from anonymizer.body.registry import load_body_model
 
-        body = AnnyBody()
+        body = load_body_model("anny")
     rng = np.random.default_rng(seed)
     names = list(POSTURES)
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("keypoints3d", "focal", "phenotype", "height_m", "age_years", "global_orient", "body_pose", "posture")}

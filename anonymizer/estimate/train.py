@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from anonymizer.core.sealing import sealed, write_text_sealed
 from anonymizer.estimate.augment import corrupt
 from anonymizer.estimate.detector_map import DetectorMap, DetectorResiduals, load_shipped_map, load_shipped_residuals
 from anonymizer.estimate.features import normalise
@@ -247,10 +248,9 @@ def _generated(config: TrainConfig, cache: Path | None, split: str, make: Callab
         with np.load(path, allow_pickle=False) as data:
             return SyntheticSet(**{k: data[k] for k in data.files})
     result = make()
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **result.arrays())
-    tmp.replace(path)
+    # An open file, not the staging name: np.savez would add ".npz" to a name without it.
+    with sealed(path, unique=True) as staging, open(staging, "wb") as out:
+        np.savez(out, **result.arrays())
     return result
 
 
@@ -316,14 +316,12 @@ def save(net: EstimatorNet, meta: dict, folder: Path, name: str = WEIGHTS_NAME) 
     """Write ``<name>.safetensors`` and the sidecar ``<name>.json`` (with the weights' SHA-256)."""
     from safetensors.torch import save_file
 
-    folder.mkdir(parents=True, exist_ok=True)
     weights = folder / f"{name}.safetensors"
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file({k: v.detach().float().contiguous() for k, v in sorted(net.state_dict().items())}, str(tmp))
-    tmp.replace(weights)
+    with sealed(weights) as staging:
+        save_file({k: v.detach().float().contiguous() for k, v in sorted(net.state_dict().items())}, str(staging))
     sidecar = dict(meta, weights_sha256=hashlib.sha256(weights.read_bytes()).hexdigest())
     sidecar.pop("train_seconds", None)  # wall-clock time would make two identical runs differ
-    (folder / f"{name}.json").write_text(json.dumps(sidecar, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    write_text_sealed(folder / f"{name}.json", json.dumps(sidecar, indent=2, sort_keys=True) + "\n")
     return weights
 
 
