@@ -25,7 +25,7 @@ import torch
 
 from anonymizer.core.artifacts import StageStore
 from anonymizer.core.errors import InputError
-from anonymizer.core.records import FitFrame, FitTrack, TrackedFrame, read_jsonl
+from anonymizer.core.records import FitFrame
 from anonymizer.estimate.model import WINDOW, KeypointEstimator
 from anonymizer.estimate.train import TrainConfig, Windows, calibration, fit_network, predict, save, shape_targets
 
@@ -62,31 +62,31 @@ class ArchiveWindows:
 def collect(work_dir: Path, *, include_keypoints_only: bool = False) -> dict[str, ArchiveWindows]:
     """Per clip id, the training windows of a run's sealed anny fits."""
     from anonymizer.body.anny_model import PHENOTYPE_LABELS
-    from anonymizer.fit.stage import FRAMES_FILE, TRACKS_JSON
-    from anonymizer.track.stage import TRACKS_FILE
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.track.stage import TrackOutput
 
     store = StageStore(work_dir)
     out: dict[str, ArchiveWindows] = {}
-    fit_root = work_dir / "fit"
+    fit_root = work_dir / FitOutput.stage
     for folder in sorted(p for p in fit_root.iterdir() if p.is_dir() and not p.name.endswith(".incomplete")) if fit_root.is_dir() else []:
-        manifest = store.load("fit", folder.name)
+        manifest = store.load(FitOutput.stage, folder.name)
         if manifest is None:
             continue
-        track_dir = next((store.path("track", k) for k in manifest.inputs if store.load("track", k) is not None), None)
-        if track_dir is None:
+        track_key = next((k for k in manifest.inputs if store.load(TrackOutput.stage, k) is not None), None)
+        if track_key is None:
             logger.warning("fit %s: its track output is gone; left out", folder.name)
             continue
-        tracks = [FitTrack.model_validate(t) for t in json.loads((folder / TRACKS_JSON).read_text(encoding="utf-8"))["tracks"]]
-        tracks = {t.track_id: t for t in tracks if t.body_model == "anny" and (include_keypoints_only or set(t.scale_cues) - {"keypoints"})}
+        fit = FitOutput.open(folder)
+        tracks = {t.track_id: t for t in fit.tracks() if t.body_model == "anny" and (include_keypoints_only or set(t.scale_cues) - {"keypoints"})}
         if not tracks:
             continue
         observed: dict[int, dict[int, np.ndarray]] = {}
-        for frame in read_jsonl(track_dir / TRACKS_FILE, TrackedFrame):
+        for frame in TrackOutput.open(store.path(TrackOutput.stage, track_key)).frames():
             for person in frame.persons:
                 if person.track_id in tracks:
                     observed.setdefault(person.track_id, {})[frame.frame] = np.asarray(person.person.keypoints)
         fitted: dict[int, dict[int, FitFrame]] = {}
-        for record in read_jsonl(folder / FRAMES_FILE, FitFrame):
+        for record in fit.frames():
             if record.track_id in tracks and record.observed:
                 fitted.setdefault(record.track_id, {})[record.frame] = record
         clip = out.setdefault(manifest.unit, ArchiveWindows())

@@ -15,7 +15,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anonymizer.body.interface import BodyModel
 from anonymizer.core.artifacts import write_json_atomic
@@ -36,7 +36,7 @@ TRACKS_JSON = "tracks.json"
 FRAMES_FILE = "frames.jsonl"
 CAMERA_FILE = "camera.json"
 FLOOR_FILE = "floor.json"  # the calibrated floor in the camera frame; the package states a world frame from it
-ROLES_FILE = "roles.json"  # read by the release gate (anonymizer.package.gate.ROLES_FILE)
+ROLES_FILE = "roles.json"  # read by the release gate through FitOutput.roles
 # A roster adult without an age: anny's proportions stop changing at about 18 and the WHO height
 # reference at 19, so any adult age between serves; the SD lets the keypoints choose within.
 ADULT_PRIOR_YEARS = 35.0
@@ -58,6 +58,27 @@ class FitOutput(StageOutput):
 
     def frames(self) -> Iterator[FitFrame]:
         return read_jsonl(self.folder / FRAMES_FILE, FitFrame)
+
+    def roles(self) -> dict[int, TrackRole]:
+        """Track id -> role; empty when the output has no ``roles.json`` (every track then counts
+        as unassigned, unconfirmed and without consent: the release gate fails closed).
+
+        Raises :class:`StageError` when the file exists but is malformed or lists a track twice.
+        """
+        path = self.folder / ROLES_FILE
+        if not path.is_file():
+            logger.warning("no %s in the fit output: every track counts as unassigned", ROLES_FILE)
+            return {}
+        try:
+            roles = [TrackRole.model_validate(r) for r in json.loads(path.read_text(encoding="utf-8"))["roles"]]
+        except (OSError, ValueError, KeyError, TypeError, ValidationError) as exc:
+            raise StageError(self.stage, ROLES_FILE, f"unreadable roles file ({exc})") from exc
+        by_track: dict[int, TrackRole] = {}
+        for role in roles:
+            if role.track_id in by_track:
+                raise StageError(self.stage, ROLES_FILE, f"track {role.track_id} listed twice")
+            by_track[role.track_id] = role
+        return by_track
 
     @staticmethod
     def write_camera(folder: Path, camera: Camera) -> None:

@@ -20,15 +20,14 @@ written ``override_reason``; every waiver used is recorded per subject and ends 
 manifest. The ``role`` waiver admits unconfirmed or unassigned roles, never a confirmed adult or
 other: a steward's decision is not overridden.
 
-Roles file: ``roles.json`` in the fit stage's output folder, ``{"roles": [TrackRole, ...]}``
-(one entry per fitted track, see :class:`~anonymizer.core.records.TrackRole`). Absent, every
-track is unassigned and unconfirmed, without consent.
+Roles: one :class:`~anonymizer.core.records.TrackRole` per fitted track, read from the fit
+stage's output by :meth:`~anonymizer.fit.stage.FitOutput.roles`. Without them, every track is
+unassigned and unconfirmed, without consent.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -38,9 +37,6 @@ from anonymizer.core.errors import StageError
 from anonymizer.core.records import FitTrack, Role, RoleBasis, TrackRole
 from anonymizer.package.config import GateCheck
 
-logger = logging.getLogger(__name__)
-
-ROLES_FILE = "roles.json"
 GATE_FILE = "gate.json"  # in each package output: the decision on every fitted track of its clip
 
 
@@ -67,28 +63,6 @@ def unassigned(track: FitTrack) -> TrackRole:
         confirmed=False,
         consented=False,
     )
-
-
-def load_roles(fit_dir: Path) -> dict[int, TrackRole]:
-    """Track id -> role from ``<fit_dir>/roles.json``; empty when the file is absent.
-
-    Raises :class:`StageError` when the file exists but is malformed or lists a track twice.
-    """
-    path = Path(fit_dir) / ROLES_FILE
-    if not path.is_file():
-        logger.warning("no %s in the fit output: every track counts as unassigned", ROLES_FILE)
-        return {}
-    try:
-        payload = json.loads(path.read_text(encoding="utf-8"))
-        roles = [TrackRole.model_validate(r) for r in payload["roles"]]
-    except (OSError, ValueError, KeyError, TypeError, ValidationError) as exc:
-        raise StageError("package", ROLES_FILE, f"unreadable roles file ({exc})") from exc
-    by_track: dict[int, TrackRole] = {}
-    for role in roles:
-        if role.track_id in by_track:
-            raise StageError("package", ROLES_FILE, f"track {role.track_id} listed twice")
-        by_track[role.track_id] = role
-    return by_track
 
 
 def decide(

@@ -8,7 +8,7 @@ Output folder (work area, never published as such)::
     sessions/<subject>/<clip>.json            SessionDocument
     clips/<clip>/mesh.mp4                     when include_mesh_video: the released tracks alone
 
-The stage reads ``roles.json`` from the fit output and the audit from the audit output (see
+The stage reads the roles from the fit output and the audit from the audit output (see
 :mod:`anonymizer.package.gate`). Shape, height, age and ``joints3d`` are the released ones of the
 run's ``shapes`` input (:mod:`anonymizer.shapes`), never the fitted ones when a
 mitigation generalised them; skeleton formats are rigged from the released phenotype too. Each
@@ -38,7 +38,7 @@ from anonymizer.fit.stage import FitOutput
 from anonymizer.ingest.stage import IngestOutput
 from anonymizer.package.bvh import SessionBvhWriter
 from anonymizer.package.config import PackageConfig
-from anonymizer.package.gate import GATE_FILE, GateDecision, decide, load_roles
+from anonymizer.package.gate import GATE_FILE, GateDecision, decide
 from anonymizer.package.gltf import SessionGltfWriter
 from anonymizer.package.mcap_shard import SessionMcapWriter
 from anonymizer.package.npz import SessionNpzWriter
@@ -232,7 +232,7 @@ def run(spec, folder: Path, progress) -> dict:
     fit_dir = fit.folder
     camera, tracks = fit.camera(), fit.tracks()
     floor = load_floor(fit_dir)  # None: no calibrated camera, no world frame
-    roles = load_roles(fit_dir)
+    roles = fit.roles()
     audit = _load_audit(spec)
     decisions: list[GateDecision] = [
         decide(track, roles.get(track.track_id), audit, set(config.gate_overrides)) for track in tracks

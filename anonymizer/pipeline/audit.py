@@ -32,7 +32,7 @@ from anonymizer.audit.records import ReleasedShape, RunReport
 from anonymizer.audit.reid import TrackFeatures
 from anonymizer.audit.report import build_full_report, released_subjects
 from anonymizer.audit.review import Label, measure_reidentification, reliable_adapters
-from anonymizer.audit.stage import load_audit, source_frames
+from anonymizer.audit.stage import AuditOutput, source_frames
 from anonymizer.core.errors import PrivacyError, StageError
 from anonymizer.core.sealing import write_text_sealed
 from anonymizer.package.assemble import assemble_release
@@ -85,13 +85,12 @@ def run_audit(
             from source pixels (default ``<private_dir>/audit-cache``, never in the output tree).
     """
     from anonymizer.core.artifacts import StageStore, write_json_atomic
-    from anonymizer.core.records import Camera, TrackedFrame, read_jsonl
-    from anonymizer.fit.stage import CAMERA_FILE, load_fit
-    from anonymizer.ingest.stage import load_clip
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.ingest.stage import IngestOutput
     from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR, run_pipeline
-    from anonymizer.render.stage import VIDEO_FILE
+    from anonymizer.render.stage import RenderOutput
     from anonymizer.render.video import read_video_frames
-    from anonymizer.track.stage import TRACKS_FILE
+    from anonymizer.track.stage import TrackOutput
 
     out_dir = Path(out_dir)
     sources = list(dict.fromkeys(Path(l.source) for l in labels))
@@ -105,7 +104,7 @@ def run_audit(
     audits = {}
     for clip_id, keys in run.keys.items():
         if "audit" in keys and store.load("audit", keys["audit"]) is not None:
-            audits[clip_id] = load_audit(store.path("audit", keys["audit"]))
+            audits[clip_id] = AuditOutput.open(store.path("audit", keys["audit"])).audit()
     action_clips: list[ActionClip] = []
     features: list[TrackFeatures] = []
     entries = []
@@ -120,7 +119,8 @@ def run_audit(
             extra_missing.append(f"labelled clip {n} did not finish the pipeline")  # the steward's terminal names it
             continue
         keys = run.keys[clip_id]
-        _, tracks, frames = load_fit(store.path("fit", keys["fit"]))
+        fit = FitOutput.open(store.path("fit", keys["fit"]))
+        tracks = fit.tracks()
         if not tracks:
             extra_missing.append(f"clip {clip_id}: no fitted track")
             continue
@@ -131,16 +131,16 @@ def run_audit(
                 continue
         else:
             track = max(tracks, key=lambda t: (t.n_frames, -t.track_id))
-        records = [r for r in frames if r.track_id == track.track_id]
-        camera = Camera.model_validate_json((store.path("fit", keys["fit"]) / CAMERA_FILE).read_text(encoding="utf-8"))
+        records = [r for r in fit.frames() if r.track_id == track.track_id]
+        camera = fit.camera()
         originals = {
             f.frame: p.person
-            for f in read_jsonl(store.path("track", keys["track"]) / TRACKS_FILE, TrackedFrame)
+            for f in TrackOutput.open(store.path("track", keys["track"])).frames()
             for p in f.persons
             if p.track_id == track.track_id
         }
-        clip = load_clip(store.path("ingest", keys["ingest"]))
-        video = store.path("render", keys["render"]) / VIDEO_FILE
+        clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
+        video = RenderOutput.open(store.path("render", keys["render"])).video
         indices = sample_indices(clip.n_frames, action_config.frames_per_clip)
         action_clips.append(
             ActionClip(

@@ -8,7 +8,6 @@ that kept each out; the source path lives in memory only (the outputs hold the c
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,7 +129,7 @@ def _summary(store: StageStore, stage: str, key: str | None) -> dict | None:
 
 def input_outcomes(result) -> list[InputOutcome]:
     """Per input that reached the track stage (``result``: a RunResult), in input order."""
-    from anonymizer.package.gate import GATE_FILE
+    from anonymizer.package.stage import PackageOutput
     from anonymizer.pipeline.runner import WORK_DIR
 
     store = StageStore(Path(result.out_dir) / WORK_DIR)
@@ -148,13 +147,15 @@ def input_outcomes(result) -> list[InputOutcome]:
         package_key = keys.get("package")
         if package_key and store.load("package", package_key) is not None:
             outcome.packaged = True
-            gate_file = store.path("package", package_key) / GATE_FILE
             try:
-                decisions = json.loads(gate_file.read_text(encoding="utf-8"))["decisions"]
-            except (OSError, ValueError, KeyError):
+                decisions = [
+                    {"released": d.released, "reasons": d.reasons}
+                    for d in PackageOutput.open(store.path("package", package_key)).decisions()
+                ]
+            except (OSError, ValueError, KeyError):  # pydantic's ValidationError is a ValueError
                 decisions = []
             # What the release holds is the report's release section (the package gate plus every
-            # gate of the report); gate.json alone would count a subject the report kept out.
+            # gate of the report); the package gate alone would count a subject the report kept out.
             report = getattr(result, "report", None)
             if report is not None:
                 decisions = [

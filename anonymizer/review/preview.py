@@ -165,9 +165,8 @@ def write_preview(
 
     from anonymizer.audit.stage import source_frames
     from anonymizer.fit.body import build_body
-    from anonymizer.fit.stage import load_fit
-    from anonymizer.ingest.stage import load_clip
-    from anonymizer.package.gate import load_roles
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.ingest.stage import IngestOutput
     from anonymizer.render.offscreen import MeshRenderer
     from anonymizer.render.stage import posed_vertices
     from anonymizer.render.video import H264Writer
@@ -181,10 +180,9 @@ def write_preview(
     if existing is not None and existing.fit_key == keys["fit"] and same_files:
         if (final / OVERLAY_FILE).is_file() and (final / SHEET_FILE).is_file():
             return final
-    clip = load_clip(store.path("ingest", keys["ingest"]))
-    fit_dir = store.path("fit", keys["fit"])
-    camera, tracks, records = load_fit(fit_dir)
-    roles = load_roles(fit_dir)
+    clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
+    fit = FitOutput.open(store.path("fit", keys["fit"]))
+    camera, tracks, records, roles = fit.camera(), fit.tracks(), fit.frames(), fit.roles()
     palette = config.render.palette
     fitted = {t.track_id: t for t in tracks}
     colours = {t.track_id: tuple(int(round(255 * c)) for c in palette[i % len(palette)]) for i, t in enumerate(sorted(tracks, key=lambda t: t.track_id))}

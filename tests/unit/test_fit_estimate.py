@@ -166,13 +166,13 @@ def test_an_adult_prior_moves_the_fit_to_adult_size(body):
 
 def _write_archive(work, body, scale_cues):
     """Sealed track and fit outputs of four clips of two synthetic subjects each, written with
-    the stage store and the record types the stages use."""
-    import json
-
+    the stage store and each stage's own writers."""
     from anonymizer.core.artifacts import StageStore
     from anonymizer.core.records import FitFrame, FitTrack, Person2D, TrackedFrame, TrackedPerson
     from anonymizer.estimate.augment import corrupt
     from anonymizer.estimate.synthetic import generate
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.track.stage import TrackOutput
 
     data = generate(8, windows_per_subject=1, frames=8, seed=21, body=body)
     points, _ = corrupt(torch.as_tensor(data.keypoints3d), torch.as_tensor(data.focal), torch.Generator().manual_seed(0), strength=0.5)
@@ -182,13 +182,13 @@ def _write_archive(work, body, scale_cues):
         track_key, fit_key = f"track{clip:04d}", f"fit{clip:04d}"
         people = (2 * clip, 2 * clip + 1)
         with store.writing("track", track_key, code_version="t", unit=f"clip{clip}", inputs=[], config={}) as writer:
-            with open(writer.folder / "tracks.jsonl", "w") as handle:
-                for f in range(8):
-                    persons = [
-                        TrackedPerson(track_id=t, person=Person2D(box=(0.0, 0.0, 10.0, 10.0), score=0.9, keypoints=[tuple(map(float, p)) for p in points[i, f].tolist()]))
-                        for t, i in enumerate(people)
-                    ]
-                    handle.write(TrackedFrame(frame=f, persons=persons).model_dump_json() + "\n")
+            TrackOutput.write_frames(writer.folder, [
+                TrackedFrame(frame=f, persons=[
+                    TrackedPerson(track_id=t, person=Person2D(box=(0.0, 0.0, 10.0, 10.0), score=0.9, keypoints=[tuple(map(float, p)) for p in points[i, f].tolist()]))
+                    for t, i in enumerate(people)
+                ])
+                for f in range(8)
+            ])  # fmt: skip
         with store.writing("fit", fit_key, code_version="f", unit=f"clip{clip}", inputs=[track_key], config={}) as writer:
             tracks = [
                 FitTrack(
@@ -198,15 +198,15 @@ def _write_archive(work, body, scale_cues):
                 )
                 for t, i in enumerate(people)
             ]  # fmt: skip
-            (writer.folder / "tracks.json").write_text(json.dumps({"tracks": [t.model_dump(mode="json") for t in tracks]}))
-            with open(writer.folder / "frames.jsonl", "w") as handle:
-                for f in range(8):
-                    for t, i in enumerate(people):
-                        record = FitFrame(
-                            track_id=t, frame=f, global_orient=tuple(map(float, data.global_orient[i, f])), transl=(0.0, 0.0, 3.0),
-                            body_pose=data.body_pose[i, f].reshape(-1).tolist(), joints3d=[(0.0, 0.0, 3.0)] * 23, reprojection_error_px=3.0, observed=True,
-                        )  # fmt: skip
-                        handle.write(record.model_dump_json() + "\n")
+            FitOutput.write_tracks(writer.folder, tracks)
+            FitOutput.write_frames(writer.folder, [
+                FitFrame(
+                    track_id=t, frame=f, global_orient=tuple(map(float, data.global_orient[i, f])), transl=(0.0, 0.0, 3.0),
+                    body_pose=data.body_pose[i, f].reshape(-1).tolist(), joints3d=[(0.0, 0.0, 3.0)] * 23, reprojection_error_px=3.0, observed=True,
+                )
+                for f in range(8)
+                for t, i in enumerate(people)
+            ])  # fmt: skip
 
 
 def test_fine_tuning_on_a_runs_fits_reports_before_and_after(tmp_path, body):

@@ -31,7 +31,8 @@ from anonymizer.audit.config import AuditConfig
 from anonymizer.package import stage as package_stage
 from anonymizer.package.assemble import assemble_release
 from anonymizer.package.config import GateCheck, PackageConfig
-from anonymizer.package.gate import ROLES_FILE, decide, load_roles, package_decisions, release_disagreement
+from anonymizer.fit.stage import ROLES_FILE, FitOutput
+from anonymizer.package.gate import decide, package_decisions, release_disagreement
 from anonymizer.package.release import verify_release
 from anonymizer.package.signing import release_signing_key
 from anonymizer.demo.sessions import synthetic_batches, synthetic_session
@@ -136,17 +137,18 @@ def test_overrides_need_a_written_reason():
     assert PackageConfig(gate_overrides=(GateCheck.ROLE,), override_reason="synthetic demo child").gate_overrides == (GateCheck.ROLE,)
 
 
-def test_roles_file(tmp_path):
-    assert load_roles(tmp_path) == {}
+def test_roles_of_the_fit_output(tmp_path):
+    fit = FitOutput.open(tmp_path)
+    assert fit.roles() == {}  # no roles: every track unassigned, and the gate fails closed
     track = _track(CHILD)
-    (tmp_path / ROLES_FILE).write_text(json.dumps({"roles": [_role(track).model_dump(mode="json")]}))
-    assert load_roles(tmp_path) == {CHILD: _role(track)}
-    (tmp_path / ROLES_FILE).write_text(json.dumps({"roles": [_role(track).model_dump(mode="json")] * 2}))
+    FitOutput.write_roles(tmp_path, [_role(track)])
+    assert fit.roles() == {CHILD: _role(track)}
+    FitOutput.write_roles(tmp_path, [_role(track)] * 2)
     with pytest.raises(StageError, match="twice"):
-        load_roles(tmp_path)
-    (tmp_path / ROLES_FILE).write_text("[not json")
+        fit.roles()
+    (tmp_path / ROLES_FILE).write_text("[not json")  # a damaged file: only the fit's own name can reach it
     with pytest.raises(StageError, match="unreadable"):
-        load_roles(tmp_path)
+        fit.roles()
 
 
 # --- the package stage under the gate -------------------------------------------------------
@@ -166,7 +168,6 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
     """Fit, track, ingest and audit outputs of one clip with a child (track 1) and an adult (2),
     written by each stage's own writers."""
     from anonymizer.audit.stage import AuditOutput
-    from anonymizer.fit.stage import FitOutput
     from anonymizer.ingest.stage import IngestOutput
     from anonymizer.track.stage import TrackOutput
 
@@ -231,8 +232,8 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     folder, summary = _run_stage(tmp_path, PackageConfig(include_mesh_video=False), roles, _audit(child, adult), monkeypatch)
     assert summary == {"subjects": [child.subject_id], "refused": 1, "waived": {}}
     assert sorted(p.name for p in (folder / "subjects").iterdir()) == [child.subject_id]
-    decisions = json.loads((folder / "gate.json").read_text())["decisions"]
-    assert [(d["subject_id"], d["released"]) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
+    decisions = package_stage.PackageOutput.open(folder).decisions()
+    assert [(d.subject_id, d.released) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
     formats = sorted(p.suffix for p in (folder / "subjects" / child.subject_id).iterdir())
     assert formats == [".bvh", ".glb", ".mcap", ".npz", ".usdz"]
 
@@ -339,6 +340,10 @@ def test_the_steward_is_told_whom_the_report_releases(tmp_path, monkeypatch):
         (line,) = outcomes.input_outcomes(result)
         assert (line.released, line.refused) == (released, 2 - released)
         assert any("action preservation" in r for r in line.reasons) == (released == 0)
+    # Without a report, the line counts the package gate's own decisions, read through its output.
+    result = SimpleNamespace(out_dir=tmp_path, clips={clip: "child.mp4"}, keys={clip: {"track": "t", "fit": "f", "package": "pkg"}})
+    (line,) = outcomes.input_outcomes(result)
+    assert (line.released, line.refused, line.reasons) == (1, 1, {"role adult, confirmed": 1})
 
 
 def test_the_next_step_follows_the_reason_each_subject_was_kept_out(tmp_path, monkeypatch):
