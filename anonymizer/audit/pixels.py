@@ -58,15 +58,55 @@ def srgb8_to_linear(rgb8: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
+# The same conversion tabled for the 256 8-bit levels: a lookup gives exactly the values above.
+_SRGB8_TO_LINEAR = srgb8_to_linear(np.arange(256, dtype=np.uint8))
+
+
 def _luma(rgb8: np.ndarray) -> np.ndarray:
     """(H, W) BT.709 luma in 8-bit levels."""
     x = np.asarray(rgb8, dtype=np.float64)
     return 0.2126 * x[..., 0] + 0.7152 * x[..., 1] + 0.0722 * x[..., 2]
 
 
+# Difference of Gaussians (sigma 1 and 3 px); scipy's filters reach truncate x sigma pixels.
+_DETAIL_SIGMAS = (1.0, 3.0)
+_DETAIL_REACH_PX = int(4.0 * max(_DETAIL_SIGMAS) + 0.5)
+
+
 def _fine_detail(gray: np.ndarray) -> np.ndarray:
     """Difference of Gaussians (sigma 1 and 3 px): edges and texture, no smooth shading."""
-    return ndimage.gaussian_filter(gray, 1.0) - ndimage.gaussian_filter(gray, 3.0)
+    return ndimage.gaussian_filter(gray, _DETAIL_SIGMAS[0]) - ndimage.gaussian_filter(gray, _DETAIL_SIGMAS[1])
+
+
+def _window(mask: np.ndarray, margin: int) -> tuple[slice, slice] | None:
+    """Rows and columns of ``mask``'s bounding box grown by ``margin`` pixels (clipped), or None if empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    height, width = mask.shape
+    return (
+        slice(max(int(rows[0]) - margin, 0), min(int(rows[-1]) + margin + 1, height)),
+        slice(max(int(cols[0]) - margin, 0), min(int(cols[-1]) + margin + 1, width)),
+    )
+
+
+def _render_detail(render: np.ndarray, changed: np.ndarray, background_rgb8: np.ndarray) -> np.ndarray:
+    """:func:`_fine_detail` of a render's luma, filtered only where it is not that of the background.
+
+    ``changed``: (H, W) pixels that are not exactly the background colour. A pixel's filtered
+    value depends on the pixels within :data:`_DETAIL_REACH_PX`; outside the box of ``changed``
+    grown by twice that (so a reflected window border also sees background only) every one of them
+    is exactly the background, so the value there is the filtered constant, computed on a small
+    constant patch with the same arithmetic. The result equals filtering the whole frame.
+    """
+    background_luma = _luma(background_rgb8.astype(np.float64)[None, None])[0, 0]
+    patch = np.full((2 * _DETAIL_REACH_PX + 1,) * 2, background_luma)
+    out = np.full(changed.shape, _fine_detail(patch)[_DETAIL_REACH_PX, _DETAIL_REACH_PX])
+    window = _window(changed, 2 * _DETAIL_REACH_PX + 1)
+    if window is not None:
+        out[window] = _fine_detail(_luma(render[window]))
+    return out
 
 
 def _shading_residual(x: np.ndarray, palette: np.ndarray) -> np.ndarray:
@@ -93,12 +133,54 @@ def _blend_residual(x: np.ndarray, palette: np.ndarray, background: np.ndarray) 
     return best
 
 
+class ColourVerdicts:
+    """Whether each 8-bit colour is explained, remembered across the frames of one video.
+
+    A pixel's verdict depends on its colour alone (and on whether it lies in the edge band, where
+    a blend with the background also explains it), and a mesh video holds a few thousand distinct
+    colours, so each is tested once per video: :func:`_shading_residual` and
+    :func:`_blend_residual` run on the colours not seen before, one row per colour, and give each
+    the verdict they give any pixel of that colour. The tables are allocated at first use.
+    """
+
+    def __init__(self, palette: np.ndarray, background_linear: np.ndarray, tolerance: float):
+        self.palette = palette
+        self.background_linear = background_linear
+        self.tolerance = tolerance
+        self._tables: dict[str, np.ndarray] = {}  # "interior"/"band" -> (2**24,) int8: -1 untested, 0, 1
+
+    def unexplained(self, pixels: np.ndarray, band: bool) -> np.ndarray:
+        """(N,) bool for (N, 3) uint8 pixels."""
+        kind = "band" if band else "interior"
+        table = self._tables.get(kind)
+        if table is None:
+            table = self._tables[kind] = np.full(1 << 24, -1, dtype=np.int8)
+        keys = (pixels[:, 0].astype(np.int32) << 16) | (pixels[:, 1].astype(np.int32) << 8) | pixels[:, 2]
+        verdict = table[keys]
+        new = np.unique(keys[verdict < 0])
+        if new.size:
+            rgb = np.stack([(new >> 16) & 255, (new >> 8) & 255, new & 255], axis=1)
+            lin = _SRGB8_TO_LINEAR[rgb]
+            residual = (
+                _blend_residual(lin, self.palette, self.background_linear) if band else _shading_residual(lin, self.palette)
+            )
+            table[new] = residual > self.tolerance
+            verdict = table[keys]
+        return verdict.astype(bool)
+
+
+def _verdicts(background_rgb8: np.ndarray, palette_rgb, config: PixelLeakConfig) -> ColourVerdicts:
+    palette = srgb8_to_linear(np.round(np.asarray(palette_rgb, dtype=np.float64) * 255.0))
+    return ColourVerdicts(palette, srgb8_to_linear(np.asarray(background_rgb8).astype(np.float64)), config.shading_tolerance)
+
+
 def analyse_frame(
     render: np.ndarray,
     background_rgb8: Sequence[int],
     palette_rgb: Sequence[Sequence[float]],
     config: PixelLeakConfig,
     source: np.ndarray | None = None,
+    verdicts: ColourVerdicts | None = None,
 ) -> FrameLeak:
     """Test every pixel of one rendered frame.
 
@@ -108,28 +190,43 @@ def analyse_frame(
         palette_rgb: mesh colours, display RGB in [0, 1].
         config: tolerances.
         source: (H, W, 3) uint8 RGB source frame at the same index, or None.
+        verdicts: the colours already tested in this video (:class:`PixelLeakCheck` keeps one);
+            None tests this frame's colours afresh. Either way the figures are the same.
+
+    Every pixel is tested; the work on a pixel that is plain background (most of a mesh video) is
+    only the comparison that finds it so. The edge band, the colour tests and the render's fine
+    detail are computed in a window around the foreground, which gives the same figures as
+    computing them over the whole frame (each depends only on pixels a few pixels away, all
+    background outside that window).
     """
     render = np.asarray(render)
     bg8 = np.asarray(background_rgb8, dtype=np.int16)
-    diff = np.abs(render.astype(np.int16) - bg8).max(axis=-1)
+    # The largest channel difference; three slices rather than max(axis=-1), which numpy reduces
+    # slowly over an axis of length 3.
+    deviation = np.abs(render.astype(np.int16) - bg8)
+    diff = np.maximum(np.maximum(deviation[..., 0], deviation[..., 1]), deviation[..., 2])
     background = diff <= config.background_tolerance
     foreground = ~background
-    if config.edge_band_px > 0:
-        near_bg = ndimage.binary_dilation(background, iterations=config.edge_band_px)
-        # A silhouette's outline seen from inside, and the codec's ringing just outside it.
-        band = foreground & near_bg
-    else:
-        band = np.zeros_like(background)
-    interior = foreground & ~band
-
-    palette = srgb8_to_linear(np.round(np.asarray(palette_rgb, dtype=np.float64) * 255.0))
-    bg_lin = srgb8_to_linear(bg8.astype(np.float64))
-    lin = srgb8_to_linear(render)
     unexplained = np.zeros(background.shape, dtype=bool)
-    if interior.any():
-        unexplained[interior] = _shading_residual(lin[interior], palette) > config.shading_tolerance
-    if band.any():
-        unexplained[band] = _blend_residual(lin[band], palette, bg_lin) > config.shading_tolerance
+    # Dilation by ``edge_band_px`` reaches that many pixels; one more keeps the window's border
+    # (where scipy pads with "not background") away from every foreground pixel.
+    window = _window(foreground, config.edge_band_px + 1)
+    if window is not None:
+        fg = foreground[window]
+        if config.edge_band_px > 0:
+            near_bg = ndimage.binary_dilation(background[window], iterations=config.edge_band_px)
+            # A silhouette's outline seen from inside, and the codec's ringing just outside it.
+            band = fg & near_bg
+        else:
+            band = np.zeros_like(fg)
+        interior = fg & ~band
+        verdicts = verdicts or _verdicts(bg8, palette_rgb, config)
+        pixels = render[window]
+        unexplained_here = unexplained[window]
+        if interior.any():
+            unexplained_here[interior] = verdicts.unexplained(pixels[interior], band=False)
+        if band.any():
+            unexplained_here[band] = verdicts.unexplained(pixels[band], band=True)
 
     if unexplained.any():
         labels, n = ndimage.label(unexplained, structure=np.ones((3, 3)))
@@ -139,7 +236,7 @@ def analyse_frame(
 
     similarity = None
     if source is not None:
-        detail = _fine_detail(_luma(render))
+        detail = _render_detail(render, diff > 0, bg8)
         other = _fine_detail(_luma(source))
         a = detail - detail.mean()
         b = other - other.mean()
@@ -167,6 +264,7 @@ class PixelLeakCheck:
         self.worst_unexplained = 0.0
         self.worst_region = 0
         self.worst_similarity: float | None = None
+        self._verdicts = _verdicts(np.asarray(background_rgb8, dtype=np.int16), palette_rgb, config)
 
     def add(self, render: np.ndarray, source: np.ndarray | None) -> FrameLeak:
         index = self.frames
@@ -175,7 +273,7 @@ class PixelLeakCheck:
                 f"frame {index}: render {render.shape[1]}x{render.shape[0]} but source {source.shape[1]}x{source.shape[0]}"
             )
             source = None
-        stats = analyse_frame(render, self.background_rgb8, self.palette_rgb, self.config, source)
+        stats = analyse_frame(render, self.background_rgb8, self.palette_rgb, self.config, source, self._verdicts)
         self.frames += 1
         self.worst_unexplained = max(self.worst_unexplained, stats.unexplained_fraction)
         self.worst_region = max(self.worst_region, stats.largest_region_px)

@@ -114,3 +114,40 @@ def test_a_short_or_mismatched_source_does_not_pass(encoded):
 def test_a_wrong_background_colour_is_unexplained(encoded):
     shifted = [np.clip(f.astype(int) - 20, 0, 255).astype(np.uint8) for f in encoded["clean"]]
     assert not _check(shifted, encoded["sources"]).passed
+
+
+def _whole_frame_reference(render, background_rgb8, palette_rgb, config, source):
+    """The check as first written: every test on the whole frame, every colour afresh."""
+    from scipy import ndimage
+
+    from anonymizer.audit.pixels import _blend_residual, _fine_detail, _luma, _shading_residual
+
+    bg8 = np.asarray(background_rgb8, dtype=np.int16)
+    background = np.abs(render.astype(np.int16) - bg8).max(axis=-1) <= config.background_tolerance
+    band = ~background & ndimage.binary_dilation(background, iterations=config.edge_band_px)
+    interior = ~background & ~band
+    palette = srgb8_to_linear(np.round(np.asarray(palette_rgb, dtype=np.float64) * 255.0))
+    lin = srgb8_to_linear(render)
+    unexplained = np.zeros(background.shape, dtype=bool)
+    unexplained[interior] = _shading_residual(lin[interior], palette) > config.shading_tolerance
+    unexplained[band] = _blend_residual(lin[band], palette, srgb8_to_linear(bg8.astype(np.float64))) > config.shading_tolerance
+    labels, n = ndimage.label(unexplained, structure=np.ones((3, 3)))
+    largest = int(np.bincount(labels.ravel())[1:].max()) if n else 0
+    a = _fine_detail(_luma(render))
+    b = _fine_detail(_luma(source))
+    a, b = a - a.mean(), b - b.mean()
+    return float(unexplained.mean()), largest, float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+@pytest.mark.parametrize("kind", ["clean", "blended", "pasted", "unmasked", "edge"])
+def test_windowed_and_remembered_colours_give_the_whole_frame_figures(encoded, kind):
+    # One PixelLeakCheck remembers colours across frames and works in a window around the
+    # foreground; its figures must be those of testing every pixel of the whole frame afresh.
+    frames = list(encoded[kind]) if kind != "edge" else [np.roll(f, (-40, -45), axis=(0, 1)) for f in encoded["clean"]]
+    from anonymizer.audit.pixels import PixelLeakCheck
+
+    check = PixelLeakCheck(BG, DEFAULT_PALETTE, PixelLeakConfig())
+    for frame, source in zip(frames, encoded["sources"]):
+        stats = check.add(frame, source)
+        expected = _whole_frame_reference(frame, BG, DEFAULT_PALETTE, PixelLeakConfig(), source)
+        assert (stats.unexplained_fraction, stats.largest_region_px, stats.source_similarity) == expected
