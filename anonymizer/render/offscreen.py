@@ -367,15 +367,67 @@ class SceneRenderer:
         """Add scenery drawn in every later frame."""
         self._scene.add(self._to_pyrender(mesh))
 
-    def render(self, meshes: Sequence[SurfaceMesh] = ()) -> RenderedFrame:
-        """Draw the static scenery and ``meshes``; the next call replaces ``meshes``."""
+    def _set_dynamic(self, meshes: Sequence[SurfaceMesh]) -> None:
         for node in self._dynamic:
             self._scene.remove_node(node)
         self._dynamic = [self._scene.add(self._to_pyrender(mesh)) for mesh in meshes]
+
+    def render(self, meshes: Sequence[SurfaceMesh] = ()) -> RenderedFrame:
+        """Draw the static scenery and ``meshes``; the next call replaces ``meshes``."""
+        self._set_dynamic(meshes)
         color, depth = self._renderer.render(self._scene)
         # Copies: pyrender returns flipped views of its read-only buffer, which ascontiguousarray
         # leaves as they are when the frame is one row high (a 1x1 video).
         return RenderedFrame(color=np.array(color), depth=np.array(depth))
+
+    def render_coverage(self, meshes: Sequence[SurfaceMesh] = ()) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`render`, for a caller that needs no depth in metres.
+
+        Returns:
+            (H, W, 3) uint8 RGB (a read-only view) and (H, W) bool, True where nothing was drawn:
+            the pixels :meth:`render` gives depth 0. pyrender turns the whole depth buffer into
+            metres with several full-frame numpy passes; here the raw buffer is only compared
+            with the far plane (1.0), which is where pyrender writes 0.
+        """
+        self._set_dynamic(meshes)
+        inner = self._renderer._renderer
+        # With framebuffers (EGL) pyrender reads both buffers in _read_main_framebuffer; OSMesa
+        # draws into its own buffer, which pyrender reads with read_depth_buf.
+        name = "_read_main_framebuffer" if self._renderer._platform.supports_framebuffers() else "read_depth_buf"
+        setattr(inner, name, self._read_colour_and_coverage if name == "_read_main_framebuffer" else self._read_coverage)
+        try:
+            color, uncovered = self._renderer.render(self._scene)
+        finally:
+            delattr(inner, name)  # back to pyrender's own method
+        return color, uncovered
+
+    def _read_coverage(self) -> np.ndarray:
+        """pyrender's ``Renderer.read_depth_buf`` (pyrender2 0.2.2) without converting depth:
+        (H, W) bool, True at the far plane (where pyrender writes depth 0)."""
+        from OpenGL import GL
+
+        inner = self._renderer._renderer
+        width, height = inner.viewport_width, inner.viewport_height
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
+        GL.glReadBuffer(GL.GL_FRONT)
+        depth = np.frombuffer(GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT), dtype=np.float32)
+        return depth.reshape(height, width)[::-1] == 1.0
+
+    def _read_colour_and_coverage(self, scene, flags) -> tuple[np.ndarray, np.ndarray]:
+        """pyrender's ``Renderer._read_main_framebuffer`` (pyrender2 0.2.2) without converting depth."""
+        from OpenGL import GL
+
+        inner = self._renderer._renderer
+        width, height = inner._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, inner._main_fb_ms)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, inner._main_fb)
+        GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_LINEAR)
+        GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_DEPTH_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, inner._main_fb)
+        depth = np.frombuffer(GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT), dtype=np.float32)
+        color = np.frombuffer(GL.glReadPixels(0, 0, width, height, GL.GL_RGB, GL.GL_UNSIGNED_BYTE), dtype=np.uint8)
+        uncovered = depth.reshape(height, width)[::-1] == 1.0
+        return color.reshape(height, width, 3)[::-1], uncovered
 
     def close(self) -> None:
         """Free the GL context (idempotent)."""
@@ -437,9 +489,13 @@ class MeshRenderer:
                 surfaces.append(SurfaceMesh(verts, faces, vertex_rgb=colour))
             else:
                 surfaces.append(SurfaceMesh(verts, faces, rgb=tuple(float(c) for c in colour)))
-        frame = self._scene.render(surfaces)
-        color = frame.color
-        color[frame.depth == 0] = self.background_rgb8
+        color, uncovered = self._scene.render_coverage(surfaces)
+        # One masked copy per channel: a boolean-mask assignment of a (3,) colour into a 720p
+        # frame (``color[uncovered] = rgb``) took longer than the drawing (measured 145 ms
+        # against 10 ms for this, same pixels).
+        color = np.array(color)  # a writable copy, whatever the view (one row high: already contiguous)
+        for channel in range(3):
+            np.copyto(color[..., channel], self.background_rgb8[channel], where=uncovered)
         return color
 
     def close(self) -> None:

@@ -32,6 +32,7 @@ from anonymizer.shapes.records import ReleasedShape
 from anonymizer.shapes.stage import ShapesOutput
 
 VIDEO_FILE = "mesh.mp4"
+_POSE_BATCH = 32  # frames posed together: a few MB of vertices per track
 
 
 class RenderOutput(StageOutput):
@@ -113,13 +114,19 @@ def render_mesh_video(
     )
     by_frame = {f: list(group) for f, group in groupby(posed, key=lambda r: r.frame)}
     with MeshRenderer(camera, config) as renderer, H264Writer(path, clip.width, clip.height, clip.fps, crf=config.crf, preset=config.preset) as writer:
-        for index in range(clip.n_frames):
-            meshes = []
-            for record in by_frame.get(index, []):
-                verts = posed_vertices(body, phenotype[record.track_id], [record])[0]
-                meshes.append((verts, faces, colour[record.track_id]))
-            writer.write(renderer.render(meshes))
-            progress(1)
+        for start in range(0, clip.n_frames, _POSE_BATCH):
+            # Pose a batch of frames per track at once (one skinning call instead of one per
+            # frame); each record is posed alone as before, so the vertices are the same.
+            batch = [r for index in range(start, min(start + _POSE_BATCH, clip.n_frames)) for r in by_frame.get(index, [])]
+            verts = {}
+            for track_id in dict.fromkeys(r.track_id for r in batch):
+                records = [r for r in batch if r.track_id == track_id]
+                for record, v in zip(records, posed_vertices(body, phenotype[track_id], records)):
+                    verts[record.frame, track_id] = v
+            for index in range(start, min(start + _POSE_BATCH, clip.n_frames)):
+                meshes = [(verts[index, r.track_id], faces, colour[r.track_id]) for r in by_frame.get(index, [])]
+                writer.write(renderer.render(meshes))
+                progress(1)
     return clip.n_frames
 
 
