@@ -84,7 +84,10 @@ def cluster():
         ray.shutdown()
         made.shutdown()
         restore_environment(saved)
-        left = still_running(seen, wait_s=60.0)
+        # Only what this cluster started: a process the test process had before it (the resource
+        # tracker an earlier test's process pool left beside pytest, which carries .ci/run's
+        # RAY_TMPDIR as every child does) is not the cluster's.
+        left = still_running({pid: started for pid, started in seen.items() if before.get(pid) != started}, wait_s=60.0)
         titles = {pid: _title(pid, words=3)[:300] for pid in sorted(left)}
         shutil.rmtree(temp, ignore_errors=True)
         assert not left, f"Ray processes left behind: {titles}"
@@ -278,11 +281,15 @@ def test_a_batch_on_the_cluster_survives_a_killed_node_and_matches_an_inline_run
     run.join()
     (first,) = runs
     assert first.failures, "the unit on the killed node should have failed"
-    assert {f.stage for f in first.failures} == {"fit"}
+    # Every unit running on the node when it died fails: the fit it was killed under, and any
+    # other clip's later stage (a render, say) that Ray had placed there at that moment.
+    failed_at = [f.stage for f in first.failures]
+    assert "fit" in failed_at and set(failed_at) <= {"fit", "shapes", "render", "audit", "package"}, failed_at
+    assert len(first.failures) == len({f.source for f in first.failures}), "one failure per clip"
     assert all("the Ray worker or node running this unit died" in f.problem for f in first.failures)
 
     second = _run(on_ray, batch, tmp_path / "ray")
     assert second.failures == [], second.failures
-    assert second.stages["ingest"].ran == 0 and second.stages["fit"].ran == len(first.failures)
+    assert second.stages["ingest"].ran == 0 and second.stages["fit"].ran == failed_at.count("fit")
     assert verify_release(second.release_dir) == []
     assert _release_digests(tmp_path / "ray") == _release_digests(tmp_path / "inline")
