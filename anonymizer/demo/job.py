@@ -151,9 +151,9 @@ def write_demo_html(config, result, video: Path, secret: bytes) -> Path:
     from anonymizer.audit.html import write_html_report
     from anonymizer.audit.privacy import sensitive_tokens
     from anonymizer.core.artifacts import StageStore
-    from anonymizer.ingest.stage import load_clip
+    from anonymizer.ingest.stage import IngestOutput
     from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR
-    from anonymizer.render.stage import VIDEO_FILE
+    from anonymizer.render.stage import RenderOutput
     from anonymizer.render.video import read_video_frames
 
     store = StageStore(result.out_dir / WORK_DIR)
@@ -161,9 +161,10 @@ def write_demo_html(config, result, video: Path, secret: bytes) -> Path:
     for clip_id, keys in result.keys.items():
         if "render" not in keys or store.load("render", keys["render"]) is None:
             continue
-        clip = load_clip(store.path("ingest", keys["ingest"]))
+        clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
         wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
-        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(store.path("render", keys["render"]) / VIDEO_FILE)) if i in wanted]
+        video = RenderOutput.open(store.path("render", keys["render"])).video
+        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
     path = result.out_dir / REPORT_DIR / HTML_REPORT_FILE
     write_html_report(result.report, thumbnails, path, sensitive_tokens(video, config.ingest), secret)
     return path
@@ -174,19 +175,18 @@ def keypoints_only_height(track_dir: Path, ingest_dir: Path, truth, fit_config) 
     steward's first run gets), on frames spread over the clip: beside the cued fit's error."""
     import numpy as np
 
-    from anonymizer.core.records import TrackedFrame, read_jsonl
     from anonymizer.fit.aionhmr import default_camera, fit_sequence
     from anonymizer.fit.body import build_body
     from anonymizer.fit.stage import load_estimator
-    from anonymizer.ingest.stage import load_clip
-    from anonymizer.track.stage import TRACKS_FILE
+    from anonymizer.ingest.stage import IngestOutput
+    from anonymizer.track.stage import TrackOutput
 
-    observed = [np.asarray(p.person.keypoints) for f in read_jsonl(track_dir / TRACKS_FILE, TrackedFrame) for p in f.persons if p.track_id == 0]
+    observed = [np.asarray(p.person.keypoints) for f in TrackOutput.open(track_dir).frames() for p in f.persons if p.track_id == 0]
     if not observed:
         return {}
     pick = np.unique(np.linspace(0, len(observed) - 1, min(KEYPOINTS_ONLY_FRAMES, len(observed))).round().astype(int))
     keypoints = np.stack([observed[i] for i in pick])
-    clip = load_clip(ingest_dir)
+    clip = IngestOutput.open(ingest_dir).clip()
     estimator = load_estimator(fit_config)
     estimate = estimator.estimate(keypoints) if estimator is not None else None
     body = build_body(fit_config)

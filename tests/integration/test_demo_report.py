@@ -30,6 +30,9 @@ def test_the_demo_releases_its_child_and_writes_the_html_report(tmp_path):
     assert "Gates switched off" in html and DEMO_SWITCHED_OFF[SwitchableGate.ACTION_PRESERVATION] in html
     assert f"<td data-label=\"subject\">{entry.subject_id}</td>" in html and ">released<" in html
     assert "demo-child" not in html and str(tmp_path / "private") not in html  # the source's name stays private
+    assert 'class="thumb" alt="mesh frame of' in html  # the mesh video's frames, read through the render's output
+    # The keypoints-only fit beside the cued one, from the track stage's frames.
+    assert 0.5 < outcome.accuracy["keypoints_only_height_m"] < 2.0 and outcome.accuracy["keypoints_only_height_sd_m"] > 0
 
     (release,) = (tmp_path / "out" / "release").glob("*/*")
     assert json.loads((release / "manifest.json").read_text())["subjects"] == [entry.subject_id]
