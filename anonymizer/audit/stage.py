@@ -185,6 +185,3 @@ STAGE = Stage(
     progress_total=clip_frames,
 )
 
-
-def load_audit(folder: Path) -> ClipAudit:
-    return AuditOutput(folder).audit()

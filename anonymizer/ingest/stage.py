@@ -49,6 +49,3 @@ def run(spec: Unit, folder: Path, progress) -> dict:
 # Probing counts one item per clip; the unit reads the source itself.
 STAGE = Stage(name="ingest", output=IngestOutput, reads_source=True, progress_unit="clips")
 
-
-def load_clip(folder: Path) -> ClipInfo:
-    return IngestOutput(folder).clip()
