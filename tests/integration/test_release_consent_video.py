@@ -76,9 +76,8 @@ def _scene(private: Path) -> tuple[Path, list[list[tuple[float, float, float, fl
 def _roster_cues(private: Path, out: Path):
     """The steward's roster (child consented, mother not) and, once the tracker has run, the
     clip's override naming the left track the child and the right one the mother."""
-    from anonymizer.core.records import TrackedFrame, read_jsonl
     from anonymizer.fit.stage import make_fit_cues
-    from anonymizer.track.stage import TRACKS_FILE
+    from anonymizer.track.stage import TrackOutput
 
     roster = private / "roster.csv"
     roster.write_text("label,role,age_months,sex,height_cm,consent\nKID,child,72,,,yes\nMOTHER,adult,420,f,,no\n")
@@ -89,9 +88,9 @@ def _roster_cues(private: Path, out: Path):
     def cues(clip_id: str):
         override = overrides / f"{clip_id}.toml"
         if not override.exists():
-            (tracks_file,) = (out / WORK_DIR / "track").glob(f"*/{TRACKS_FILE}")
+            (track_dir,) = (d for d in (out / WORK_DIR / "track").iterdir() if d.is_dir() and "." not in d.name)
             centres: dict[int, list[float]] = {}
-            for frame in read_jsonl(tracks_file, TrackedFrame):
+            for frame in TrackOutput.open(track_dir).frames():
                 for p in frame.persons:
                     centres.setdefault(p.track_id, []).append((p.person.box[0] + p.person.box[2]) / 2)
             # The two longest tracks are the two people; shorter ones stay unassigned (refused).
@@ -131,12 +130,14 @@ def run(tmp_path_factory):
 def test_the_gate_releases_the_child_alone(run):
     import json
 
+    from anonymizer.package.stage import PackageOutput
+
     keys = run["result"].keys[run["clip_id"]]
-    gate = json.loads((run["store"].path("package", keys["package"]) / "gate.json").read_text())["decisions"]
-    released = [d for d in gate if d["released"]]
+    gate = PackageOutput.open(run["store"].path("package", keys["package"])).decisions()
+    released = [d for d in gate if d.released]
     assert len(released) == 1 and len(gate) >= 2
     manifest = json.loads((run["release"] / MANIFEST_NAME).read_text())
-    assert manifest["subjects"] == [released[0]["subject_id"]]
+    assert manifest["subjects"] == [released[0].subject_id]
 
 
 def test_the_released_video_shows_the_child_and_nobody_else(run):
