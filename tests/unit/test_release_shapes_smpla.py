@@ -129,7 +129,7 @@ def test_render_and_package_pose_the_released_smpla_shape(work, monkeypatch):
     with store.writing("render", "render-key", code_version="test", unit=CLIP, inputs=[], config={}) as writer:
         summary = render_stage.run(_unit(work["pipeline"], "render", work["root"], work["keys"]), writer.folder, lambda n: None)
     assert summary == {"frames": N, "tracks": 1}
-    assert (store.path("render", "render-key") / render_stage.VIDEO_FILE).stat().st_size > 0
+    assert render_stage.RenderOutput.open(store.path("render", "render-key")).video.stat().st_size > 0
 
     track = work["track"]
     leak = PixelLeakAudit(
