@@ -6,6 +6,12 @@ the agreement of the render with the fit, not accuracy, for no ground truth is i
 against the source frame of the same index. The source is read only when the runner hands it
 over (``spec.source``); its path is never written. Without it the pixel-leak check records that
 frames were not compared, and fails.
+
+Cost: both checks still see every frame. The pixel-leak check works in a window around the meshes
+and remembers each colour's verdict (:mod:`anonymizer.audit.pixels`), with the same figures as a
+whole-frame test. The re-detection (two MediaPipe landmarker runs a frame, most of what is left)
+is not sampled: a frame stride would be an honest reduction only if the clip audit said which
+frames were compared, and that is a new field of its record and schema.
 """
 
 from __future__ import annotations
