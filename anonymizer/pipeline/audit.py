@@ -19,7 +19,7 @@ and the audit fails if the two ever differ.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -55,6 +55,19 @@ class AuditOutcome:
     run: object  # pipeline.runner.RunResult
 
 
+@dataclass
+class _Labelled:
+    """What the labelled clips give the run-level measures, one entry per usable label."""
+
+    action_clips: list[ActionClip] = field(default_factory=list)
+    features: list[TrackFeatures] = field(default_factory=list)
+    entries: list = field(default_factory=list)  # (track, its fit records, its detections by frame, camera)
+    released: list[ReleasedShape] = field(default_factory=list)
+    thumbnails: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    labelled: dict[str, tuple[str, str]] = field(default_factory=dict)  # subject -> (clip, action)
+    missing: list[str] = field(default_factory=list)  # why a label could not be measured
+
+
 def run_audit(
     config,
     labels: Sequence[Label],
@@ -84,50 +97,97 @@ def run_audit(
         private_cache_dir: the response cache of what was said about the originals, text derived
             from source pixels (default ``<private_dir>/audit-cache``, never in the output tree).
     """
-    from anonymizer.core.artifacts import StageStore, write_json_atomic
-    from anonymizer.fit.stage import FitOutput
-    from anonymizer.ingest.stage import IngestOutput
-    from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR, run_pipeline
-    from anonymizer.render.stage import RenderOutput
-    from anonymizer.render.video import read_video_frames
-    from anonymizer.track.stage import TrackOutput
+    from anonymizer.core.artifacts import StageStore
+    from anonymizer.pipeline.runner import WORK_DIR, run_pipeline
 
     out_dir = Path(out_dir)
     sources = list(dict.fromkeys(Path(l.source) for l in labels))
     run = run_pipeline(config, sources, out_dir, private_dir, secret, progress=progress, executor=executor, fit_cues=fit_cues)
     store = StageStore(out_dir / WORK_DIR)
+    audits = {
+        clip_id: AuditOutput.open(store.path("audit", keys["audit"])).audit()
+        for clip_id, keys in run.keys.items()
+        if "audit" in keys and store.load("audit", keys["audit"]) is not None
+    }
+    release_shapes = ShapesOutput.open(store.path("shapes", run.shapes_key)).shapes() if run.shapes_key else None
+    evidence = _labelled_evidence(config, labels, run, store, audits, release_shapes)
+
+    describer, judge = reliable_adapters(
+        config,
+        Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
+        describer,
+        judge,
+        private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
+    )
+    action = measure_action_preservation(evidence.action_clips, describer, judge, config.audit.action) if evidence.action_clips else None
+
+    reid = None
+    if len(evidence.features) >= 2:
+        if body is None:
+            from anonymizer.fit.body import build_body
+
+            body = build_body(config.fit)
+        assert release_shapes is not None
+        reid = measure_reidentification(
+            evidence.features, evidence.entries, evidence.released, release_shapes.mitigation.mitigation.value, body,
+            config.audit.min_keypoint_confidence,
+        )  # fmt: skip
+        if all(r.probes == 0 for r in reid.before):
+            evidence.missing.append("re-identification: no child appears in two labelled clips")
+
+    packaged = {c: k for c, k in run.keys.items() if "package" in k and store.load("package", k["package"]) is not None}
+    decisions = package_decisions(store, packaged)
+    report = build_full_report(
+        config,
+        [audits[c] for c in sorted(audits)],
+        len(run.failures),
+        run.report.privacy,
+        action,
+        reid,
+        evidence.labelled,
+        evidence.missing,
+        decisions,
+    )
+    # The release obeys this report: rebuilt with exactly the subjects it releases.
+    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report))
+    disagreement = release_disagreement(report, released)
+    if disagreement:
+        raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))
+    json_path, html_path = _write_report(config, report, render_html(report, evidence.thumbnails), out_dir, sources, secret)
+    logger.info("audit report: %s (%s)", html_path, "pass" if report.passed else "incomplete" if not report.complete else "FAIL")
+    return AuditOutcome(report=report, json_path=json_path, html_path=html_path, run=run)
+
+
+def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict, release_shapes) -> _Labelled:
+    """Each label's track (the labelled one, else the clip's longest) read through the stages'
+    outputs: its sampled original and mesh frames, shape and poses, detections, released shape
+    and thumbnails; a label whose clip did not finish or has no such track is named in ``missing``."""
+    from anonymizer.fit.stage import FitOutput
+    from anonymizer.ingest.stage import IngestOutput
+    from anonymizer.render.stage import RenderOutput
+    from anonymizer.render.video import read_video_frames
+    from anonymizer.track.stage import TrackOutput
+
     clip_of = {str(Path(p).resolve()): c for c, p in run.clips.items()}
     failed_sources = {str(Path(f.source).resolve()) for f in run.failures}
     action_config = config.audit.action
-
-    extra_missing: list[str] = []
-    audits = {}
-    for clip_id, keys in run.keys.items():
-        if "audit" in keys and store.load("audit", keys["audit"]) is not None:
-            audits[clip_id] = AuditOutput.open(store.path("audit", keys["audit"])).audit()
-    action_clips: list[ActionClip] = []
-    features: list[TrackFeatures] = []
-    entries = []
-    released: list[ReleasedShape] = []
-    release_shapes = ShapesOutput.open(store.path("shapes", run.shapes_key)).shapes() if run.shapes_key else None
-    thumbnails: dict[str, list[np.ndarray]] = {}
-    labelled: dict[str, tuple[str, str]] = {}
+    out = _Labelled()
     for n, label in enumerate(labels, start=1):
         resolved = str(Path(label.source).resolve())
         clip_id = clip_of.get(resolved)
         if clip_id is None or resolved in failed_sources or clip_id not in audits:
-            extra_missing.append(f"labelled clip {n} did not finish the pipeline")  # the steward's terminal names it
+            out.missing.append(f"labelled clip {n} did not finish the pipeline")  # the steward's terminal names it
             continue
         keys = run.keys[clip_id]
         fit = FitOutput.open(store.path("fit", keys["fit"]))
         tracks = fit.tracks()
         if not tracks:
-            extra_missing.append(f"clip {clip_id}: no fitted track")
+            out.missing.append(f"clip {clip_id}: no fitted track")
             continue
         if label.track is not None:
             track = next((t for t in tracks if t.track_id == label.track), None)
             if track is None:
-                extra_missing.append(f"clip {clip_id}: labelled track {label.track} was not fitted")
+                out.missing.append(f"clip {clip_id}: labelled track {label.track} was not fitted")
                 continue
         else:
             track = max(tracks, key=lambda t: (t.n_frames, -t.track_id))
@@ -142,7 +202,7 @@ def run_audit(
         clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
         video = RenderOutput.open(store.path("render", keys["render"])).video
         indices = sample_indices(clip.n_frames, action_config.frames_per_clip)
-        action_clips.append(
+        out.action_clips.append(
             ActionClip(
                 clip_id=clip_id,
                 subject_id=track.subject_id,
@@ -152,7 +212,7 @@ def run_audit(
                 mesh_frames=sample_frames(read_video_frames(video), indices, action_config.frame_max_side_px),
             )
         )
-        features.append(
+        out.features.append(
             TrackFeatures(
                 subject_id=track.subject_id,
                 clip_id=clip_id,
@@ -164,65 +224,30 @@ def run_audit(
                 body_model=track.body_model,
             )
         )
-        entries.append((track, records, originals, camera))
+        out.entries.append((track, records, originals, camera))
         assert release_shapes is not None  # the clip finished, so the run released its shapes
-        released.append(release_shapes.for_clip(clip_id)[track.track_id])
+        out.released.append(release_shapes.for_clip(clip_id)[track.track_id])
         wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
-        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
-        labelled[track.subject_id] = (clip_id, label.action)
+        out.thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
+        out.labelled[track.subject_id] = (clip_id, label.action)
+    return out
 
-    describer, judge = reliable_adapters(
-        config,
-        Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
-        describer,
-        judge,
-        private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
-    )
-    action = measure_action_preservation(action_clips, describer, judge, action_config) if action_clips else None
 
-    reid = None
-    if len(features) >= 2:
-        if body is None:
-            from anonymizer.fit.body import build_body
+def _write_report(config, report: RunReport, html: str, out_dir: Path, sources: list[Path], secret: bytes) -> tuple[Path, Path]:
+    """Write ``report/audit-full.json`` and ``report/audit.html``, after scanning both in memory
+    for every source token and the secret: a finding writes neither (:class:`PrivacyError`)."""
+    from anonymizer.core.artifacts import write_json_atomic
+    from anonymizer.pipeline.runner import REPORT_DIR
 
-            body = build_body(config.fit)
-        assert release_shapes is not None
-        reid = measure_reidentification(
-            features, entries, released, release_shapes.mitigation.mitigation.value, body, config.audit.min_keypoint_confidence
-        )
-        if all(r.probes == 0 for r in reid.before):
-            extra_missing.append("re-identification: no child appears in two labelled clips")
-
-    privacy = run.report.privacy
-    packaged = {c: k for c, k in run.keys.items() if "package" in k and store.load("package", k["package"]) is not None}
-    decisions = package_decisions(store, packaged)
-    report = build_full_report(
-        config,
-        [audits[c] for c in sorted(audits)],
-        len(run.failures),
-        privacy,
-        action,
-        reid,
-        labelled,
-        extra_missing,
-        decisions,
-    )
-    # The release obeys this report: rebuilt with exactly the subjects it releases.
-    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report))
-    disagreement = release_disagreement(report, released)
-    if disagreement:
-        raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))
-    html = render_html(report, thumbnails)
-    report_dir = out_dir / REPORT_DIR
-    report_dir.mkdir(parents=True, exist_ok=True)
     tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
     findings = scan_bytes(FULL_REPORT_FILE, report.model_dump_json().encode("utf-8"), tokens, secret)
     findings += scan_bytes(HTML_REPORT_FILE, html.encode("utf-8"), tokens, secret)
     if findings:
         raise PrivacyError("the audit report would hold " + ", ".join(sorted({f.what for f in findings})) + "; nothing was written")
+    report_dir = out_dir / REPORT_DIR
+    report_dir.mkdir(parents=True, exist_ok=True)
     json_path = report_dir / FULL_REPORT_FILE
     html_path = report_dir / HTML_REPORT_FILE
     write_json_atomic(json_path, report)
     write_text_sealed(html_path, html)
-    logger.info("audit report: %s (%s)", html_path, "pass" if report.passed else "incomplete" if not report.complete else "FAIL")
-    return AuditOutcome(report=report, json_path=json_path, html_path=html_path, run=run)
+    return json_path, html_path
