@@ -213,15 +213,7 @@ def build_release(
         logger.info("release %s is up to date", final)
         return final
     sessions = sorted(sessions, key=lambda s: (s.subject_id, s.document.session_id))
-    first = sessions[0]
-    for s in sessions[1:]:
-        if (s.body_model, s.pose_bones, s.keypoint_names, tuple(s.document.phenotype)) != (
-            first.body_model, first.pose_bones, first.keypoint_names, tuple(first.document.phenotype)
-        ):
-            raise ReleaseError(
-                f"session {s.document.session_id} of {s.subject_id} has another body model or layout "
-                f"than {first.document.session_id}: one release holds one"
-            )
+    first = _one_layout(sessions)
     # Built beside the published release and sealed over it whole (:mod:`anonymizer.core.sealing`);
     # a build that fails leaves its staging for inspection, cleared by the next build.
     staging = staging_path(final)
@@ -229,27 +221,7 @@ def build_release(
     staging.mkdir(parents=True)
     ledger = FileLedger(staging)
 
-    by_subject: dict[str, list[PackagedSession]] = {}
-    for s in sessions:
-        by_subject.setdefault(s.subject_id, []).append(s)
-    videos: dict[str, Path] = {}
-    for subject_id, subject_sessions in by_subject.items():
-        folder = staging / "subjects" / subject_id
-        for s in subject_sessions:
-            for fmt, source in sorted(s.files.items()):
-                ledger.add_file(copy_file(source, folder / s.document.files[fmt]))
-            if s.video is not None:
-                videos.setdefault(s.document.session_id, s.video)
-        document = SubjectDocument(
-            subject_id=subject_id,
-            body_model=first.body_model,
-            pose_bones=list(first.pose_bones),
-            keypoint_names=list(first.keypoint_names),
-            sessions=[s.document for s in subject_sessions],
-        )
-        _write_json(folder / SUBJECT_FILE, document_json(document), ledger)
-    for session_id, video in sorted(videos.items()):
-        ledger.add_file(copy_file(video, staging / "clips" / session_id / VIDEO_FILE))
+    by_subject, videos = _copy_subjects(sessions, staging, ledger)
     shards = reshard(
         [s.table_part for s in sessions],
         staging / DATA_DIR,
@@ -266,24 +238,7 @@ def build_release(
     )
 
     waived = {s.subject_id: sorted(set(s.waived), key=list(GateCheck).index) for s in sessions if s.waived}
-    stats = ReleaseStats(
-        body_model=first.body_model,
-        n_subjects=len(by_subject),
-        n_sessions=len(sessions),
-        n_frames=sum(s.document.n_frames for s in sessions),
-        seconds=sum(s.document.n_frames / s.document.fps for s in sessions),
-        fps=tuple(sorted({s.document.fps for s in sessions})),
-        ages=tuple(s.document.age_years for s in sessions if s.document.age_years is not None),
-        pose_bones=first.pose_bones,
-        keypoint_names=first.keypoint_names,
-        phenotype_labels=tuple(first.document.phenotype),
-        formats=tuple(f for f in ("npz", "usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
-        waived={k: [c.value for c in v] for k, v in waived.items()},
-        override_reason=config.override_reason,
-        shape_mitigation=shape_mitigation,
-        public_key=public_key.hex(),
-        world_sessions=sum(1 for s in sessions if s.document.world is not None),
-    )
+    stats = _stats(config, sessions, by_subject, videos, waived, shape_mitigation, public_key)
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
     _write_text(staging / PUBLIC_KEY_FILE, public_key_pem(public_key), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
@@ -317,6 +272,77 @@ def build_release(
     seal(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
     return final
+
+
+def _one_layout(sessions: list[PackagedSession]) -> PackagedSession:
+    """The first session, after checking every other has its body model and array layout."""
+    first = sessions[0]
+    for s in sessions[1:]:
+        if (s.body_model, s.pose_bones, s.keypoint_names, tuple(s.document.phenotype)) != (
+            first.body_model, first.pose_bones, first.keypoint_names, tuple(first.document.phenotype)
+        ):
+            raise ReleaseError(
+                f"session {s.document.session_id} of {s.subject_id} has another body model or layout "
+                f"than {first.document.session_id}: one release holds one"
+            )
+    return first
+
+
+def _copy_subjects(
+    sessions: list[PackagedSession], staging: Path, ledger: FileLedger
+) -> tuple[dict[str, list[PackagedSession]], dict[str, Path]]:
+    """Copy each subject's session files and ``subject.json`` under ``subjects/<id>/`` and each
+    clip's mesh video under ``clips/<session>/``; returns the sessions by subject and the videos
+    by session."""
+    first = sessions[0]
+    by_subject: dict[str, list[PackagedSession]] = {}
+    for s in sessions:
+        by_subject.setdefault(s.subject_id, []).append(s)
+    videos: dict[str, Path] = {}
+    for subject_id, subject_sessions in by_subject.items():
+        folder = staging / "subjects" / subject_id
+        for s in subject_sessions:
+            for fmt, source in sorted(s.files.items()):
+                ledger.add_file(copy_file(source, folder / s.document.files[fmt]))
+            if s.video is not None:
+                videos.setdefault(s.document.session_id, s.video)
+        document = SubjectDocument(
+            subject_id=subject_id,
+            body_model=first.body_model,
+            pose_bones=list(first.pose_bones),
+            keypoint_names=list(first.keypoint_names),
+            sessions=[s.document for s in subject_sessions],
+        )
+        _write_json(folder / SUBJECT_FILE, document_json(document), ledger)
+    for session_id, video in sorted(videos.items()):
+        ledger.add_file(copy_file(video, staging / "clips" / session_id / VIDEO_FILE))
+    return by_subject, videos
+
+
+def _stats(
+    config: PackageConfig, sessions: list[PackagedSession], by_subject: dict[str, list[PackagedSession]], videos: dict[str, Path],
+    waived: dict[str, list[GateCheck]], shape_mitigation: ReidConfig | None, public_key: bytes,
+) -> ReleaseStats:
+    """What the card, the licence and the Croissant metadata say of the release."""
+    first = sessions[0]
+    return ReleaseStats(
+        body_model=first.body_model,
+        n_subjects=len(by_subject),
+        n_sessions=len(sessions),
+        n_frames=sum(s.document.n_frames for s in sessions),
+        seconds=sum(s.document.n_frames / s.document.fps for s in sessions),
+        fps=tuple(sorted({s.document.fps for s in sessions})),
+        ages=tuple(s.document.age_years for s in sessions if s.document.age_years is not None),
+        pose_bones=first.pose_bones,
+        keypoint_names=first.keypoint_names,
+        phenotype_labels=tuple(first.document.phenotype),
+        formats=tuple(f for f in ("npz", "usd", "bvh", "gltf") if f in first.files) + (("video",) if videos else ()),
+        waived={k: [c.value for c in v] for k, v in waived.items()},
+        override_reason=config.override_reason,
+        shape_mitigation=shape_mitigation,
+        public_key=public_key.hex(),
+        world_sessions=sum(1 for s in sessions if s.document.world is not None),
+    )
 
 
 def _unchanged(final: Path, build: str, public_key: bytes) -> bool:
