@@ -19,9 +19,15 @@ there is detected and tracked too and its tracks (raw tracklets, after merging, 
 per person where the README says how many people it shows) and proposed roles are reported,
 keyed ``video-<n>`` in name order; no file name and nothing of the footage is written anywhere. Figures measured on a shared machine are slow.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tracking.py [--scenes crossing,hidden] [--real DIR | --no-real] [--cache DIR]
+``--confirmed-child on`` runs everything with the thresholds of a session whose steward confirms
+a child (``KeypointsConfig.for_confirmed_child``, ``TrackConfig.for_confirmed_child``) instead;
+``both`` runs each clip both ways (rendered once) and reports the confirmed run under
+``"confirmed_child"``: that search must not make any clip worse.
 
-The last line printed is one JSON object: ``{"scenes": {name: {...}}, "total": {...}, "real": {...}}``.
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tracking.py [--scenes crossing,hidden] [--real DIR | --no-real] [--cache DIR] [--confirmed-child off|on|both]
+
+The last line printed is one JSON object: ``{"scenes": {name: {...}}, "total": {...}, "real": {...}}``
+(with ``both``, also ``"confirmed_child": {"scenes": ..., "total": ..., "real": ...}``).
 """
 
 from __future__ import annotations
@@ -142,58 +148,88 @@ def render_scene(people: list[Posed], n_frames: int):
         return list(synth.frames(n_frames))
 
 
-def detect(images) -> list:
-    """Detections of every frame by the default MediaPipe detector, in order."""
-    from anonymizer.core.records import FrameDetections
-    from anonymizer.detect.config import MediaPipeConfig
-    from anonymizer.detect.mediapipe_tasks import MediaPipePoseDetector
+@dataclass(frozen=True)
+class Setting:
+    """One way of running detection and tracking: the pipeline's defaults, or a confirmed child's."""
 
-    with MediaPipePoseDetector(MediaPipeConfig()) as detector:
+    name: str  # "plain" or "confirmed_child"
+    keypoints: object  # anonymizer.keypoints.config.KeypointsConfig
+    track: object  # anonymizer.track.config.TrackConfig
+
+
+def settings(mode: str) -> list[Setting]:
+    """The settings ``--confirmed-child`` asks for (``off``, ``on`` or ``both``), plain first."""
+    from anonymizer.keypoints.config import KeypointsConfig
+    from anonymizer.track.config import TrackConfig
+
+    plain = Setting("plain", KeypointsConfig(), TrackConfig())
+    confirmed = Setting("confirmed_child", KeypointsConfig().for_confirmed_child(), TrackConfig().for_confirmed_child())
+    return {"off": [plain], "on": [confirmed], "both": [plain, confirmed]}[mode]
+
+
+def detect(images, keypoints=None) -> list:
+    """Detections of every frame by the keypoints stage's detector (default config), in order."""
+    from anonymizer.core.records import FrameDetections
+    from anonymizer.detect.registry import create_detector
+    from anonymizer.keypoints.config import KeypointsConfig
+
+    with create_detector(keypoints or KeypointsConfig()) as detector:
         return [FrameDetections(frame=index, persons=detector.detect(image)) for index, image in images]
 
 
-def run_scene(name: str, people: list[Posed], n_frames: int, cache: Path | None = None) -> dict:
+def run_scene(name: str, people: list[Posed], n_frames: int, cache: Path | None = None, runs: list[Setting] | None = None) -> dict[str, dict]:
+    """Figures of one scene per setting (``runs``, default the plain one), keyed by setting name."""
     from anonymizer.track.clip import track_clip, tracked_frames
-    from anonymizer.track.config import TrackConfig
     from anonymizer.track.evaluation import score_clip
 
+    runs = runs or settings("off")
     started = time.perf_counter()
-    cached = cache / f"{name}-{n_frames}.pickle" if cache is not None else None
-    if cached is not None and cached.exists():
-        # Truth and detections only (no image): to try tracker changes without rendering again.
-        with open(cached, "rb") as stream:
-            truth, detections = pickle.load(stream)
-        rendered = detected = time.perf_counter()
-    else:
-        frames = render_scene(people, n_frames)
-        rendered = time.perf_counter()
-        detections = detect((f.index, f.image) for f in frames)
-        detected = time.perf_counter()
-        truth = [f.people for f in frames]
-        if cached is not None:
-            cache.mkdir(parents=True, exist_ok=True)
-            with open(cached, "wb") as stream:
-                pickle.dump((truth, detections), stream)
-    result = track_clip(detections, TrackConfig())
-    tracked = list(tracked_frames(detections, result, include_flagged=True))
-    scores = score_clip(truth, tracked)
-    figures = {
-        "frames": n_frames,
-        "people": len(people),
-        "mota": round(scores.mota, 3),
-        "idf1": round(scores.idf1, 3),
-        "id_switches": scores.id_switches,
-        "fragments_per_person": {str(k): v for k, v in scores.fragments_per_person.items()},
-        "false_tracks": scores.false_tracks,
-        "double_frames": scores.double_frames,
-        "found_share": {str(k): round(v, 3) for k, v in scores.found_share.items()},
-        "tracks_written": scores.tracks,
-        "rejected_tracks": len(result.rejected),
-        "render_s": round(rendered - started, 1),
-        "detect_s": round(detected - rendered, 1),
-    }
-    logger.info("%s: %s", name, figures)
-    return figures
+    frames = None
+    out = {}
+    for setting in runs:
+        began = time.perf_counter()
+        suffix = "" if setting.name == "plain" else f"-{setting.name}"
+        cached = cache / f"{name}-{n_frames}{suffix}.pickle" if cache is not None else None
+        render_s = 0.0
+        if cached is not None and cached.exists():
+            # Truth and detections only (no image): to try tracker changes without rendering again.
+            with open(cached, "rb") as stream:
+                truth, detections = pickle.load(stream)
+            detect_s = 0.0
+        else:
+            if frames is None:
+                frames = render_scene(people, n_frames)
+                render_s = time.perf_counter() - began
+            detected = time.perf_counter()
+            detections = detect(((f.index, f.image) for f in frames), setting.keypoints)
+            detect_s = time.perf_counter() - detected
+            truth = [f.people for f in frames]
+            if cached is not None:
+                cache.mkdir(parents=True, exist_ok=True)
+                with open(cached, "wb") as stream:
+                    pickle.dump((truth, detections), stream)
+        result = track_clip(detections, setting.track)
+        tracked = list(tracked_frames(detections, result, include_flagged=True))
+        scores = score_clip(truth, tracked)
+        figures = {
+            "frames": n_frames,
+            "people": len(people),
+            "mota": round(scores.mota, 3),
+            "idf1": round(scores.idf1, 3),
+            "id_switches": scores.id_switches,
+            "fragments_per_person": {str(k): v for k, v in scores.fragments_per_person.items()},
+            "false_tracks": scores.false_tracks,
+            "double_frames": scores.double_frames,
+            "found_share": {str(k): round(v, 3) for k, v in scores.found_share.items()},
+            "tracks_written": scores.tracks,
+            "rejected_tracks": len(result.rejected),
+            "render_s": round(render_s, 1),
+            "detect_s": round(detect_s, 1),
+        }
+        logger.info("%s (%s): %s", name, setting.name, figures)
+        out[setting.name] = figures
+    logger.debug("%s: %.1f s", name, time.perf_counter() - started)
+    return out
 
 
 def expected_people(folder: Path) -> dict[str, int]:
@@ -214,38 +250,40 @@ def expected_people(folder: Path) -> dict[str, int]:
     return out
 
 
-def run_real(folder: Path) -> dict:
+def run_real(folder: Path, runs: list[Setting] | None = None) -> dict[str, dict]:
     """Tracks and proposed roles of each video in ``folder``, keyed ``video-1``, ``video-2``, ...
     in name order (counts only: no pixel, name or path of a real file is kept or logged).
 
     Per video: raw tracklets of the online tracker, tracks after merging (people, fragments and
     rejected ones), tracks fitted, and, where the README says how many people the video shows,
-    fitted tracks per person (1.0 is one track each)."""
+    fitted tracks per person (1.0 is one track each). Keyed by setting name (``runs``, default
+    the plain one), then by video."""
     from anonymizer.ingest.config import IngestConfig
     from anonymizer.ingest.source import iter_frames, probe_source
     from anonymizer.track.clip import track_clip
-    from anonymizer.track.config import TrackConfig
 
+    runs = runs or settings("off")
     expected = expected_people(folder)
-    out = {}
-    for number, video in enumerate(sorted(folder.glob("*.mp4")), 1):
+    out: dict[str, dict] = {setting.name: {} for setting in runs}
+    for (number, video), setting in ((v, s) for v in enumerate(sorted(folder.glob("*.mp4")), 1) for s in runs):
         key = f"video-{number}"
         config = IngestConfig()
         probe = probe_source(video, config)
         started = time.perf_counter()
-        detections = detect(iter_frames(video, probe, config))
+        detections = detect(iter_frames(video, probe, config), setting.keypoints)
         detected = time.perf_counter()
-        result = track_clip(detections, TrackConfig())
+        result = track_clip(detections, setting.track)
         tracks = result.summary.tracks
         people = [t for t in tracks if t.rejected is None and not t.is_fragment]
         known = expected.get(video.name)
-        out[key] = {
+        out[setting.name][key] = {
             "frames": result.summary.frames,
             "raw_tracklets": sum(t.merged_fragments for t in tracks),
             "tracks_after_merging": len(tracks),
             "tracks_fitted": len(people),
             "people_expected": known,
             "fitted_tracks_per_person": round(len(people) / known, 2) if known else None,
+            "good_frames": sum(t.good_frames for t in people),
             "tracks": [
                 {"id": t.track_id, "frames": f"{t.first_frame}-{t.last_frame}", "observed": t.observed_frames, "good": t.good_frames, "height_px": round(t.median_height_px)}
                 for t in people
@@ -256,7 +294,7 @@ def run_real(folder: Path) -> dict:
             "detect_fps": round(result.summary.frames / max(detected - started, 1e-9), 2),
             "seconds": round(time.perf_counter() - started, 1),
         }
-        logger.info("%s: %s", key, out[key])
+        logger.info("%s (%s): %s", key, setting.name, out[setting.name][key])
     return out
 
 
@@ -283,18 +321,9 @@ def _roles(detections, result) -> dict:
     return roles
 
 
-def main() -> None:
-    scenes = _scenes()
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", default=",".join(scenes), help="comma-separated scene names")
-    parser.add_argument("--real", type=Path, default=REAL_VIDEOS, help="folder of real videos (skipped when absent)")
-    parser.add_argument("--no-real", action="store_true", help="skip the real videos")
-    parser.add_argument("--cache", type=Path, help="keep each synthetic scene's truth and detections here and reuse them")
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    results = {name: run_scene(name, *scenes[name], cache=args.cache) for name in args.scenes.split(",")}
+def _total(results: dict[str, dict]) -> dict:
     persons = [(s, p) for s in results.values() for p in s["fragments_per_person"]]
-    total = {
+    return {
         "mota_mean": round(float(np.mean([s["mota"] for s in results.values()])), 3),
         "idf1_mean": round(float(np.mean([s["idf1"] for s in results.values()])), 3),
         "id_switches": sum(s["id_switches"] for s in results.values()),
@@ -303,14 +332,37 @@ def main() -> None:
         "double_frames": sum(s["double_frames"] for s in results.values()),
         "found_share_min": round(float(np.nanmin([v for s in results.values() for v in s["found_share"].values()])), 3),
     }
-    real = {}
+
+
+def main() -> None:
+    scenes = _scenes()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", default=",".join(scenes), help="comma-separated scene names (empty: none)")
+    parser.add_argument("--real", type=Path, default=REAL_VIDEOS, help="folder of real videos (skipped when absent)")
+    parser.add_argument("--no-real", action="store_true", help="skip the real videos")
+    parser.add_argument("--cache", type=Path, help="keep each synthetic scene's truth and detections here and reuse them")
+    parser.add_argument("--confirmed-child", choices=("off", "on", "both"), default="off", help="thresholds of a session with a confirmed child")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    runs = settings(args.confirmed_child)
+    names = [n for n in args.scenes.split(",") if n]
+    per_scene = {name: run_scene(name, *scenes[name], cache=args.cache, runs=runs) for name in names}
+    real: dict[str, dict] = {setting.name: {} for setting in runs}
     if args.no_real:
         logger.info("real videos: skipped (--no-real)")
     elif args.real.is_dir():
-        real = run_real(args.real)
+        real = run_real(args.real, runs)
     else:
         logger.info("real videos: %s absent, skipped", args.real)
-    print(json.dumps({"scenes": results, "total": total, "real": real}, sort_keys=True))
+    report = {}
+    for setting in runs:
+        results = {name: figures[setting.name] for name, figures in per_scene.items()}
+        part = {"scenes": results, "total": _total(results) if results else {}, "real": real[setting.name]}
+        if setting.name == runs[0].name:
+            report.update(part)
+        else:
+            report[setting.name] = part
+    print(json.dumps(report, sort_keys=True))
 
 
 if __name__ == "__main__":

@@ -137,27 +137,32 @@ def _overlaps(boxes: np.ndarray, config: TrackConfig) -> np.ndarray:
 class OnlineTracker:
     """Frame-by-frame association; feed frames in order with :meth:`update`, then :meth:`finish`."""
 
-    def __init__(self, config: TrackConfig):
+    def __init__(self, config: TrackConfig, first_id: int = 0):
         from supervision.tracker.byte_tracker.kalman_filter import KalmanFilter
 
         self.config = config
         self._kalman = KalmanFilter()
         self._tracks: list[_Track] = []
         self._ended: list[_Track] = []
-        self._next_id = 0
+        self._next_id = first_id
         self._crowded: set[int] = set()  # detections of this frame overlapping another
         self._crowded_tracks: dict[int, tuple[int, ...]] = {}  # track -> the tracks its predicted box overlaps
 
-    def update(self, frame: FrameDetections) -> list[int | None]:
-        """Associate one frame's detections; return the raw track id of each (None: ignored)."""
+    def update(self, frame: FrameDetections, skip: "set[int] | frozenset[int]" = frozenset()) -> list[int | None]:
+        """Associate one frame's detections; return the raw track id of each (None: ignored).
+
+        Args:
+            skip: indices of detections to treat as absent (taken by an earlier search).
+        """
         config = self.config
         persons = frame.persons
+        active = [i for i in range(len(persons)) if i not in skip]
         for track in self._tracks:
             if track.state == TrackState.LOST:
                 track.mean[7] = 0.0
             track.mean, track.covariance = self._kalman.predict(track.mean, track.covariance)
         scores = np.array([p.score for p in persons])
-        self._crowded = overlapping(persons, config)
+        self._crowded = {active[i] for i in overlapping([persons[i] for i in active], config)}
         # Where the tracks say people are counts too: the detector boxes only what shows of a
         # half-hidden child. Lost tracks do not count: a hidden child's prediction drifts, and
         # would hold whoever it drifts over to a stale template.
@@ -166,8 +171,8 @@ class OnlineTracker:
         if len(live) >= 2:
             near = _overlaps(np.stack([t.predicted_box() for t in live]), config)
             self._crowded_tracks = {t.track_id: tuple(live[j].track_id for j in np.nonzero(row)[0]) for t, row in zip(live, near) if row.any()}
-        high = [i for i, p in enumerate(persons) if p.score >= config.high_score]
-        low = [i for i, p in enumerate(persons) if config.min_score <= p.score < config.high_score]
+        high = [i for i in active if persons[i].score >= config.high_score]
+        low = [i for i in active if config.min_score <= persons[i].score < config.high_score]
         assigned: dict[int, int] = {}
 
         def associate(tracks: list[_Track], detections: list[int], max_cost: float, stage: MatchStage) -> tuple[list[_Track], list[int]]:
@@ -236,13 +241,7 @@ class OnlineTracker:
     def _observation(
         self, frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage, crowded_with: tuple[int, ...] = ()
     ) -> Observation:
-        points = np.asarray(person.keypoints, dtype=np.float64)
-        confident = int((points[:, 2] >= self.config.flag_keypoint_confidence).sum())
-        cues = body_cues(points, person.box, self.config.flag_keypoint_confidence)
-        return Observation(
-            frame, index, track_id, tuple(person.box), float(person.score), confident, stage, bool(crowded_with), crowded_with,
-            cues.supported, cues.face, cues.body, cues.orientation,
-        )
+        return make_observation(frame, index, track_id, person, stage, self.config, crowded_with)
 
     def _apply(self, track: _Track, frame: int, index: int, person: Person2D, stage: MatchStage) -> None:
         box = np.asarray(person.box, dtype=np.float64)
@@ -280,6 +279,20 @@ class OnlineTracker:
         track.state = TrackState.ENDED
         self._tracks.remove(track)
         self._ended.append(track)
+
+
+def make_observation(
+    frame: int, index: int, track_id: int, person: Person2D, stage: MatchStage, config: TrackConfig, crowded_with: tuple[int, ...] = ()
+) -> Observation:
+    """The :class:`Observation` of one detection assigned to a track, its keypoints counted with
+    ``config.flag_keypoint_confidence``."""
+    points = np.asarray(person.keypoints, dtype=np.float64)
+    confident = int((points[:, 2] >= config.flag_keypoint_confidence).sum())
+    cues = body_cues(points, person.box, config.flag_keypoint_confidence)
+    return Observation(
+        frame, index, track_id, tuple(person.box), float(person.score), confident, stage, bool(crowded_with), crowded_with,
+        cues.supported, cues.face, cues.body, cues.orientation,
+    )
 
 
 def _assign(cost: np.ndarray, max_cost: float) -> tuple[list[tuple[int, int]], list[int], list[int]]:

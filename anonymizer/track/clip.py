@@ -2,7 +2,10 @@
 
 :func:`track_clip` makes one pass over a clip's detections and keeps only a few numbers per
 detection, so memory stays small for long clips; :func:`tracked_frames` makes a second pass that
-writes the :class:`~anonymizer.core.records.TrackedFrame` records.
+writes the :class:`~anonymizer.core.records.TrackedFrame` records. A confirmed child's search
+(:meth:`~anonymizer.track.config.TrackConfig.for_confirmed_child`) holds the clip's detections
+and tracks them twice, the lower thresholds only adding to the plain ones' tracks (see
+:func:`_search_adding`).
 
 Final track ids are 0, 1, ... in order of first appearance; a rerun with a confirmed child's
 lower thresholds keeps the ids of the plain run the steward named tracks from
@@ -33,7 +36,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from anonymizer.core.records import FrameDetections, TrackedFrame, TrackedPerson
-from anonymizer.track.bytetrack import OnlineTracker, overlap_partners
+from anonymizer.detect.similarity import box_cover, box_iou
+from anonymizer.track.bytetrack import OnlineTracker, make_observation, overlap_partners
 from anonymizer.track.config import TrackConfig
 from anonymizer.track.fragments import merge_fragments
 from anonymizer.track.observation import MatchStage, Observation
@@ -113,13 +117,17 @@ def _flags(observation: Observation, overlap: bool, config: TrackConfig, flipped
     return frozenset(flags)
 
 
-def _overlap_test(overlaps: dict[tuple[int, int], set[int]], root: dict[int, int], judgement: Judgement) -> Callable[[int, Observation], bool]:
+def _overlap_test(
+    overlaps: dict[tuple[int, int], set[int]], root: dict[int, int], judgement: Judgement, not_people: "set[int] | frozenset[int]" = frozenset()
+) -> Callable[[int, Observation], bool]:
     """Whether an observation of a track overlaps someone else: a detection or a track that is
     not a rejected track's nor an absorbed duplicate's. A copy that is no person (an upside-down
     pose over a child, a pose on a mother's head) mixes nobody's keypoints, and must not keep the
-    person under it from the fit."""
+    person under it from the fit. ``not_people``: further tracks that count as no one (in a
+    confirmed child's search, the fragments: see :func:`_result`)."""
+    nobody = set(judgement.rejected) | set(not_people)
     excluded = set(judgement.dropped)
-    excluded.update(key for chain in judgement.rejected for key in judgement.tracks[chain])
+    excluded.update(key for chain in nobody for key in judgement.tracks[chain])
 
     def final(raw_id: int) -> int:
         chain = root[raw_id]
@@ -131,36 +139,241 @@ def _overlap_test(overlaps: dict[tuple[int, int], set[int]], root: dict[int, int
         partners = overlaps.get((observation.frame, observation.index), ())
         if any((observation.frame, j) not in excluded for j in partners):
             return True
-        return any(final(r) != chain and final(r) not in judgement.rejected for r in observation.crowded_with)
+        return any(final(r) != chain and final(r) not in nobody for r in observation.crowded_with)
 
     return test
 
 
-def track_clip(frames: Iterable[FrameDetections], config: TrackConfig) -> TrackingResult:
-    """Track a clip's detections (one pass); see the module docstring."""
-    tracker = OnlineTracker(config)
-    overlaps: dict[tuple[int, int], set[int]] = {}  # (frame, index) -> the detections it overlaps
+@dataclass
+class _Online:
+    """What one online pass over a clip made: raw tracks and the detections no track took."""
+
+    raw: dict[int, list[Observation]]  # raw track id -> its observations, frame order
+    overlaps: dict[tuple[int, int], set[int]]  # (frame, index) -> the detections it overlaps
+    ignored: int  # below min_score
+    untracked: list[tuple[int, int]]
+    n_frames: int
+
+
+def _online(frames: Iterable[FrameDetections], config: TrackConfig, skip: dict[int, set[int]] | None = None, first_id: int = 0) -> _Online:
+    """One pass of the online tracker; ``skip``: frame -> detections it treats as absent."""
+    tracker = OnlineTracker(config, first_id)
+    overlaps: dict[tuple[int, int], set[int]] = {}
     ignored = 0
     untracked: list[tuple[int, int]] = []
     n_frames = 0
     for frame in frames:
         n_frames += 1
+        absent = skip.get(frame.frame, set()) if skip is not None else set()
         overlaps.update(((frame.frame, i), partners) for i, partners in overlap_partners(frame.persons, config).items())
-        ids = tracker.update(frame)
+        ids = tracker.update(frame, absent)
         for index, (person, track_id) in enumerate(zip(frame.persons, ids)):
+            if index in absent:
+                continue
             if person.score < config.min_score:
                 ignored += 1
             elif track_id is None:
                 untracked.append((frame.frame, index))
     raw = {t.track_id: t.observations for t in tracker.finish() if t.observations}
-    root = merge_fragments(raw, config)
+    return _Online(raw, overlaps, ignored, untracked, n_frames)
+
+
+def _chains(raw: dict[int, list[Observation]], root: dict[int, int]) -> dict[int, list[Observation]]:
     chains: dict[int, list[Observation]] = {}
     for raw_id, observations in raw.items():
         chains.setdefault(root[raw_id], []).extend(observations)
     for observations in chains.values():
         observations.sort(key=lambda o: o.frame)
+    return chains
+
+
+def track_clip(frames: Iterable[FrameDetections], config: TrackConfig) -> TrackingResult:
+    """Track a clip's detections (one pass; two where ``config`` is a confirmed child's search,
+    see :func:`_search_adding`); see the module docstring."""
+    if config.plain_thresholds is not None:
+        return _search_adding(list(frames), config)
+    online = _online(frames, config)
+    root = merge_fragments(online.raw, config)
+    return _result(online.raw, root, online.overlaps, online.ignored, online.untracked, online.n_frames, config)
+
+
+# A confirmed child's search: a detection the plain search left lying this much inside (or
+# around) a person it tracks, seen or between two sightings, is part of them, not someone new ...
+SEARCH_INSIDE_COVER = 0.5
+# ... and fills a frame that person was missed in where its box overlaps where they were this much.
+GAP_MIN_IOU = 0.5
+# A track resting on what only the lower thresholds found (no person of the plain search in it)
+# needs a body in this share of its frames, not the plain MIN_SUPPORTED_SHARE: a lowered
+# detector threshold brings poses of wall patterns and bits of people that show a body now and
+# then (a real clip's junk tracks: 3 of 11 and 3 of 8 frames; a dim infant: every frame) ...
+SEARCH_MIN_SUPPORTED_SHARE = 0.5
+# ... and any track of the search, where the plain search tracks people in its frames, needs a
+# box whose longer side is at least this share of the tallest one's height (a real clip's junk
+# tracks: 0.03-0.09 of the runner; a 3-year-old at 8 m beside an adult at 3 m: about 0.2; a
+# lying infant beside its mother: over 0.3).
+SEARCH_MIN_SIZE_RATIO = 0.125
+
+
+def _presence(chains: dict[int, list[Observation]]) -> dict[int, dict[int, np.ndarray]]:
+    """Frame -> chain -> its box there: observed, or interpolated between two observations."""
+    boxes: dict[int, dict[int, np.ndarray]] = {}
+    for chain, observations in chains.items():
+        frames = np.array([o.frame for o in observations])
+        seen = np.array([o.box for o in observations], dtype=np.float64)
+        for frame in range(int(frames[0]), int(frames[-1]) + 1):
+            box = np.array([np.interp(frame, frames, seen[:, k]) for k in range(4)])
+            boxes.setdefault(frame, {})[chain] = box
+    return boxes
+
+
+def _search_adding(frames: list[FrameDetections], config: TrackConfig) -> TrackingResult:
+    """A confirmed child's search: lower thresholds that only add to what the plain ones find.
+
+    A session with a confirmed child is detected with a lower detector threshold too, and the
+    poses it adds (a hand, a crumpled paper, a person's own outline, a wall pattern) are many
+    and often score as well as people. Tracked together with the people at low thresholds, they
+    pulled a person's track off them, took the person's later detections into tracks of their
+    own, flagged the person as overlapped, and became tracks of their own, so that the real
+    clips lost more than half of their usable frames and gained false tracks. So:
+
+    1. The clip is tracked with the plain thresholds first (``config.plain()``); those tracks
+       stay as they are.
+    2. Each frame a plain person (a judged track of ``min_track_frames`` observations) was missed
+       in, between two sightings, takes the leftover detection much where they were
+       (:data:`GAP_MIN_IOU`, box heights within ``merge_max_size_ratio``).
+    3. The leftovers not lying in or around a plain track (:data:`SEARCH_INSIDE_COVER`) are
+       tracked with the lower thresholds: the people the plain search missed altogether, such
+       as a small, lying or dimly lit child; those tracks may join a plain one (a child seen
+       weakly before the plain search found them) or each other.
+    4. A track holding no plain person needs a body in :data:`SEARCH_MIN_SUPPORTED_SHARE` of
+       its frames, and any track a box of :data:`SEARCH_MIN_SIZE_RATIO` of the tallest plain
+       person beside it; the others are rejected.
+    5. A detection flags whoever it overlaps only where it is tracked, and not in a fragment
+       (see :func:`_result`).
+    """
+    plain_config = config.plain()
+    first = _online(frames, plain_config)
+    plain_root = merge_fragments(first.raw, plain_config)
+    plain_chains = _chains(first.raw, plain_root)
+    plain_judgement = judge_tracks(plain_chains, min(plain_config.min_track_frames, max(len(frames), 1)))
+    # Only people fill their gaps: a junk track of the plain search must not grow on weak detections.
+    plain_people = {
+        c for c, keys in plain_judgement.tracks.items() if c not in plain_judgement.rejected and len(keys) >= plain_config.min_track_frames
+    }
+    taken = {(o.frame, o.index) for observations in first.raw.values() for o in observations}
+    presence = _presence(plain_chains)
+    skip: dict[int, set[int]] = {}
+    for frame in frames:
+        here = presence.get(frame.frame, {})
+        left = [i for i in range(len(frame.persons)) if (frame.frame, i) not in taken]
+        skip[frame.frame] = set(range(len(frame.persons))) - set(left)
+        if not here or not left:
+            continue
+        chains = list(here)
+        people = np.stack([here[c] for c in chains])
+        boxes = np.array([frame.persons[i].box for i in left], dtype=np.float64)
+        iou = box_iou(boxes, people)  # (L, C)
+        inside = np.maximum(box_cover(boxes, people), box_cover(people, boxes).T)
+        skip[frame.frame].update(index for row, index in enumerate(left) if inside[row].max() >= SEARCH_INSIDE_COVER)
+        for column, chain in enumerate(chains):
+            if chain not in plain_people or any(o.frame == frame.frame for o in plain_chains[chain]):
+                continue
+            person_height = max(people[column, 3] - people[column, 1], 1.0)
+            best, best_iou = None, GAP_MIN_IOU
+            for row, index in enumerate(left):
+                person = frame.persons[index]
+                if person.score < config.min_score or (frame.frame, index) in taken:
+                    continue
+                height = max(person.box[3] - person.box[1], 1.0)
+                if max(height, person_height) / min(height, person_height) > config.merge_max_size_ratio:
+                    continue
+                if iou[row, column] >= best_iou:
+                    best, best_iou = index, iou[row, column]
+            if best is not None:
+                person = frame.persons[best]
+                stage = MatchStage.FIRST if person.score >= config.high_score else MatchStage.LOW
+                first.raw[chain].append(make_observation(frame.frame, best, chain, person, stage, config))
+                taken.add((frame.frame, best))
+                skip[frame.frame].add(best)
+    for observations in first.raw.values():
+        observations.sort(key=lambda o: o.frame)
+    second = _online(frames, config, skip, first_id=max(first.raw, default=-1) + 1)
+    # Plain chains stay whole; the new tracks may continue one (a child found weakly before
+    # the plain search found them) or each other.
+    plain_tracks = _chains(first.raw, plain_root)
+    joined = merge_fragments({**plain_tracks, **second.raw}, config)
+    root = {raw_id: joined[plain_root[raw_id]] for raw_id in first.raw}
+    root.update({raw_id: joined[raw_id] for raw_id in second.raw})
+    assigned = taken | {(o.frame, o.index) for observations in second.raw.values() for o in observations}
+    # Untracked poses of a hand, a paper or a person's own outline mix nobody's keypoints with
+    # the person's, and would keep the person's frames from the fit.
+    overlaps: dict[tuple[int, int], set[int]] = {}
+    for frame in frames:
+        for index, partners in overlap_partners(frame.persons, config).items():
+            if (frame.frame, index) not in assigned:
+                continue
+            counted = {j for j in partners if (frame.frame, j) in assigned}
+            if counted:
+                overlaps[(frame.frame, index)] = counted
+    untracked = sorted(
+        (f.frame, i) for f in frames for i, p in enumerate(f.persons) if p.score >= config.min_score and (f.frame, i) not in assigned
+    )
+    ignored = sum(1 for f in frames for p in f.persons if p.score < config.min_score)
+    person_keys = {(o.frame, o.index) for chain in plain_people for o in plain_chains[chain]}
+    person_boxes: dict[int, list[tuple[int, float]]] = {}  # frame -> (index, box height) of each plain person there
+    for chain in plain_people:
+        for o in plain_chains[chain]:
+            person_boxes.setdefault(o.frame, []).append((o.index, o.box[3] - o.box[1]))
+
+    def vet(chain: int, observations: list[Observation], inverted: bool) -> RejectReason | None:
+        """Whether a track is too little of a person for a search this wide: too small beside
+        the people in its frames (any track: its plain part saw the lowered detector's output
+        too), or, holding no person of the plain search, showing a body too seldom."""
+        ratios = []
+        for o in observations:
+            others = [h for index, h in person_boxes.get(o.frame, ()) if index != o.index]
+            if others:
+                ratios.append(max(o.box[2] - o.box[0], o.box[3] - o.box[1]) / max(max(others), 1.0))
+        if ratios and float(np.median(ratios)) < SEARCH_MIN_SIZE_RATIO:
+            return RejectReason.SEARCH_TOO_SMALL
+        if any((o.frame, o.index) in person_keys for o in observations):
+            return None
+        if supported_count(observations, inverted) < SEARCH_MIN_SUPPORTED_SHARE * len(observations):
+            return RejectReason.NO_BODY
+        return None
+
+    return _result({**first.raw, **second.raw}, root, overlaps, ignored, untracked, first.n_frames, config, vet, search=True)
+
+
+def _result(
+    raw: dict[int, list[Observation]],
+    root: dict[int, int],
+    overlaps: dict[tuple[int, int], set[int]],
+    ignored: int,
+    untracked: list[tuple[int, int]],
+    n_frames: int,
+    config: TrackConfig,
+    vet: Callable[[int, list[Observation], bool], RejectReason | None] | None = None,
+    search: bool = False,
+) -> TrackingResult:
+    """Judge, number and flag the chains of merged raw tracks (``root``: raw id -> chain);
+    ``vet``: a further test of each track the judgement keeps (chain, observations, whether
+    it is upside down for real), giving the reason it is no person, or None;
+    ``search``: a confirmed child's search, where a fragment (fewer good frames than
+    ``min_track_frames``, every overlap counted) flags nobody: a lowered detector threshold
+    brings tracks of a hand or of a person's own outline that overlap the person in all their
+    frames, and each would keep the person's frames from the fit though it mixes nobody's
+    keypoints with theirs."""
+    chains = _chains(raw, root)
     # A still image, or a clip shorter than a track's minimum, is fitted frame by frame.
     judgement = judge_tracks(chains, min(config.min_track_frames, max(n_frames, 1)))
+    if vet is not None:
+        by_key_all = {(o.frame, o.index): o for observations in chains.values() for o in observations}
+        for chain, keys in judgement.tracks.items():
+            if chain not in judgement.rejected:
+                reason = vet(chain, [by_key_all[k] for k in keys], chain in judgement.inverted)
+                if reason is not None:
+                    judgement.rejected[chain] = reason
     by_key = {(o.frame, o.index): o for observations in chains.values() for o in observations}
     fragments_in = {chain: sum(1 for r in raw if root[r] == chain) for chain in chains}
     for weak, strong in judgement.absorbed.items():
@@ -168,15 +381,28 @@ def track_clip(frames: Iterable[FrameDetections], config: TrackConfig) -> Tracki
             strong = judgement.absorbed[strong]
         fragments_in[strong] += fragments_in[weak]
     kept = judgement.tracks
-    overlapping_someone = _overlap_test(overlaps, root, judgement)
+    overlapping_someone = every_overlap = _overlap_test(overlaps, root, judgement)
+    fragments: set[int] = set()
+    if search:
+
+        def good_frames(chain: int) -> int:
+            observations = [by_key[k] for k in kept[chain]]
+            return sum(
+                not _flags(o, overlapping_someone(chain, o), config, judgement.against_orientation(chain, o)) for o in observations
+            )
+
+        fragments = {chain for chain in kept if chain not in judgement.rejected and good_frames(chain) < config.min_track_frames}
+        overlapping_someone = _overlap_test(overlaps, root, judgement, fragments)
     order = sorted(kept, key=lambda r: (min(k[0] for k in kept[r]), r))
     assignments: dict[tuple[int, int], tuple[int, frozenset[TrackFlag]]] = {}
     summaries = []
     for final_id, root_id in enumerate(order):
         observations = sorted((by_key[k] for k in kept[root_id]), key=lambda o: o.frame)
         flagged = []
+        # A fragment keeps the flags it was judged one by.
+        test = every_overlap if root_id in fragments else overlapping_someone
         for observation in observations:
-            overlap = overlapping_someone(root_id, observation)
+            overlap = test(root_id, observation)
             flags = _flags(observation, overlap, config, judgement.against_orientation(root_id, observation))
             assignments[(observation.frame, observation.index)] = (final_id, flags)
             if flags:

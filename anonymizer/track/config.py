@@ -21,7 +21,22 @@ class RolesConfig(_Frozen):
     roster_height_tolerance_m: float = Field(0.12, ge=0, description="and whose height is this close to the measured one")
 
 
-class ConfirmedChildTracking(_Frozen):
+class TrackThresholds(_Frozen):
+    """The four thresholds a confirmed child's search lowers (see :class:`TrackConfig`)."""
+
+    min_score: float = Field(ge=0, le=1, description="detections below are ignored")
+    high_score: float = Field(ge=0, le=1, description="detections from this score take part in the first association")
+    birth_score: float = Field(ge=0, le=1, description="an unmatched detection from this score starts a track")
+    flag_keypoint_confidence: float = Field(ge=0, le=1, description="confidence a keypoint needs to count (body support, flags)")
+
+    @model_validator(mode="after")
+    def _ordered_thresholds(self) -> "TrackThresholds":
+        if not self.min_score <= self.high_score:
+            raise ValueError("min_score must not exceed high_score")
+        return self
+
+
+class ConfirmedChildTracking(TrackThresholds):
     """The tracker's thresholds in a session whose steward confirms a child in it
     (:func:`anonymizer.track.roles.confirms_child`): a small, lying or dimly lit child scores
     low, and a track of them is worth starting on less. Where the plain thresholds are lower
@@ -31,12 +46,6 @@ class ConfirmedChildTracking(_Frozen):
     high_score: float = Field(0.35, ge=0, le=1, description="detections from this score take part in the first association")
     birth_score: float = Field(0.4, ge=0, le=1, description="an unmatched detection from this score starts a track")
     flag_keypoint_confidence: float = Field(0.3, ge=0, le=1, description="confidence a keypoint needs to count (body support, flags)")
-
-    @model_validator(mode="after")
-    def _ordered_thresholds(self) -> "ConfirmedChildTracking":
-        if not self.min_score <= self.high_score:
-            raise ValueError("min_score must not exceed high_score")
-        return self
 
 
 class TrackConfig(_Frozen):
@@ -50,6 +59,11 @@ class TrackConfig(_Frozen):
     confirmed after ``birth_frames`` frames in a row. A track unseen for more than
     ``max_gap_frames`` ends; until then it can be re-associated, the filter bridging the gap.
     After the clip, fragments whose motion joins up are merged.
+
+    A confirmed child's search (:meth:`for_confirmed_child`) lowers the thresholds and keeps the
+    plain ones in ``plain_thresholds``: the clip is then tracked with the plain thresholds
+    first, and the lower ones only add to that (see :mod:`anonymizer.track.clip`), so weak
+    detections neither steal a person's matches nor flag them as overlapped.
     """
 
     min_score: float = Field(0.2, ge=0, le=1, description="detections below are ignored")
@@ -74,6 +88,10 @@ class TrackConfig(_Frozen):
     confirmed_child: ConfirmedChildTracking = Field(
         default_factory=ConfirmedChildTracking, description="lower thresholds for a session the steward's roster confirms a child in"
     )
+    plain_thresholds: TrackThresholds | None = Field(
+        None,
+        description="set by for_confirmed_child: the thresholds the clip is tracked with first; the lower ones only add people and frames that run missed",
+    )
 
     @model_validator(mode="after")
     def _ordered_thresholds(self) -> "TrackConfig":
@@ -82,6 +100,16 @@ class TrackConfig(_Frozen):
         return self
 
     def for_confirmed_child(self) -> "TrackConfig":
-        """This config with the lower of its own and ``confirmed_child``'s thresholds."""
-        lowered = {name: min(getattr(self, name), value) for name, value in self.confirmed_child.model_dump().items()}
-        return TrackConfig.model_validate({**self.model_dump(), **lowered})
+        """This config with the lower of its own and ``confirmed_child``'s thresholds, its own
+        kept as ``plain_thresholds`` (those of the first search, when called again)."""
+        names = TrackThresholds.model_fields
+        plain = self.plain_thresholds or TrackThresholds.model_validate({name: getattr(self, name) for name in names})
+        lowered = {name: min(getattr(self, name), getattr(self.confirmed_child, name)) for name in names}
+        return TrackConfig.model_validate({**self.model_dump(), **lowered, "plain_thresholds": plain.model_dump()})
+
+    def plain(self) -> "TrackConfig":
+        """The config of the plain search: this one with ``plain_thresholds`` restored (itself
+        when it has none)."""
+        if self.plain_thresholds is None:
+            return self
+        return TrackConfig.model_validate({**self.model_dump(), **self.plain_thresholds.model_dump(), "plain_thresholds": None})

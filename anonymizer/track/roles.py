@@ -21,6 +21,7 @@ Missing consent means no consent. A roster that lacks the ``consent``, ``age_mon
 looking at the tracks; :func:`override_template` drafts one)::
 
     clip = "<clip_id>"          # optional; checked when given
+    child_present = true        # optional: a child is in this clip, whichever track it is
     [[track]]
     id = 0
     subject = "C01"             # a roster label: role and consent come from the roster
@@ -35,7 +36,10 @@ looking at the tracks; :func:`override_template` drafts one)::
     drop = true                 # a false track (a reflection, a poster): not fitted, never released
 
 Each entry gives exactly one of ``subject``, ``role``, ``same_as`` and ``drop``. ``anonymizer
-review`` writes these files from the steward's overlay preview.
+review`` writes these files from the steward's overlay preview. ``child_present`` is for a clip
+whose child no track shows yet (missed, or tracked too weakly to name): the clip is searched
+with a confirmed child's thresholds (:func:`confirms_child`), and its tracks named on the next
+look.
 
 How a track gets its role, first rule that applies:
 
@@ -117,6 +121,9 @@ class TrackOverride(_Frozen):
 
 class ClipOverrides(_Frozen):
     clip: str | None = None
+    child_present: bool = Field(
+        False, description="the steward says a child is in this clip, without naming a track: it is searched as for a confirmed child"
+    )
     track: list[TrackOverride] = Field(default_factory=list)
     # The file it was read from, for messages only: private attributes join neither the dump
     # nor the fit's key, so moving the steward's folder refits nothing.
@@ -452,12 +459,15 @@ def load_clip_overrides(overrides_dir: Path | None, clip_id: str) -> ClipOverrid
 
 
 def confirms_child(roster: Roster | None, overrides: ClipOverrides | None) -> bool:
-    """Whether the steward confirms a child in this clip's session: its override file names a
-    track as a roster subject whose role is child, or gives a track the role child. The
+    """Whether the steward confirms a child in this clip's session: its override file says a
+    child is present (``child_present``), names a track as a roster subject whose role is
+    child, or gives a track the role child. The
     detector and tracker then search with lower thresholds there
     (:meth:`~anonymizer.keypoints.config.KeypointsConfig.for_confirmed_child`,
     :meth:`~anonymizer.track.config.TrackConfig.for_confirmed_child`); a roster alone lists a
     study's children, not who is in which session, so it confirms nobody."""
+    if overrides is not None and overrides.child_present:
+        return True
     for entry in overrides.track if overrides is not None else []:
         if entry.role == Role.CHILD:
             return True

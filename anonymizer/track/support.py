@@ -92,6 +92,7 @@ class RejectReason(str, Enum):
     NO_BODY = "no_body"  # too few observations show a torso and a limb
     ON_ANOTHER = "on_another_person"  # a small box on someone else's head
     UPSIDE_DOWN_COPY = "upside_down_copy"  # an upside-down pose over a person standing upright
+    SEARCH_TOO_SMALL = "search_too_small"  # found only by a confirmed child's search, far smaller than the people beside it
 
 
 @dataclass(frozen=True)
