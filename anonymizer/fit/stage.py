@@ -298,59 +298,12 @@ def run(spec: Unit, folder: Path, progress) -> dict:
             progress(len(observations))
             continue
         progress(len(observations) - len(usable))
-        known = np.array(sorted(usable))
-        keypoints = np.stack([usable[f] for f in known])
         part = folder / f".track-{track_id}.jsonl"
-        count, last_piece = 0, None
-        estimate = estimator.estimate(keypoints) if estimator is not None else None
-        if estimate is not None:
-            adult_probability[track_id] = estimate.adult_probability
-            logger.info(
-                "track %d of clip %s: estimated %.2f +- %.2f m, %.1f +- %.1f years",
-                track_id, spec.clip_id, estimate.height_m, estimate.height_sd_m, estimate.age_years, estimate.age_sd_years,
-            )  # fmt: skip
-        try:
-            # The fit counts its own frames as its L-BFGS stages finish, so a long window moves the bar.
-            pieces = fit_sequence(
-                body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor, estimate=estimate, progress=progress,
-            )  # fmt: skip
-
-            def tracked_pieces():
-                nonlocal last_piece
-                for piece in pieces:
-                    last_piece = piece
-                    yield piece
-
-            with open(part, "w", encoding="utf-8") as handle:
-                errors = []
-                for record in _records(body, track_id, known, tracked_pieces()):
-                    handle.write(record.model_dump_json() + "\n")
-                    count += 1
-                    if record.observed:
-                        errors.append(record.reprojection_error_px)
-        except RuntimeError as exc:
-            raise StageError("fit", spec.clip_id, f"track {track_id}: {exc}") from exc
+        track, adult = _fit_track(spec, body, camera, floor, estimator, cues, track_id, usable, part, progress)
+        if adult is not None:
+            adult_probability[track_id] = adult
         part_files.append(part)
-        tracks.append(
-            FitTrack(
-                track_id=track_id,
-                subject_id=_subject_id(spec, cues, track_id),
-                body_model=body.name,
-                pose_bones=list(body.pose_bones),
-                phenotype={k: float(v) for k, v in zip(body.shape_labels, last_piece.phenotype)},
-                age_years=last_piece.age_years,
-                age_sd_years=last_piece.age_sd_years,
-                adult_probability=adult_probability.get(track_id),
-                height_m=last_piece.height_m,
-                height_sd_m=last_piece.height_sd_m,
-                scale_cues=[c.value for c in last_piece.cues],
-                focal_scale=last_piece.focal_scale,
-                first_frame=int(known[0]),
-                last_frame=int(known[-1]),
-                n_frames=count,
-                mean_reprojection_error_px=float(np.mean(errors)),
-            )
-        )
+        tracks.append(track)
     _merge_by_frame(part_files, folder / FRAMES_FILE)
     FitOutput.write_tracks(folder, tracks)
     # Every track of the clip ends in a role, fitted or not; the labels stay in memory.
@@ -373,6 +326,65 @@ def run(spec: Unit, folder: Path, progress) -> dict:
         "mean_reprojection_error_px": float(np.mean([t.mean_reprojection_error_px for t in tracks])) if tracks else None,
     }
 
+
+def _fit_track(
+    spec: Unit, body: BodyModel, camera: Camera, floor: Floor | None, estimator, cues: FitCues, track_id: int,
+    usable: dict[int, np.ndarray], part: Path, progress,
+) -> tuple[FitTrack, float | None]:
+    """Fit one track's usable frames (frame -> (23, 3) keypoints) and write its records to
+    ``part``; returns its :class:`FitTrack` and the estimator's adult probability (None without
+    an estimator)."""
+    config = spec.config
+    known = np.array(sorted(usable))
+    keypoints = np.stack([usable[f] for f in known])
+    count, last_piece = 0, None
+    estimate = estimator.estimate(keypoints) if estimator is not None else None
+    if estimate is not None:
+        logger.info(
+            "track %d of clip %s: estimated %.2f +- %.2f m, %.1f +- %.1f years",
+            track_id, spec.clip_id, estimate.height_m, estimate.height_sd_m, estimate.age_years, estimate.age_sd_years,
+        )  # fmt: skip
+    try:
+        # The fit counts its own frames as its L-BFGS stages finish, so a long window moves the bar.
+        pieces = fit_sequence(
+            body, camera, keypoints, config, prior=cues.prior_for(track_id), floor=floor, estimate=estimate, progress=progress,
+        )  # fmt: skip
+
+        def tracked_pieces():
+            nonlocal last_piece
+            for piece in pieces:
+                last_piece = piece
+                yield piece
+
+        with open(part, "w", encoding="utf-8") as handle:
+            errors = []
+            for record in _records(body, track_id, known, tracked_pieces()):
+                handle.write(record.model_dump_json() + "\n")
+                count += 1
+                if record.observed:
+                    errors.append(record.reprojection_error_px)
+    except RuntimeError as exc:
+        raise StageError("fit", spec.clip_id, f"track {track_id}: {exc}") from exc
+    adult = estimate.adult_probability if estimate is not None else None
+    track = FitTrack(
+        track_id=track_id,
+        subject_id=_subject_id(spec, cues, track_id),
+        body_model=body.name,
+        pose_bones=list(body.pose_bones),
+        phenotype={k: float(v) for k, v in zip(body.shape_labels, last_piece.phenotype)},
+        age_years=last_piece.age_years,
+        age_sd_years=last_piece.age_sd_years,
+        adult_probability=adult,
+        height_m=last_piece.height_m,
+        height_sd_m=last_piece.height_sd_m,
+        scale_cues=[c.value for c in last_piece.cues],
+        focal_scale=last_piece.focal_scale,
+        first_frame=int(known[0]),
+        last_frame=int(known[-1]),
+        n_frames=count,
+        mean_reprojection_error_px=float(np.mean(errors)),
+    )
+    return track, adult
 
 def _merge_by_frame(parts: list[Path], target: Path) -> None:
     """Merge per-track record files (each sorted by frame) into one file sorted by frame, track."""
