@@ -27,10 +27,6 @@ class DetectorSettings(Protocol):
     def mediapipe(self) -> MediaPipeConfig: ...
     @property
     def onnx(self) -> OnnxTopDownConfig | None: ...
-    def plain(self) -> "DetectorSettings":
-        """The settings of the plain detection: themselves, or, in a confirmed child's search
-        (lowered ``min_detection_confidence``), the same with the plain threshold."""
-        ...
 
 
 def _mediapipe_multipose(config: DetectorSettings) -> PoseDetector:
@@ -73,9 +69,7 @@ DETECTORS: dict[DetectorKind, Callable[[DetectorSettings], PoseDetector]] = {
 
 
 def create_detector(config: DetectorSettings) -> PoseDetector:
-    """The detector ``config.detector`` names, ready to use (close it when done); where
-    ``config.plain()`` has a higher threshold, an :class:`~anonymizer.detect.search.AddingDetector`
-    of the plain and the lowered one.
+    """The detector ``config.detector`` names, ready to use (close it when done).
 
     Raises:
         ConfigError: the name is unknown, or names the importer (which reads files, not frames).
@@ -84,15 +78,4 @@ def create_detector(config: DetectorSettings) -> PoseDetector:
     kind = DetectorKind(config.detector)
     if kind not in DETECTORS:
         raise ConfigError(f"detector {kind.value!r} reads keypoint files; it has no frame detector")
-    plain = config.plain()
-    if plain.min_detection_confidence <= config.min_detection_confidence:
-        return DETECTORS[kind](config)
-    # A confirmed child's search: the lowered threshold only adds people to the plain one's.
-    from anonymizer.detect.search import AddingDetector
-
-    first = DETECTORS[kind](plain)
-    try:
-        return AddingDetector(first, DETECTORS[kind](config))
-    except BaseException:
-        first.close()
-        raise
+    return DETECTORS[kind](config)
