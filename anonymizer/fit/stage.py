@@ -275,7 +275,6 @@ def run(spec: Unit, folder: Path, progress) -> dict:
     body = build_body(config)
     estimator = load_estimator(config)
     tracks: list[FitTrack] = []
-    adult_probability: dict[int, float] = {}
     part_files: list[Path] = []
     for track_id in sorted(per_track):
         observations = per_track[track_id]
@@ -299,11 +298,8 @@ def run(spec: Unit, folder: Path, progress) -> dict:
             continue
         progress(len(observations) - len(usable))
         part = folder / f".track-{track_id}.jsonl"
-        track, adult = _fit_track(spec, body, camera, floor, estimator, cues, track_id, usable, part, progress)
-        if adult is not None:
-            adult_probability[track_id] = adult
+        tracks.append(_fit_track(spec, body, camera, floor, estimator, cues, track_id, usable, part, progress))
         part_files.append(part)
-        tracks.append(track)
     _merge_by_frame(part_files, folder / FRAMES_FILE)
     FitOutput.write_tracks(folder, tracks)
     # Every track of the clip ends in a role, fitted or not; the labels stay in memory.
@@ -314,7 +310,7 @@ def run(spec: Unit, folder: Path, progress) -> dict:
             subject_id=fitted[track_id].subject_id if track_id in fitted else _subject_id(spec, cues, track_id),
             apparent_age_years=fitted[track_id].age_years if track_id in fitted else None,
             height_m=fitted[track_id].height_m if track_id in fitted else None,
-            adult_probability=adult_probability.get(track_id),
+            adult_probability=fitted[track_id].adult_probability if track_id in fitted else None,
         )
         for track_id in sorted(per_track)
     ]
@@ -330,10 +326,10 @@ def run(spec: Unit, folder: Path, progress) -> dict:
 def _fit_track(
     spec: Unit, body: BodyModel, camera: Camera, floor: Floor | None, estimator, cues: FitCues, track_id: int,
     usable: dict[int, np.ndarray], part: Path, progress,
-) -> tuple[FitTrack, float | None]:
+) -> FitTrack:
     """Fit one track's usable frames (frame -> (23, 3) keypoints) and write its records to
-    ``part``; returns its :class:`FitTrack` and the estimator's adult probability (None without
-    an estimator)."""
+    ``part``; returns its :class:`FitTrack` (its adult probability the estimator's, None without
+    one)."""
     config = spec.config
     known = np.array(sorted(usable))
     keypoints = np.stack([usable[f] for f in known])
@@ -365,8 +361,7 @@ def _fit_track(
                     errors.append(record.reprojection_error_px)
     except RuntimeError as exc:
         raise StageError("fit", spec.clip_id, f"track {track_id}: {exc}") from exc
-    adult = estimate.adult_probability if estimate is not None else None
-    track = FitTrack(
+    return FitTrack(
         track_id=track_id,
         subject_id=_subject_id(spec, cues, track_id),
         body_model=body.name,
@@ -374,7 +369,7 @@ def _fit_track(
         phenotype={k: float(v) for k, v in zip(body.shape_labels, last_piece.phenotype)},
         age_years=last_piece.age_years,
         age_sd_years=last_piece.age_sd_years,
-        adult_probability=adult,
+        adult_probability=estimate.adult_probability if estimate is not None else None,
         height_m=last_piece.height_m,
         height_sd_m=last_piece.height_sd_m,
         scale_cues=[c.value for c in last_piece.cues],
@@ -384,7 +379,6 @@ def _fit_track(
         n_frames=count,
         mean_reprojection_error_px=float(np.mean(errors)),
     )
-    return track, adult
 
 def _merge_by_frame(parts: list[Path], target: Path) -> None:
     """Merge per-track record files (each sorted by frame) into one file sorted by frame, track."""
