@@ -11,10 +11,12 @@ from __future__ import annotations
 import base64
 import io
 import logging
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from anonymizer.audit.action import sample_indices
 from anonymizer.audit.records import RunReport, Scenario
 from anonymizer.audit.report import ACTION_GATE
 
@@ -303,6 +305,21 @@ def reid_figures(report: RunReport) -> list[tuple[str, object]]:
 
 def _pngs(figures) -> list[dict]:
     return [{"alt": alt, "src": _png(fig)} for alt, fig in figures]
+
+
+def thumbnail_frames(video: Path, n_frames: int, count: int) -> list[np.ndarray]:
+    """The ``count`` frames spread over a mesh video of ``n_frames`` that the report shows as
+    its thumbnails (the video read once, front to back, up to the last of them)."""
+    from anonymizer.render.video import read_video_frames
+
+    wanted = set(sample_indices(n_frames, count))
+    out = []
+    for index, frame in enumerate(read_video_frames(video)):
+        if index in wanted:
+            out.append(frame)
+        if index >= max(wanted, default=-1):
+            break
+    return out
 
 
 def thumbnail_urls(frames: Sequence[np.ndarray], height_px: int = 150) -> list[str]:

@@ -147,14 +147,12 @@ def run_demo(
 
 def write_demo_html(config, result, video: Path, secret: bytes) -> Path:
     """``report/audit.html`` of the demo run: its report, with thumbnails of the mesh video only."""
-    from anonymizer.audit.action import sample_indices
-    from anonymizer.audit.html import write_html_report
+    from anonymizer.audit.html import thumbnail_frames, write_html_report
     from anonymizer.audit.privacy import sensitive_tokens
     from anonymizer.core.artifacts import StageStore
     from anonymizer.ingest.stage import IngestOutput
     from anonymizer.pipeline.runner import REPORT_DIR, WORK_DIR
     from anonymizer.render.stage import RenderOutput
-    from anonymizer.render.video import read_video_frames
 
     store = StageStore(result.out_dir / WORK_DIR)
     thumbnails = {}
@@ -162,9 +160,8 @@ def write_demo_html(config, result, video: Path, secret: bytes) -> Path:
         if "render" not in keys or store.load("render", keys["render"]) is None:
             continue
         clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
-        wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
         video = RenderOutput.open(store.path("render", keys["render"])).video
-        thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
+        thumbnails[clip_id] = thumbnail_frames(video, clip.n_frames, config.audit.thumbnails)
     path = result.out_dir / REPORT_DIR / HTML_REPORT_FILE
     write_html_report(result.report, thumbnails, path, sensitive_tokens(video, config.ingest), secret)
     return path

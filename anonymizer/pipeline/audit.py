@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from anonymizer.audit.action import ActionClip, measure_action_preservation, sample_frames, sample_indices
-from anonymizer.audit.html import render_html
+from anonymizer.audit.html import render_html, thumbnail_frames
 from anonymizer.audit.privacy import scan_bytes, sensitive_tokens
 from anonymizer.audit.records import ReleasedShape, RunReport
 from anonymizer.audit.reid import TrackFeatures
@@ -227,8 +227,7 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
         out.entries.append((track, records, originals, camera))
         assert release_shapes is not None  # the clip finished, so the run released its shapes
         out.released.append(release_shapes.for_clip(clip_id)[track.track_id])
-        wanted = set(sample_indices(clip.n_frames, config.audit.thumbnails))
-        out.thumbnails[clip_id] = [f for i, f in enumerate(read_video_frames(video)) if i in wanted]
+        out.thumbnails[clip_id] = thumbnail_frames(video, clip.n_frames, config.audit.thumbnails)
         out.labelled[track.subject_id] = (clip_id, label.action)
     return out
 
