@@ -2,9 +2,9 @@
 
 The reader's modules live in ``../anonymizer`` beside the pipeline's, so ``packages`` cannot
 find them from here; ``build_py`` copies the listed files into the wheel instead. The list is
-what ``import anonymizer.release`` reaches (with the body model for ``[meshes]``); a test
-imports the installed reader in a venv holding numpy and pyarrow alone, so a module missing
-here fails it.
+what ``import anonymizer.release`` reaches (with the body models for ``[meshes]``); tests
+import the installed reader in a venv holding numpy and pyarrow alone, and regenerate meshes in
+one holding what ``[meshes]`` installs alone, so a module missing here fails them.
 """
 
 from __future__ import annotations
@@ -21,12 +21,16 @@ READER_FILES = (
     "anonymizer/core/__init__.py",
     "anonymizer/core/errors.py",
     "anonymizer/release/*.py",
-    # [meshes]: anny as the fit used it
+    # [meshes]: the body models as the fit built them (registry.py), anny and, from the user's
+    # own licensed files, SMPL-A
     "anonymizer/core/records.py",
     "anonymizer/body/__init__.py",
+    "anonymizer/body/registry.py",
     "anonymizer/body/anny_model.py",
+    "anonymizer/body/smpl.py",
     "anonymizer/body/interface.py",
     "anonymizer/body/kernels.py",
+    "anonymizer/body/lbs.py",
 )
 
 

@@ -4,17 +4,22 @@ Nothing is downloaded: wheels are built with ``--no-build-isolation`` (the proje
 setuptools) and installed with ``--no-deps --no-index``. A venv's dependencies come from the
 project venv either as a ``.pth`` line naming its site-packages (every dependency, none of the
 checkout: the project's own editable finder is a ``.pth`` of that folder, and lines of a ``.pth``
-are not themselves scanned for ``.pth`` files) or as links to chosen packages alone.
+are not themselves scanned for ``.pth`` files) or as links to chosen distributions and what they
+require, nothing else.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
+import re
 import shutil
 import subprocess
 import sys
 import sysconfig
 from pathlib import Path
+
+from packaging.requirements import Requirement
 
 REPO = Path(__file__).resolve().parents[2]
 PROJECT_SITE = Path(sysconfig.get_paths()["purelib"])
@@ -50,7 +55,8 @@ def make_venv(path: Path, *, all_project_deps: bool = False, link: tuple[str, ..
     """A fresh venv without system site-packages; returns its python.
 
     ``all_project_deps`` puts the project venv's site-packages on its path (a ``.pth`` line);
-    ``link`` links only the named top-level folders and their ``*.dist-info`` / ``*.libs``.
+    ``link`` links the named distributions of the project venv and, recursively, the ones they
+    require (:func:`requirement_closure`): a venv that holds what installing them would, alone.
     """
     base = getattr(sys, "_base_executable", sys.executable)
     subprocess.run([base, "-m", "venv", "--without-pip", str(path)], check=True, capture_output=True)
@@ -59,14 +65,37 @@ def make_venv(path: Path, *, all_project_deps: bool = False, link: tuple[str, ..
                                check=True, capture_output=True, text=True).stdout.strip())
     if all_project_deps:
         (site / "project-deps.pth").write_text(f"{PROJECT_SITE}\n", encoding="utf-8")
-    for name in link:
-        matches = [PROJECT_SITE / name, *PROJECT_SITE.glob(f"{name}-*.dist-info"), *PROJECT_SITE.glob(f"{name}.libs")]
-        found = [m for m in matches if m.exists()]
-        if not found:
-            raise FileNotFoundError(f"{name} is not installed in {PROJECT_SITE}")
-        for item in found:
-            os.symlink(item, site / item.name)
+    for top in sorted({top for dist in requirement_closure(link) for top in _top_level_entries(dist)}):
+        os.symlink(PROJECT_SITE / top, site / top)
     return python
+
+
+def requirement_closure(names: tuple[str, ...]) -> list[importlib.metadata.Distribution]:
+    """The project venv's distributions ``names`` and every one they require (no extras;
+    environment markers evaluated here)."""
+    found: dict[str, importlib.metadata.Distribution] = {}
+    todo = list(names)
+    while todo:
+        name = todo.pop()
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key in found:
+            continue
+        try:
+            found[key] = dist = importlib.metadata.distribution(name)
+        except importlib.metadata.PackageNotFoundError:
+            raise FileNotFoundError(f"{name} is not installed in {PROJECT_SITE}") from None
+        for line in dist.requires or ():
+            requirement = Requirement(line)
+            if requirement.marker is None or requirement.marker.evaluate({"extra": ""}):
+                todo.append(requirement.name)
+    return list(found.values())
+
+
+def _top_level_entries(dist: importlib.metadata.Distribution) -> set[str]:
+    """The site-packages entries a distribution installed (packages, modules, its dist-info);
+    scripts outside site-packages and ``.pth`` hooks are left out."""
+    entries = {f.parts[0] for f in dist.files or () if f.parts[0] != ".."}
+    return {e for e in entries if e != "__pycache__" and not e.endswith(".pth") and (PROJECT_SITE / e).exists()}
 
 
 def pip_install(python: Path, wheel: Path) -> None:

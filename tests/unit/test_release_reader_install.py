@@ -1,9 +1,12 @@
 """The light reader (``reader/``, ``anonymizer-reader``) installs and reads a release in a venv
-that holds numpy and pyarrow and nothing else, and imports in under a second."""
+that holds numpy and pyarrow and nothing else, and imports in under a second; with what its
+``[meshes]`` extra declares (and nothing else) it regenerates the meshes and gives the PyTorch
+datasets the full package does."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import tomllib
@@ -11,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from packaging.requirements import Requirement
 
 import anonymizer
 import anonymizer.release
@@ -48,12 +52,44 @@ print(json.dumps({
 '''
 
 
+MESHES_SCRIPT = r'''
+import json, sys
+import anonymizer.release
+release = anonymizer.release.open(sys.argv[1])
+session = release.sessions[0]
+item = release.torch_dataset(window=4)[1]
+print(json.dumps({
+    "file": anonymizer.release.__file__, "vertices": session.vertices([0, 5]).tolist(), "n_faces": len(session.faces),
+    "item": {k: v.tolist() for k, v in item.items() if hasattr(v, "tolist")},
+}))
+'''
+
+
+def _reader_requirements(extra: str | None = None) -> tuple[str, ...]:
+    """The distribution names ``anonymizer-reader`` (with ``extra``) declares."""
+    project = tomllib.loads((REPO / "reader" / "pyproject.toml").read_text())["project"]
+    lines = project["dependencies"] + (project["optional-dependencies"][extra] if extra else [])
+    return tuple(dict.fromkeys(Requirement(line).name for line in lines))
+
+
 @pytest.fixture(scope="module")
-def light_python(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("reader-install")
-    wheel = build_wheel(copy_sources(root / "src") / "reader", root / "wheels")
-    python = make_venv(root / "venv", link=("numpy", "pyarrow"))
-    pip_install(python, wheel)
+def reader_wheel(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("reader-wheel")
+    return build_wheel(copy_sources(root / "src") / "reader", root / "wheels")
+
+
+@pytest.fixture(scope="module")
+def light_python(reader_wheel, tmp_path_factory) -> Path:
+    assert _reader_requirements() == ("numpy", "pyarrow")
+    python = make_venv(tmp_path_factory.mktemp("reader-install") / "venv", link=_reader_requirements())
+    pip_install(python, reader_wheel)
+    return python
+
+
+@pytest.fixture(scope="module")
+def meshes_python(reader_wheel, tmp_path_factory) -> Path:
+    python = make_venv(tmp_path_factory.mktemp("reader-meshes") / "venv", link=_reader_requirements("meshes"))
+    pip_install(python, reader_wheel)
     return python
 
 
@@ -62,8 +98,10 @@ def small_release(tmp_path_factory) -> Path:
     return build_signed_release(tmp_path_factory.mktemp("release"))
 
 
-def _run(python: Path, release: Path, cwd: Path) -> dict:
-    done = subprocess.run([str(python), "-c", SCRIPT, str(release)], cwd=cwd, capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"})
+def _run(python: Path, release: Path, cwd: Path, script: str = SCRIPT) -> dict:
+    # anny's build cache is kept (building it takes a minute and ~800 MB); nothing else of ours is passed on.
+    env = {"PATH": "/usr/bin:/bin", **{k: os.environ[k] for k in ("HOME", "ANNY_CACHE_DIR") if k in os.environ}}
+    done = subprocess.run([str(python), "-c", script, str(release)], cwd=cwd, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.splitlines()[-1])
 
@@ -90,6 +128,19 @@ def test_the_light_reader_reads_a_release_as_the_full_one_does(light_python, sma
     # What needs more than the light install says what to install, in one line.
     assert out["errors"]["vertices"].startswith("ReleaseError") and "anonymizer-reader[meshes]" in out["errors"]["vertices"]
     assert out["errors"]["torch"].startswith("ReleaseError") and "anonymizer-reader[torch]" in out["errors"]["torch"]
+
+
+def test_the_meshes_extra_alone_regenerates_meshes_and_gives_torch_datasets(meshes_python, small_release, tmp_path):
+    out = _run(meshes_python, small_release, tmp_path, MESHES_SCRIPT)
+    assert str(meshes_python.parents[1]) in out["file"]
+    full = anonymizer.release.open(small_release)
+    session = full.sessions[0]
+    np.testing.assert_allclose(np.array(out["vertices"]), session.vertices([0, 5]), atol=1e-6)
+    assert out["n_faces"] == len(session.faces) > 1000
+    item = full.torch_dataset(window=4)[1]
+    assert sorted(out["item"]) == sorted(k for k, v in item.items() if hasattr(v, "tolist"))
+    for key, value in out["item"].items():
+        np.testing.assert_array_equal(np.array(value, dtype=float), item[key].numpy().astype(float), err_msg=key)
 
 
 def test_the_light_reader_imports_in_under_a_second(light_python, tmp_path):
