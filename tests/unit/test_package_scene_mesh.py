@@ -100,3 +100,34 @@ def test_the_release_layout_shows_the_mesh():
     layout = json.loads((TEMPLATE_DIR / "foxglove-layout.json").read_text())
     topics = layout["configById"]["3D!skeleton"]["topics"]
     assert topics[TOPIC_MESH] == {"visible": True} and topics[TOPIC_SCENE] == {"visible": True}
+
+
+def test_every_foxglove_message_decodes_with_the_foxglove_sdks_own_schema(posed):
+    """Read with the plain ``mcap`` reader and decoded with the schemas Foxglove's SDK ships
+    (``foxglove.messages.<Name>.get_schema()``), not the ones the file embeds: the file's are those
+    byte for byte, and the mesh, skeleton, camera and 2D keypoints read back through them."""
+    import foxglove.messages
+    from mcap.reader import make_reader
+
+    from anonymizer.package.mcap_shard import TOPIC_ANNOTATIONS, TOPIC_CAMERA, TOPIC_TF
+    from anonymizer.package.messages import message_classes
+
+    info, batch, _, paths = posed
+    decoded: dict[str, list] = {}
+    with open(paths["mesh"], "rb") as handle:
+        for schema, channel, message in make_reader(handle).iter_messages():
+            if not schema.name.startswith("foxglove."):
+                continue
+            official = getattr(foxglove.messages, schema.name.removeprefix("foxglove.")).get_schema()
+            assert (schema.encoding, schema.data) == (official.encoding, official.data), schema.name
+            decoded.setdefault(channel.topic, []).append(message_classes(official.data)[schema.name].FromString(message.data))
+    assert set(decoded) == {TOPIC_MESH, TOPIC_SCENE, TOPIC_CAMERA, TOPIC_ANNOTATIONS, TOPIC_TF}
+    assert len(decoded[TOPIC_MESH]) == len(decoded[TOPIC_SCENE]) == len(decoded[TOPIC_CAMERA]) == N
+    assert all(m.entities[0].models[0].data[:4] == b"glTF" for m in decoded[TOPIC_MESH])
+    assert decoded[TOPIC_CAMERA][0].width == info.camera.width and decoded[TOPIC_CAMERA][0].K[0] == pytest.approx(info.camera.fx)
+    detected = np.flatnonzero(batch.has_keypoints)
+    assert len(decoded[TOPIC_ANNOTATIONS]) == len(detected) > 0
+    dots = decoded[TOPIC_ANNOTATIONS][0].points[0]
+    np.testing.assert_allclose([[p.x, p.y] for p in dots.points], batch.keypoints2d[detected[0], :, :2], atol=1e-3)
+    (tf,) = decoded[TOPIC_TF]
+    assert {t.child_frame_id for t in tf.transforms} == {"camera"}
