@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -68,8 +69,12 @@ def test_the_preview_png_shows_the_mesh_where_its_vertices_project(built, tmp_pa
 def test_the_preview_mp4_has_every_frame_and_no_audio(built, tmp_path):
     import av
 
+    # From the frame table and subject records alone: without the mesh videos and per-session files.
+    bare = tmp_path / "bare"
+    shutil.copytree(built, bare, ignore=shutil.ignore_patterns("clips", "*.mcap", "*.usdz", "*.glb", "*.bvh", "*.npz"))
+    assert not list(bare.rglob("*.mp4"))
     out = tmp_path / "look.mp4"
-    result = CliRunner().invoke(app, ["release", "preview", str(built), "--out", str(out), "--session", SESSIONS[1][1], "--scale", "0.25"])
+    result = CliRunner().invoke(app, ["release", "preview", str(bare), "--out", str(out), "--session", SESSIONS[1][1], "--scale", "0.25"])
     assert result.exit_code == 0, result.output
     with av.open(str(out)) as container:
         assert not container.streams.audio
