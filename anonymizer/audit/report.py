@@ -15,7 +15,7 @@ that the render shows the fit, not that the fit is right. It is not accuracy.
 
 from __future__ import annotations
 
-from typing import Iterable, Protocol
+from typing import Iterable, Mapping, Protocol
 
 import numpy as np
 
@@ -165,30 +165,35 @@ def subject_gates(
 
 
 def release_entries(
-    decisions: Iterable[tuple[str, StewardDecision]], gates_of: dict[str, list[Gate]]
+    decisions: Iterable[tuple[str, StewardDecision]], gates_of: Mapping[tuple[str, str], list[Gate]]
 ) -> list[ReleaseEntry]:
     """Who is released: a subject the package stage admitted (consent, confirmed child role,
-    its clip's audit; or a waiver) whose every report gate passes.
+    its clip's audit; or a waiver) whose every report gate passes, in every clip it appears in.
+
+    The release takes a subject's sessions all or none (it admits subjects, not sessions), so a
+    subject kept out of one clip is kept out of all: its other clips' entries name that clip.
 
     Args:
         decisions: (clip id, the package gate's decision) of every fitted track.
-        gates_of: subject id -> :func:`subject_gates` of it.
+        gates_of: (clip id, subject id) -> :func:`subject_gates` of that subject in that clip.
     """
-    entries = []
+    kept_out_of: dict[tuple[str, str], list[str]] = {}
     for clip_id, decision in decisions:
         kept_out = [] if decision.released else [f"release gate: {r}" for r in decision.reasons]
-        gates = gates_of.get(decision.subject_id)
+        gates = gates_of.get((clip_id, decision.subject_id))
         if gates is None:
             kept_out.append("no gate of the report covers it")
         else:
             kept_out += [g.name for g in gates if not g.passed]
+        kept_out_of[(clip_id, decision.subject_id)] = kept_out
+    waived = {(c, d.subject_id): [getattr(w, "value", str(w)) for w in d.waived] for c, d in decisions}
+    entries = []
+    for (clip_id, subject_id), kept_out in kept_out_of.items():
+        elsewhere = sorted(c for (c, s), k in kept_out_of.items() if s == subject_id and c != clip_id and k)
+        kept_out = kept_out + [f"kept out in clip {c} (a subject's sessions are released all or none)" for c in elsewhere]
         entries.append(
             ReleaseEntry(
-                subject_id=decision.subject_id,
-                clip_id=clip_id,
-                released=not kept_out,
-                decided_by=kept_out,
-                waived=[getattr(c, "value", str(c)) for c in decision.waived],
+                subject_id=subject_id, clip_id=clip_id, released=not kept_out, decided_by=kept_out, waived=waived[(clip_id, subject_id)]
             )
         )
     return sorted(entries, key=lambda e: (e.clip_id, e.subject_id))
@@ -207,7 +212,7 @@ def pipeline_release(config, clips: list[ClipAudit], decisions: Iterable[tuple[s
     """The release section of the pipeline-scope report (what ``anonymizer run`` releases)."""
     decisions = list(decisions)
     by_clip = {c.clip_id: c for c in clips}
-    gates_of = {d.subject_id: subject_gates(config, d.subject_id, by_clip.get(c), None, None, ReportScope.PIPELINE) for c, d in decisions}
+    gates_of = {(c, d.subject_id): subject_gates(config, d.subject_id, by_clip.get(c), None, None, ReportScope.PIPELINE) for c, d in decisions}
     return release_entries(decisions, gates_of)
 
 
@@ -286,14 +291,15 @@ def build_full_report(
     privacy: PrivacyAudit,
     action: ActionPreservation | None,
     reid: ReidAudit | None,
-    labelled: dict[str, tuple[str, str]],
+    labelled: Mapping[tuple[str, str], str],
     extra_missing: list[str] | None = None,
     decisions: Iterable[tuple[str, StewardDecision]] = (),
 ) -> RunReport:
     """The full report with per-subject gates and the release.
 
     Args:
-        labelled: subject id -> (clip id, action) of every labelled track.
+        labelled: (clip id, subject id) -> action of every labelled track; a subject in several
+            clips has an entry (and a row of gates) for each.
         extra_missing: measurements the caller could not make (said plainly in the report).
         decisions: (clip id, package gate decision) of every fitted track; a fitted subject
             that is not labelled has no action measured, so it is released only with the
@@ -329,15 +335,15 @@ def build_full_report(
     stand_ins = list(action.stand_ins) if action is not None else []
     by_clip = {c.clip_id: c for c in clips}
     subjects = []
-    for subject_id, (clip_id, label) in sorted(labelled.items()):
+    for (clip_id, subject_id), label in sorted(labelled.items(), key=lambda item: (item[0][1], item[0][0])):
         gates = subject_gates(config, subject_id, by_clip.get(clip_id), action_value(clip_id), reid, ReportScope.FULL, stand_ins)
         subjects.append(SubjectAudit(subject_id=subject_id, clip_id=clip_id, action=label, gates=gates, passed=all(g.passed for g in gates)))
 
     decisions = list(decisions)
-    gates_of = {s.subject_id: s.gates for s in subjects}
+    gates_of = {(s.clip_id, s.subject_id): s.gates for s in subjects}
     for clip_id, decision in decisions:
-        if decision.subject_id not in gates_of:  # fitted, not labelled: no action measured for it
-            gates_of[decision.subject_id] = subject_gates(config, decision.subject_id, by_clip.get(clip_id), None, reid, ReportScope.FULL)
+        if (clip_id, decision.subject_id) not in gates_of:  # fitted, not labelled: no action measured for it
+            gates_of[(clip_id, decision.subject_id)] = subject_gates(config, decision.subject_id, by_clip.get(clip_id), None, reid, ReportScope.FULL)
     release = release_entries(decisions, gates_of)
 
     gates = _run_gates(failed_inputs, privacy)

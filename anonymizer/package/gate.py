@@ -12,7 +12,7 @@ report marks released (:func:`anonymizer.audit.report.release_entries`): those t
 admitted *and* whose every report gate passes, action preservation and re-identification
 included unless ``[audit.gates.switched_off]`` names them. :func:`package_decisions` reads this
 gate's verdicts back for it, and :func:`release_disagreement` proves a built release holds
-exactly the report's released subjects.
+exactly the report's released subjects and sessions.
 
 A check fails closed: no roles file, no role for a track, or no audit entry for it counts as a
 failure. ``PackageConfig.gate_overrides`` may waive ``consent``, ``audit`` or ``role`` with a
@@ -130,16 +130,34 @@ def package_decisions(store, keys: dict[str, dict[str, str]]) -> list[tuple[str,
 
 
 def release_disagreement(report, release: Path | None) -> list[str]:
-    """How a built release differs from its report's release section (empty: they agree).
+    """How a built release differs from its report's release section (empty: they agree), by
+    subject and by session: each released entry (subject, clip) is a session of the release, and
+    the release holds no other.
 
     ``release`` is the release folder (None: none was built, as when nobody is released)."""
-    from anonymizer.audit.report import released_subjects
     from anonymizer.core.artifacts import MANIFEST_NAME
+    from anonymizer.release.layout import SUBJECT_FILE
 
-    wanted = released_subjects(report)
-    held: set[str] = set()
+    wanted = {(e.subject_id, e.clip_id) for e in report.release if e.released}
+    held: set[tuple[str, str]] = set()
+    problems: list[str] = []
     if release is not None and (Path(release) / MANIFEST_NAME).is_file():
-        held = set(json.loads((Path(release) / MANIFEST_NAME).read_text(encoding="utf-8"))["subjects"])
-    problems = [f"subject {s} is in the release, but the report does not release it" for s in sorted(held - wanted)]
-    problems += [f"subject {s} is released by the report, but not in the release" for s in sorted(wanted - held)]
+        for subject in json.loads((Path(release) / MANIFEST_NAME).read_text(encoding="utf-8"))["subjects"]:
+            document = Path(release) / "subjects" / subject / SUBJECT_FILE
+            try:
+                sessions = [s["session_id"] for s in json.loads(document.read_text(encoding="utf-8"))["sessions"]]
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                problems.append(f"subject {subject} is in the release without a readable {SUBJECT_FILE} ({exc})")
+                continue
+            held |= {(subject, session) for session in sessions}
+    problems += [f"subject {s} is in the release, but the report does not release it" for s in sorted({s for s, _ in held} - {s for s, _ in wanted})]
+    problems += [f"subject {s} is released by the report, but not in the release" for s in sorted({s for s, _ in wanted} - {s for s, _ in held})]
+    problems += [
+        f"session {c} of subject {s} is in the release, but the report does not release it"
+        for s, c in sorted(held - wanted) if s in {w for w, _ in wanted}
+    ]
+    problems += [
+        f"session {c} of subject {s} is released by the report, but not in the release"
+        for s, c in sorted(wanted - held) if s in {h for h, _ in held}
+    ]
     return problems

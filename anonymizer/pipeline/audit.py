@@ -64,7 +64,7 @@ class _Labelled:
     entries: list = field(default_factory=list)  # (track, its fit records, its detections by frame, camera)
     released: list[ReleasedShape] = field(default_factory=list)
     thumbnails: dict[str, list[np.ndarray]] = field(default_factory=dict)
-    labelled: dict[str, tuple[str, str]] = field(default_factory=dict)  # subject -> (clip, action)
+    labelled: dict[tuple[str, str], str] = field(default_factory=dict)  # (clip, subject) -> action; a subject may be in several clips
     missing: list[str] = field(default_factory=list)  # why a label could not be measured
 
 
@@ -228,7 +228,7 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
         assert release_shapes is not None  # the clip finished, so the run released its shapes
         out.released.append(release_shapes.for_clip(clip_id)[track.track_id])
         out.thumbnails[clip_id] = thumbnail_frames(video, clip.n_frames, config.audit.thumbnails)
-        out.labelled[track.subject_id] = (clip_id, label.action)
+        out.labelled[(clip_id, track.subject_id)] = label.action
     return out
 
 

@@ -5,6 +5,7 @@ and phone width, with screenshots."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 from itertools import product
@@ -43,7 +44,7 @@ from anonymizer.audit.report import (
     track_gates,
 )
 from anonymizer.package.config import GateCheck
-from anonymizer.package.gate import GateDecision
+from anonymizer.package.gate import GateDecision, release_disagreement
 from anonymizer.pipeline.config import PipelineConfig, load_pipeline
 from chromium import chromium
 
@@ -102,7 +103,7 @@ def _decision(subject, released=True):
 
 def _full(action, reid, subjects=("s1",), config=CONFIG, pck=None, admitted=None):
     clips = [_clip(f"c{s[1:]}", s, pck=(pck or {}).get(s, 0.9)) for s in subjects]
-    labelled = {s: (f"c{s[1:]}", "wave") for s in subjects}
+    labelled = {(f"c{s[1:]}", s): "wave" for s in subjects}
     admitted = set(subjects) if admitted is None else admitted
     decisions = [(f"c{s[1:]}", _decision(s, s in admitted)) for s in subjects]
     return build_full_report(config, clips, 0, PRIVACY, action, reid, labelled, decisions=decisions)
@@ -183,12 +184,57 @@ def test_the_release_section_follows_every_gate_and_the_package_gate(off):
 def test_an_unlabelled_fitted_subject_is_released_only_with_the_action_gate_off():
     clips = [_clip("c1", "s1")]
     decisions = [("c1", _decision("s1")), ("c1", _decision("s9"))]
-    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")}, decisions=decisions)
+    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {("c1", "s1"): "wave"}, decisions=decisions)
     assert released_subjects(report) == {"s1"}
     off = PipelineConfig(audit=AuditConfig(gates=GateConfig(switched_off={SwitchableGate.ACTION_PRESERVATION: "not labelled"})))
     clips = [ClipAudit.model_validate({**clips[0].model_dump(), "tracks": [clips[0].tracks[0].model_dump(), {**clips[0].tracks[0].model_dump(), "track_id": 1, "subject_id": "s9"}]})]
-    report = build_full_report(off, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")}, decisions=decisions)
+    report = build_full_report(off, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(), {("c1", "s1"): "wave"}, decisions=decisions)
     assert released_subjects(report) == {"s1", "s9"}
+
+
+def test_a_subject_in_two_clips_is_judged_in_each_and_released_all_or_none(tmp_path):
+    """A roster child keeps one pseudonym across its clips: each clip is a row of the report, and
+    one failing clip (here action preservation) keeps the subject out of the release entirely,
+    since the release admits subjects, not sessions."""
+    clips = [_clip("c1", "s1"), _clip("c2", "s1"), _clip("c3", "s2")]
+    labelled = {("c1", "s1"): "wave", ("c2", "s1"): "walk", ("c3", "s2"): "wave"}
+    decisions = [("c1", _decision("s1")), ("c2", _decision("s1")), ("c3", _decision("s2"))]
+    good = {"c1": 70.0, "c2": 70.0, "c3": 70.0}
+    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action(good), _reid(before=0.5, after=0.5), labelled, decisions=decisions)
+    assert [(s.subject_id, s.clip_id, s.action) for s in report.subjects] == [("s1", "c1", "wave"), ("s1", "c2", "walk"), ("s2", "c3", "wave")]
+    assert released_subjects(report) == {"s1", "s2"} and report.passed
+
+    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({**good, "c2": 45.0}), _reid(before=0.5, after=0.5), labelled, decisions=decisions)
+    rows = {(s.subject_id, s.clip_id): s.passed for s in report.subjects}
+    assert rows == {("s1", "c1"): True, ("s1", "c2"): False, ("s2", "c3"): True}  # the walk's failure is not hidden by the wave
+    entries = {(e.subject_id, e.clip_id): e for e in report.release}
+    assert not entries[("s1", "c2")].released and "normalised action preservation" in entries[("s1", "c2")].decided_by
+    assert not entries[("s1", "c1")].released
+    assert entries[("s1", "c1")].decided_by == ["kept out in clip c2 (a subject's sessions are released all or none)"]
+    assert released_subjects(report) == {"s2"} and entries[("s2", "c3")].released
+
+    # The release is checked by session: one holding a session the report did not release disagrees.
+    def release_of(held: dict[str, list[str]]) -> Path:
+        folder = tmp_path / "-".join(f"{s}{len(c)}" for s, c in held.items())
+        for subject, sessions in held.items():
+            (folder / "subjects" / subject).mkdir(parents=True)
+            document = {"subject_id": subject, "sessions": [{"session_id": c} for c in sessions]}
+            (folder / "subjects" / subject / "subject.json").write_text(json.dumps(document))
+        (folder / "manifest.json").write_text(json.dumps({"subjects": sorted(held)}))
+        return folder
+
+    assert release_disagreement(report, release_of({"s2": ["c3"]})) == []
+    assert release_disagreement(report, release_of({"s1": ["c1", "c2"], "s2": ["c3"]})) == [
+        "subject s1 is in the release, but the report does not release it"
+    ]
+    both = build_full_report(CONFIG, clips, 0, PRIVACY, _action(good), _reid(before=0.5, after=0.5), labelled, decisions=decisions)
+    assert release_disagreement(both, release_of({"s1": ["c1"], "s2": ["c3", "c4"]})) == [
+        "session c4 of subject s2 is in the release, but the report does not release it",
+        "session c2 of subject s1 is released by the report, but not in the release",
+    ]
+    assert release_disagreement(both, None) == [
+        "subject s1 is released by the report, but not in the release", "subject s2 is released by the report, but not in the release"
+    ]
 
 
 # --- name what is measured ------------------------------------------------------------------------

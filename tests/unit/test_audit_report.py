@@ -142,7 +142,7 @@ def test_switching_a_gate_off_needs_a_reason():
 def test_full_report_decides_per_subject():
     clips = [_clip("c1", "s1"), _clip("c2", "s2", pck=0.5)]
     report = build_full_report(
-        CONFIG, clips, 0, PRIVACY, _action(), _reid(), {"s1": ("c1", "wave"), "s2": ("c2", "wave")}, decisions=_admitted("s1", "s2")
+        CONFIG, clips, 0, PRIVACY, _action(), _reid(), {("c1", "s1"): "wave", ("c2", "s2"): "wave"}, decisions=_admitted("s1", "s2")
     )
     by_subject = {s.subject_id: s for s in report.subjects}
     assert by_subject["s1"].passed
@@ -160,7 +160,7 @@ def test_full_report_decides_per_subject():
 
 def test_full_report_fails_on_re_identification_above_chance_and_on_missing_scores():
     clips = [_clip("c1", "s1")]
-    labelled = {"s1": ("c1", "wave")}
+    labelled = {("c1", "s1"): "wave"}
     assert build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(0.5), labelled, decisions=_admitted("s1")).passed
     linked = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0}), _reid(1.0), labelled, decisions=_admitted("s1"))
     assert not linked.passed and any(not g.passed and "re-identification" in g.name for g in linked.gates)
@@ -170,7 +170,7 @@ def test_full_report_fails_on_re_identification_above_chance_and_on_missing_scor
 
 
 def test_reports_validate_under_the_committed_schema():
-    full = build_full_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}), _reid(), {"s1": ("c1", "wave")})
+    full = build_full_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}), _reid(), {("c1", "s1"): "wave"})
     assert validate_record("audit-report", full.model_dump(mode="json"), SCHEMAS) == []
     pipeline = build_run_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY).model_dump(mode="json")
     assert validate_record("audit-report", pipeline, SCHEMAS) == []
@@ -181,7 +181,7 @@ def test_reports_validate_under_the_committed_schema():
 
 def test_html_is_self_contained_with_plots_and_mesh_thumbnails():
     report = build_full_report(
-        CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}, real=True), _reid(), {"s1": ("c1", "wave")}, decisions=_admitted("s1")
+        CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}, real=True), _reid(), {("c1", "s1"): "wave"}, decisions=_admitted("s1")
     )
     mesh_frame = np.full((90, 160, 3), 235, dtype=np.uint8)
     html = render_html(report, {"c1": [mesh_frame, mesh_frame]})
