@@ -88,7 +88,7 @@ def decide(
         reasons.append("no audit of this track")
     elif not track_audit.passed:
         failed.append(GateCheck.AUDIT)
-        reasons.append(f"audit failed (mesh-video agreement with the fit, PCK@0.1 {track_audit.pck_010:.2f})")
+        reasons.append(f"audit failed (mesh-video agreement with the fit, not accuracy: {_agreement(track_audit)})")
     elif not audit.pixel_leak.passed:
         failed.append(GateCheck.AUDIT)
         reasons.append("the clip's mesh video failed the pixel-leak check")
@@ -109,6 +109,13 @@ def decide(
         waived=waived,
         reasons=reasons,
     )
+
+
+def _agreement(track_audit) -> str:
+    """The agreement figures of a track's audit, as the report names them."""
+    measured = [r for r in track_audit.angle_correlation.values() if r is not None]
+    angles = f"mean joint-angle r {sum(measured) / len(measured):.2f}" if measured else "joint-angle r not measured"
+    return f"PCK@0.1 {track_audit.pck_010:.2f}, {angles}"
 
 
 def package_decisions(store, keys: dict[str, dict[str, str]]) -> list[tuple[str, GateDecision]]:

@@ -107,6 +107,19 @@ def test_a_clip_that_leaks_pixels_refuses_its_subjects():
     assert decision.reasons == ["the clip's mesh video failed the pixel-leak check"]
 
 
+def test_a_refusal_by_the_audit_names_the_agreement_figure_that_failed():
+    """A track whose PCK agrees but whose limbs do not move with the fit is told by its r, and
+    neither figure is called accuracy."""
+    track = _track(CHILD)
+    audit = _audit(track)
+    still = audit.tracks[0].model_copy(update={"angle_correlation": {"right_elbow": 0.1, "left_knee": None}, "passed": False})
+    decision = decide(track, _role(track), audit.model_copy(update={"tracks": [still]}))
+    assert decision.reasons == ["audit failed (mesh-video agreement with the fit, not accuracy: PCK@0.1 0.95, mean joint-angle r 0.10)"]
+    unmeasured = still.model_copy(update={"angle_correlation": {"left_knee": None}, "pck_010": 0.2})
+    decision = decide(track, _role(track), audit.model_copy(update={"tracks": [unmeasured]}))
+    assert decision.reasons == ["audit failed (mesh-video agreement with the fit, not accuracy: PCK@0.1 0.20, joint-angle r not measured)"]
+
+
 def test_missing_roles_and_audit_fail_closed():
     track = _track(CHILD)
     decision = decide(track, None, None)
