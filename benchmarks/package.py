@@ -28,7 +28,8 @@ embedded GLB a frame): bytes, bytes a frame the mesh adds, write and load (every
 
 ``reader`` (also printed alone with ``--reader-only``): the light reader's install
 (``reader/``: numpy, pyarrow and ``anonymizer-reader`` in a fresh venv) and its size against the
-project venv's; ``import anonymizer.release`` in a fresh interpreter (best of three) there and
+project venv's, and the size of ``anonymizer-reader[meshes]`` (what that extra declares, with
+what it requires: torch, anny, pydantic); ``import anonymizer.release`` in a fresh interpreter (best of three) there and
 in the project venv; and the load of one session of a release of ``--reader-frames`` frames per
 format through the reader (Parquet arrays, the .npz, the MCAP shard) or the format's own parser.
 """
@@ -186,8 +187,10 @@ def _timed(call) -> float:
 def reader_report(frames: int) -> dict:
     """The light reader's install size and import time, and one session's load per format."""
     import sysconfig
+    import tomllib
 
     import torch
+    from packaging.requirements import Requirement
 
     import anonymizer.release
     from anonymizer.body.registry import load_body_model
@@ -212,6 +215,9 @@ def reader_report(frames: int) -> dict:
         site = next((root / "venv" / "lib").glob("python*/site-packages"))
         report["light_install_mb"] = round(_du(site) / 1e6, 1)
         report["reader_wheel_kb"] = round(wheel.stat().st_size / 1e3, 1)
+        meshes = tomllib.loads((REPO / "reader" / "pyproject.toml").read_text())["project"]["optional-dependencies"]["meshes"]
+        pip_install(make_venv(root / "venv-meshes", link=("numpy", "pyarrow", *(Requirement(line).name for line in meshes))), wheel)
+        report["meshes_install_mb"] = round(_du(next((root / "venv-meshes" / "lib").glob("python*/site-packages"))) / 1e6, 1)
         report["project_venv_mb"] = round(_du(Path(sysconfig.get_paths()["purelib"])) / 1e6, 1)
         report["import_s"] = {"light_venv": round(_import_seconds(python, root), 3), "project_venv": round(_import_seconds(Path(sys.executable), root), 3)}
 
