@@ -111,16 +111,18 @@ group, and the correlation of each limb's joint-angle time series. This checks t
 <b>not accuracy</b>: no ground truth is involved, and a fit that is wrong in the same way as the detections agrees fully.
 "not measured" means too few frames or a limb that hardly moved; it is not r = 0.</p>
 <table class="wide"><tr><th>clip</th><th>subject</th><th>agreement PCK@0.05</th><th>agreement PCK@0.1</th><th>mean angle r</th><th>re-detected</th><th>result</th></tr>
-{% for c in report.clips %}{% for t in c.tracks %}<tr><td>{{ c.clip_id }}</td><td>{{ t.subject_id }}</td><td>{{ '%.2f' % t.pck_005 }}</td><td>{{ '%.2f' % t.pck_010 }}</td>
-<td>{% set r = mean_r(t) %}{% if r is none %}<span class="nm">not measured</span>{% else %}{{ '%.2f' % r }}{% endif %}</td><td>{{ '%.0f' % (100 * t.redetected_fraction) }} %</td>
+{% for c in report.clips %}{% for t in c.tracks %}<tr><td>{{ c.clip_id }}</td><td>{{ t.subject_id }}</td>
+{% if t.frames_compared %}<td>{{ '%.2f' % t.pck_005 }}</td><td>{{ '%.2f' % t.pck_010 }}</td>{% else %}<td>{{ nm }}</td><td>{{ nm }}</td>{% endif %}
+<td>{{ fmt(mean_r(t), '%.2f') }}</td><td>{% if t.frames_compared %}{{ '%.0f' % (100 * t.redetected_fraction) }} %{% else %}{{ nm }}{% endif %}</td>
 <td class="{{ 'pass' if t.passed else 'fail' }}">{{ 'pass' if t.passed else 'FAIL' }}</td></tr>{% endfor %}{% endfor %}
+{% if not report.clips | map(attribute='tracks') | select | list %}<tr><td colspan="7">{{ nm }}: no fitted track was audited</td></tr>{% endif %}
 </table>
 {% for p in plots.kinematics %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Could anyone find out who the child is?</h2>
 <h3>Pixels and metadata</h3>
 <table class="wide"><tr><th>clip</th><th>frames checked</th><th>worst unexplained share</th><th>largest unexplained patch</th><th>worst source similarity</th><th>result</th></tr>
-{% for c in report.clips %}{% set l = c.pixel_leak %}<tr><td>{{ c.clip_id }}</td><td>{{ l.frames_checked }}</td><td>{{ '%.4f' % l.worst_unexplained_fraction }}</td><td>{{ l.worst_unexplained_region_px }} px</td><td>{{ fmt(l.worst_source_similarity) }}</td>
+{% for c in report.clips %}{% set l = c.pixel_leak %}<tr><td>{{ c.clip_id }}</td><td>{{ l.frames_checked }}</td>{% if l.frames_checked %}<td>{{ '%.4f' % l.worst_unexplained_fraction }}</td><td>{{ l.worst_unexplained_region_px }} px</td>{% else %}<td>{{ nm }}</td><td>{{ nm }}</td>{% endif %}<td>{{ fmt(l.worst_source_similarity if l.source_compared else none) }}</td>
 <td class="{{ 'pass' if l.passed else 'fail' }}">{{ 'pass' if l.passed else 'FAIL' }}</td></tr>{% endfor %}
 </table>
 <p>Metadata scan: {{ report.privacy.scanned_files }} files, {{ report.privacy.findings | length }} finding(s), {{ report.privacy.audio_streams_in_outputs }} audio stream(s):
@@ -130,7 +132,8 @@ group, and the correlation of each limb's joint-angle time series. This checks t
 {% if reid %}<table class="wide"><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
 {% for when, rows in [('none (fitted shapes)', reid.before), (reid.mitigation ~ ' (released shapes)', reid.after)] %}{% for r in rows %}<tr><td>{{ r.features }}</td><td>{{ when }}</td><td>{{ r.probes }}</td><td>{{ fmt(r.top1) }}</td><td>{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
 </table>
-<p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: the released joints lie {{ fmt(reid.kinematic_cost_mpjpe_mm) }} mm from the fitted ones on average; PCK@0.1 of their projections changes by {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
+<p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: mean distance of the released joints from the fitted ones {{ fmt(reid.kinematic_cost_mpjpe_mm) }}{{ ' mm' if reid.kinematic_cost_mpjpe_mm is not none else '' }};
+change of their projections' agreement with the detections (PCK@0.1, not accuracy) {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
 {% else %}<p class="fail">Re-identification was not measured in this report.</p>{% endif %}
 {% for p in plots.reid %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
@@ -189,6 +192,7 @@ def _interval_bars(ax, labels: Sequence[str], intervals, ylabel: str) -> None:
         if iv is None:
             _not_measured(ax, xi)
     ax.set_xticks(x, labels, fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)  # an unmeasured slot at either end stays inside the axes
     ax.set_ylabel(ylabel)
     ax.grid(axis="y", alpha=0.3)
 
@@ -253,10 +257,12 @@ def kinematic_figures(report: RunReport) -> list[tuple[str, object]]:
             continue
         width = 0.8 / len(tracks)
         x = np.arange(len(keys))
-        for n, (_, track) in enumerate(tracks):
+        repeated = len({t.subject_id for _, t in tracks}) < len(tracks)  # a subject in several clips
+        for n, (clip_id, track) in enumerate(tracks):
             values = [getattr(track, attr).get(k) for k in keys]
             slots = x + n * width
-            bars = ax.bar(slots, [np.nan if v is None else v for v in values], width, label=track.subject_id)
+            label = f"{track.subject_id} ({clip_id})" if repeated else track.subject_id
+            bars = ax.bar(slots, [np.nan if v is None else v for v in values], width, label=label)
             colour = bars.patches[0].get_facecolor() if bars.patches else "black"
             measured = [(xi, v) for xi, v in zip(slots, values) if v is not None]
             if measured:
@@ -267,6 +273,7 @@ def kinematic_figures(report: RunReport) -> list[tuple[str, object]]:
         if attr == "angle_correlation":
             ax.axhline(0.0, color="black", linewidth=0.6)
         ax.set_xticks(x + 0.4 - width / 2, [k.replace("_", "\n") for k in keys], fontsize=8)
+        ax.set_xlim(-width / 2 - 0.15, len(keys) - 0.2 - width / 2 + 0.15)  # every slot inside, measured or not
         ax.grid(axis="y", alpha=0.3)
         if len(tracks) <= 8:
             ax.legend(fontsize=7, ncol=2)
@@ -296,6 +303,7 @@ def reid_figures(report: RunReport) -> list[tuple[str, object]]:
             ax.annotate("raised", (xi + 0.2, a), xytext=(0, 4), textcoords="offset points", ha="center", fontsize=8, color="#b00020")
     ax.scatter(x, [r.chance if r.chance is not None else np.nan for r in reid.before], color="black", zorder=3, label="chance")
     ax.set_xticks(x, names)
+    ax.set_xlim(-0.6, len(names) - 0.4)
     ax.set_ylim(0, 1.1)
     ax.set_ylabel("share of probes re-identified")
     ax.set_title("Linkage attack across clips")
@@ -333,11 +341,17 @@ def thumbnail_urls(frames: Sequence[np.ndarray], height_px: int = 150) -> list[s
     return out
 
 
-def _fmt(value) -> str:
+NOT_MEASURED_HTML = '<span class="nm">not measured</span>'
+
+
+def _fmt(value, pattern: str = "%.3g"):
+    """A figure for the page; None (nothing measured) reads "not measured", never a number."""
+    from markupsafe import Markup
+
     if value is None:
-        return "n/a"
+        return Markup(NOT_MEASURED_HTML)
     if isinstance(value, float):
-        return f"{value:.3g}"
+        return pattern % value
     return str(value)
 
 
@@ -370,6 +384,7 @@ def render_html(report: RunReport, thumbnails: dict[str, list[np.ndarray]]) -> s
         released=[e for e in report.release if e.released],
         mean_r=_mean_r,
         fmt=_fmt,
+        nm=_fmt(None),
     )
 
 

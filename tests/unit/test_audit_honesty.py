@@ -280,6 +280,52 @@ def test_plots_say_not_measured_and_tell_r_0_from_no_correlation():
     assert NOT_MEASURED in _texts_of(linkage)
 
 
+def _outside_slots(fig) -> list[float]:
+    """x of each "not measured" slot drawn outside its axes (one written over the axis or cut off)."""
+    out = []
+    for ax in fig.axes:
+        low, high = ax.get_xlim()
+        out += [t.get_position()[0] for t in ax.texts if t.get_text() == NOT_MEASURED and t.get_transform() != ax.transAxes
+                and not low < t.get_position()[0] < high]
+    return out
+
+
+def test_an_unmeasured_slot_at_either_end_of_a_plot_is_inside_it():
+    edges = {"a_first": None, "m_middle": 0.5, "z_last": None}
+    clips = [_clip("c1", "s1", angles=edges, groups=edges), _clip("c2", "s1", angles=edges, groups=edges)]
+    report = build_run_report(CONFIG, clips, 0, PRIVACY)
+    figures = [fig for _, fig in kinematic_figures(report)]
+    assert [_texts_of(f).count(NOT_MEASURED) for f in figures] == [4, 4] and all(_outside_slots(f) == [] for f in figures)
+    # One subject in two clips: the legend tells the clips apart.
+    assert [t.get_text() for t in figures[0].axes[0].get_legend().get_texts()] == ["s1 (c1)", "s1 (c2)"]
+    action = _action({"c1": 70.0}, missing=Scenario.FLOOR)
+    action = action.model_copy(update={"overall": action.overall.model_copy(update={"scenarios": {**action.overall.scenarios, Scenario.CEILING: None}})})
+    (_, scenarios), _ = action_figures(_full(action, _reid()))
+    assert _texts_of(scenarios).count(NOT_MEASURED) == 2 and _outside_slots(scenarios) == []
+    unmeasured = _reid().model_copy(update={"before": [LinkageResult(features="shape", probes=0, top1=None, chance=None)],
+                                            "after": [LinkageResult(features="shape", probes=0, top1=None, chance=None)]})
+    ((_, linkage),) = reid_figures(_full(_action({"c1": 70.0}), unmeasured))
+    assert _texts_of(linkage).count(NOT_MEASURED) == 2 and _outside_slots(linkage) == []
+
+
+def test_the_page_says_not_measured_where_nothing_was_measured():
+    track = _clip("c1", "s1").tracks[0].model_copy(update={"frames_compared": 0, "pck_005": 0.0, "pck_010": 0.0, "redetected_fraction": 0.0,
+                                                           "angle_correlation": {}, "pck_010_by_group": {}, "passed": False})
+    leak = _leak().model_copy(update={"frames_checked": 0, "source_compared": False, "worst_unexplained_fraction": 0.0,
+                                      "worst_unexplained_region_px": 0, "worst_source_similarity": None, "passed": False})
+    clip = _clip("c1", "s1").model_copy(update={"tracks": [track], "pixel_leak": leak, "passed": False})
+    unmeasured = _reid().model_copy(update={"after": [LinkageResult(features="shape", probes=0, top1=None, chance=None)], "kinematic_cost_mpjpe_mm": None})
+    report = build_full_report(CONFIG, [clip], 0, PRIVACY, _action({"c1": 70.0}), unmeasured, {("c1", "s1"): "wave"}, decisions=[("c1", _decision("s1"))])
+    html = render_html(report, {})
+    rows = re.findall(r"<tr><td>c1</td>(.*?)</tr>", html, flags=re.S)
+    agreement, pixels = rows[0], rows[1]
+    assert agreement.count("not measured") == 4 and "0.00" not in agreement and "0 %" not in agreement
+    assert pixels.count("not measured") == 3 and "0.0000" not in pixels
+    assert "n/a" not in html and "not measured mm" not in html
+    empty = render_html(build_run_report(CONFIG, [clip.model_copy(update={"tracks": []})], 0, PRIVACY), {})
+    assert "not measured</span>: no fitted track was audited" in empty
+
+
 def test_a_limb_with_r_0_fails_the_default_gate_and_no_correlation_is_not_r_0():
     assert GateConfig().min_angle_correlation == 0.3
     assert load_pipeline(REPO / "pipelines" / "default.toml").audit.gates.min_angle_correlation == 0.3
