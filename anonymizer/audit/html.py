@@ -50,13 +50,12 @@ img.thumb { height: 150px; max-width: 100%; object-fit: contain; margin-right: 4
 .note { color: #555; font-size: 0.9em; }
 @media print { .banner { position: fixed; top: 0; left: 0; right: 0; } body { margin-top: 4em; } }
 @media (max-width: 640px) {
-  body { margin: 0.6em; } td, p, li { overflow-wrap: anywhere; }
+  body { margin: 0.6em; } p, li { overflow-wrap: anywhere; } td { overflow-wrap: break-word; }
   table.stack, table.stack tbody, table.stack tr, table.stack td { display: block; width: auto; }
   table.stack tr:first-child { display: none; }
   table.stack tr { border: 1px solid #ccc; margin-bottom: 0.6em; }
   table.stack td { border: none; border-bottom: 1px solid #eee; }
   table.stack td::before { content: attr(data-label) ": "; font-weight: bold; color: #555; }
-  table.wide { display: block; overflow-x: auto; }
 }
 </style></head>
 <body data-images-expected="{{ images_expected }}">
@@ -110,27 +109,29 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 group, and the correlation of each limb's joint-angle time series. This checks that the mesh video shows the fit. It is
 <b>not accuracy</b>: no ground truth is involved, and a fit that is wrong in the same way as the detections agrees fully.
 "not measured" means too few frames or a limb that hardly moved; it is not r = 0.</p>
-<table class="wide"><tr><th>clip</th><th>subject</th><th>agreement PCK@0.05</th><th>agreement PCK@0.1</th><th>mean angle r</th><th>re-detected</th><th>result</th></tr>
-{% for c in report.clips %}{% for t in c.tracks %}<tr><td>{{ c.clip_id }}</td><td>{{ t.subject_id }}</td>
-{% if t.frames_compared %}<td>{{ '%.2f' % t.pck_005 }}</td><td>{{ '%.2f' % t.pck_010 }}</td>{% else %}<td>{{ nm }}</td><td>{{ nm }}</td>{% endif %}
-<td>{{ fmt(mean_r(t), '%.2f') }}</td><td>{% if t.frames_compared %}{{ '%.0f' % (100 * t.redetected_fraction) }} %{% else %}{{ nm }}{% endif %}</td>
-<td class="{{ 'pass' if t.passed else 'fail' }}">{{ 'pass' if t.passed else 'FAIL' }}</td></tr>{% endfor %}{% endfor %}
-{% if not report.clips | map(attribute='tracks') | select | list %}<tr><td colspan="7">{{ nm }}: no fitted track was audited</td></tr>{% endif %}
+<table class="stack" id="agreement"><tr><th>clip</th><th>subject</th><th>agreement PCK@0.05</th><th>agreement PCK@0.1</th><th>mean angle r</th><th>re-detected</th><th>result</th></tr>
+{% for c in report.clips %}{% for t in c.tracks %}<tr class="track"><td data-label="clip">{{ c.clip_id }}</td><td data-label="subject">{{ t.subject_id }}</td>
+{% if t.frames_compared %}<td data-label="agreement PCK@0.05">{{ '%.2f' % t.pck_005 }}</td><td data-label="agreement PCK@0.1">{{ '%.2f' % t.pck_010 }}</td>{% else %}<td data-label="agreement PCK@0.05">{{ nm }}</td><td data-label="agreement PCK@0.1">{{ nm }}</td>{% endif %}
+<td data-label="mean angle r">{{ fmt(mean_r(t), '%.2f') }}</td><td data-label="re-detected">{% if t.frames_compared %}{{ '%.0f' % (100 * t.redetected_fraction) }} %{% else %}{{ nm }}{% endif %}</td>
+<td data-label="result" class="{{ 'pass' if t.passed else 'fail' }}">{{ 'pass' if t.passed else 'FAIL' }}</td></tr>{% endfor %}{% endfor %}
+{% if not report.clips | map(attribute='tracks') | select | list %}<tr><td colspan="7" data-label="agreement">{{ nm }}: no fitted track was audited</td></tr>{% endif %}
 </table>
 {% for p in plots.kinematics %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Could anyone find out who the child is?</h2>
 <h3>Pixels and metadata</h3>
-<table class="wide"><tr><th>clip</th><th>frames checked</th><th>worst unexplained share</th><th>largest unexplained patch</th><th>worst source similarity</th><th>result</th></tr>
-{% for c in report.clips %}{% set l = c.pixel_leak %}<tr><td>{{ c.clip_id }}</td><td>{{ l.frames_checked }}</td>{% if l.frames_checked %}<td>{{ '%.4f' % l.worst_unexplained_fraction }}</td><td>{{ l.worst_unexplained_region_px }} px</td>{% else %}<td>{{ nm }}</td><td>{{ nm }}</td>{% endif %}<td>{{ fmt(l.worst_source_similarity if l.source_compared else none) }}</td>
-<td class="{{ 'pass' if l.passed else 'fail' }}">{{ 'pass' if l.passed else 'FAIL' }}</td></tr>{% endfor %}
+<table class="stack" id="pixels"><tr><th>clip</th><th>frames checked</th><th>worst unexplained share</th><th>largest unexplained patch</th><th>worst source similarity</th><th>result</th></tr>
+{% for c in report.clips %}{% set l = c.pixel_leak %}<tr class="clip"><td data-label="clip">{{ c.clip_id }}</td><td data-label="frames checked">{{ l.frames_checked }}</td>
+{% if l.frames_checked %}<td data-label="worst unexplained share">{{ '%.4f' % l.worst_unexplained_fraction }}</td><td data-label="largest unexplained patch">{{ l.worst_unexplained_region_px }} px</td>{% else %}<td data-label="worst unexplained share">{{ nm }}</td><td data-label="largest unexplained patch">{{ nm }}</td>{% endif %}
+<td data-label="worst source similarity">{{ fmt(l.worst_source_similarity if l.source_compared else none) }}</td>
+<td data-label="result" class="{{ 'pass' if l.passed else 'fail' }}">{{ 'pass' if l.passed else 'FAIL' }}</td></tr>{% endfor %}
 </table>
 <p>Metadata scan: {{ report.privacy.scanned_files }} files, {{ report.privacy.findings | length }} finding(s), {{ report.privacy.audio_streams_in_outputs }} audio stream(s):
 <span class="{{ 'pass' if report.privacy.passed else 'fail' }}">{{ 'pass' if report.privacy.passed else 'FAIL' }}</span></p>
 {% if report.privacy.findings %}<ul>{% for f in report.privacy.findings %}<li>{{ f.file }}: {{ f.what }}</li>{% endfor %}</ul>{% endif %}
 <h3>Re-identification (linkage attack across clips)</h3>
-{% if reid %}<table class="wide"><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
-{% for when, rows in [('none (fitted shapes)', reid.before), (reid.mitigation ~ ' (released shapes)', reid.after)] %}{% for r in rows %}<tr><td>{{ r.features }}</td><td>{{ when }}</td><td>{{ r.probes }}</td><td>{{ fmt(r.top1) }}</td><td>{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
+{% if reid %}<table class="stack" id="linkage"><tr><th>features</th><th>mitigation</th><th>probes</th><th>top-1</th><th>chance</th></tr>
+{% for when, rows in [('none (fitted shapes)', reid.before), (reid.mitigation ~ ' (released shapes)', reid.after)] %}{% for r in rows %}<tr><td data-label="features">{{ r.features }}</td><td data-label="mitigation">{{ when }}</td><td data-label="probes">{{ r.probes }}</td><td data-label="top-1">{{ fmt(r.top1) }}</td><td data-label="chance">{{ fmt(r.chance) }}</td></tr>{% endfor %}{% endfor %}
 </table>
 <p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: mean distance of the released joints from the fitted ones {{ fmt(reid.kinematic_cost_mpjpe_mm) }}{{ ' mm' if reid.kinematic_cost_mpjpe_mm is not none else '' }};
 change of their projections' agreement with the detections (PCK@0.1, not accuracy) {{ fmt(reid.kinematic_cost_pck_010) }}.</p>

@@ -317,8 +317,8 @@ def test_the_page_says_not_measured_where_nothing_was_measured():
     unmeasured = _reid().model_copy(update={"after": [LinkageResult(features="shape", probes=0, top1=None, chance=None)], "kinematic_cost_mpjpe_mm": None})
     report = build_full_report(CONFIG, [clip], 0, PRIVACY, _action({"c1": 70.0}), unmeasured, {("c1", "s1"): "wave"}, decisions=[("c1", _decision("s1"))])
     html = render_html(report, {})
-    rows = re.findall(r"<tr><td>c1</td>(.*?)</tr>", html, flags=re.S)
-    agreement, pixels = rows[0], rows[1]
+    (agreement,) = re.findall(r'<tr class="track">(.*?)</tr>', html, flags=re.S)
+    (pixels,) = re.findall(r'<tr class="clip">(.*?)</tr>', html, flags=re.S)
     assert agreement.count("not measured") == 4 and "0.00" not in agreement and "0 %" not in agreement
     assert pixels.count("not measured") == 3 and "0.0000" not in pixels
     assert "n/a" not in html and "not measured mm" not in html
@@ -364,6 +364,7 @@ _PHONE = """<!DOCTYPE html><html><body style="margin:0">
 <script>
 document.getElementById("page").addEventListener("load", function () {
   var doc = this.contentDocument;
+  doc.scrollingElement.scrollTop = SCROLL;
   setTimeout(function () {
     var right = 0, tables = doc.querySelectorAll("table");
     for (var i = 0; i < tables.length; i++) { right = Math.max(right, Math.ceil(tables[i].getBoundingClientRect().right)); }
@@ -373,19 +374,20 @@ document.getElementById("page").addEventListener("load", function () {
     out.setAttribute("data-viewport-width", String(doc.documentElement.clientWidth));
     out.setAttribute("data-scroll-width", String(doc.documentElement.scrollWidth));
     out.setAttribute("data-tables-right", String(right));
+    out.setAttribute("data-scroll-top", String(Math.round(doc.scrollingElement.scrollTop)));
   }, 200);
 });
 </script></body></html>
 """
 
 
-def _browse(page: Path, tmp_path: Path, width: int | None) -> tuple[dict[str, int], np.ndarray]:
+def _browse(page: Path, tmp_path: Path, width: int | None, scroll: int = 0) -> tuple[dict[str, int], np.ndarray]:
     """(numbers on the page's <body> after load, screenshot pixels) of ``page`` on a desktop
-    window 1200 px wide (``width`` None) or a phone ``width`` CSS px wide."""
+    window 1200 px wide (``width`` None) or a phone ``width`` CSS px wide, scrolled down ``scroll`` px."""
     browser = chromium()
     if width is not None:
-        wrapper = page.with_name(f"phone-{width}.html")
-        wrapper.write_text(_PHONE.replace("PAGE", page.name).replace("390px", f"{width}px"), encoding="utf-8")
+        wrapper = page.with_name(f"phone-{width}{f'-at-{scroll}' if scroll else ''}.html")
+        wrapper.write_text(_PHONE.replace("PAGE", page.name).replace("390px", f"{width}px").replace("SCROLL", str(scroll)), encoding="utf-8")
         page = wrapper
     flags = [
         "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -435,6 +437,12 @@ def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path
         assert phone["scroll-width"] <= width and phone["tables-right"] <= width  # nothing runs off a phone's screen
         rows = _banner_rows(pixels[:, :width])
         assert len(rows) > 20 and rows.min() < 60  # the banner opens the page
+
+    # Scrolled to the end, the banner still heads the screen: it is on every screenful, not only the first.
+    scrolled, pixels = _browse(page, tmp_path, 390, scroll=10**6)
+    assert scrolled["scroll-top"] > 3000
+    rows = _banner_rows(pixels[:, :390])
+    assert len(rows) > 20 and rows.min() < 10
 
     desktop, pixels = _browse(page, tmp_path, None)
     assert desktop["images-loaded"] == desktop["images-expected"]
