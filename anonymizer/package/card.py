@@ -197,7 +197,7 @@ def _duration(seconds: float) -> str:
 def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> dict[str, str]:
     texts = _texts(config, template_dir)
     optional = {
-        "npz": "subjects/<subject>/<session>.npz    AMASS-like arrays for np.load: global_orient, body_pose, transl, phenotype and its labels, joints3d, fps, intrinsics",
+        "npz": "subjects/<subject>/<session>.npz    AMASS-like arrays for np.load: global_orient, body_pose, transl, phenotype and its labels, joints3d, fps, gender, age band, intrinsics",
         "usd": "subjects/<subject>/<session>.usdz   UsdSkel package: skeleton, animation (value clips) and, for anny or with embed_licensed_mesh, the skinned mesh (metres, Y up)",
         "bvh": "subjects/<subject>/<session>.bvh    skeleton animation (metres, Y up)",
         "gltf": "subjects/<subject>/<session>.glb    animated skeleton and, for anny or with embed_licensed_mesh, the skinned mesh (glTF 2.0 binary)",
@@ -348,7 +348,7 @@ _ENCODINGS = {
 _DESCRIPTIONS = (
     ("data/", "Parquet shard of the frame table"),
     (".mcap", "session: body parameters, 3D joints, 2D keypoints, camera and Foxglove scene with the posed mesh (MCAP, protobuf)"),
-    (".npz", "session: AMASS-like arrays for numpy (pose, translation, phenotype and labels, joints, fps, intrinsics)"),
+    (".npz", "session: AMASS-like arrays for numpy (pose, translation, phenotype and labels, joints, fps, gender, age band, intrinsics)"),
     (".usdz", "session: UsdSkel skeleton and animation (with anny's mesh)"),
     (".glb", "session: animated skeleton (with anny's skinned mesh), glTF 2.0 binary"),
     (".bvh", "session: skeleton animation, BVH"),

@@ -24,6 +24,8 @@ body_model             () str            ``anny`` or ``smpl-a`` (``surface_model
 gender                 () str            ``neutral``: one body model for every subject; any
                                          sex the shape carries is a phenotype value
 age_years, height_m    () float64        released apparent age (NaN: none) and standing height
+age_band_years         (2,) float64      [low, high) years of the age band holding age_years
+                                         (the run's band edges; NaN, NaN: no age)
 coordinate_frame       () str            what the positions are expressed in, in words
 coordinate_frames      (F,) str          ``camera``, and ``world`` where the session has one
 world_frame            () str            the world frame's convention, or why there is none
@@ -57,7 +59,8 @@ from anonymizer.package.session import FrameBatch, FrameSequence, SessionInfo
 from anonymizer.package.world import CAMERA, GRAVITY_WORLD, NO_WORLD_REASON, WORLD, WORLD_FRAME_TEXT
 from anonymizer.release.layout import CAMERA_FRAME
 
-NPZ_VERSION = "1.1.0"  # 1.1.0: coordinate_frames, world_frame and the world-frame trajectories
+# 1.1.0: coordinate_frames, world_frame and the world-frame trajectories; 1.2.0: age_band_years
+NPZ_VERSION = "1.2.0"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # the zip format's earliest date: no real time
 _PER_FRAME = ("frame", "global_orient", "body_pose", "transl", "joints3d", "keypoints2d", "observed")
 REQUIRED_KEYS = (*_PER_FRAME, "phenotype", "phenotype_labels", "fps", "pose_bones", "keypoint_names", "coordinate_frame", "coordinate_frames")
@@ -91,6 +94,7 @@ def session_npz_arrays(info: SessionInfo, batches: list[FrameBatch]) -> dict[str
         "gender": np.array("neutral", dtype=np.str_),
         "age_years": np.array(math.nan if info.age_years is None else info.age_years, np.float64),
         "height_m": np.array(info.height_m, np.float64),
+        "age_band_years": np.array(info.age_band_years or (math.nan, math.nan), np.float64),
         "coordinate_frame": np.array(CAMERA_FRAME, dtype=np.str_),
         "npz_version": np.array(NPZ_VERSION, dtype=np.str_),
         **_world_arrays(info, batches),

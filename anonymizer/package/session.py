@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -39,6 +39,7 @@ class SessionInfo:
     age_years: float | None = None
     height_sd_m: float | None = None
     world: WorldFrame | None = None  # None: no calibrated camera and floor, camera frame only
+    age_band_years: tuple[float, float] | None = None  # [low, high) years holding age_years; None: no age or no bands
 
     @classmethod
     def from_fit(
@@ -50,16 +51,19 @@ class SessionInfo:
         keypoint_names: Iterable[str],
         shape: ReleasedShape | None = None,
         world: WorldFrame | None = None,
+        age_bands_years: Sequence[float] | None = None,
     ) -> SessionInfo:
         """The session of a fitted track, with the shape it is released with.
 
         ``shape`` (the run's :class:`~anonymizer.audit.records.ReleasedShape` of this track)
         replaces the fitted phenotype, height, its uncertainty and age; None releases the fit's.
         ``world``: the session's gravity-aligned frame (:func:`~anonymizer.package.world.world_frame`)
-        where the camera and floor were calibrated.
+        where the camera and floor were calibrated. ``age_bands_years``: the run's age-band edges
+        (:class:`~anonymizer.audit.config.ReidConfig`), which name the band of the released age.
         """
         if shape is not None and (shape.track_id, shape.subject_id) != (track.track_id, track.subject_id):
             raise StageError("package", session_id, f"the released shape of track {shape.track_id} was given for track {track.track_id}")
+        age_years = shape.age_years if shape is not None else track.age_years
         return cls(
             subject_id=track.subject_id,
             session_id=session_id,
@@ -72,9 +76,10 @@ class SessionInfo:
             n_frames=track.n_frames,
             height_m=shape.height_m if shape is not None else track.height_m,
             camera=camera,
-            age_years=shape.age_years if shape is not None else track.age_years,
+            age_years=age_years,
             height_sd_m=shape.height_sd_m if shape is not None else track.height_sd_m,
             world=world,
+            age_band_years=age_band(age_years, age_bands_years) if age_years is not None and age_bands_years else None,
         )
 
     @property
@@ -84,6 +89,15 @@ class SessionInfo:
     @property
     def n_keypoints(self) -> int:
         return len(self.keypoint_names)
+
+
+def age_band(age_years: float, edges: Sequence[float]) -> tuple[float, float]:
+    """The band ``[edges[i], edges[i + 1])`` holding ``age_years``; ages outside the edges take the
+    first or last band, as the age-band mitigation does (:func:`anonymizer.shapes.generalise.age_band_template`)."""
+    if len(edges) < 2:
+        raise ValueError(f"age bands need at least two edges, got {list(edges)}")
+    band = max(0, min(len(edges) - 2, int(np.searchsorted(edges, age_years, side="right")) - 1))
+    return float(edges[band]), float(edges[band + 1])
 
 
 @dataclass(frozen=True)

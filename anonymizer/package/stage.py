@@ -246,6 +246,7 @@ def run(spec, folder: Path, progress) -> dict:
     released = {d.track_id for d in decisions if d.released}
 
     shapes = spec.input(ShapesOutput).for_tracks(spec.stage, spec.clip_id, tracks)
+    age_bands = spec.input(ShapesOutput).shapes().mitigation.age_bands_years  # the bands the shapes were generalised by
     rig_bodies: dict[str, object] = {}  # body model name -> the model rigs are built from
     pose_body = None
     sessions = []
@@ -270,7 +271,7 @@ def run(spec, folder: Path, progress) -> dict:
             # The root about which global_orient turns: anny's origin, SMPL-A's shaped pelvis.
             offset = (rig or session_rig(track, config, spec, rig_bodies)).root_offset if track.body_model != "anny" else None
             world = world_frame(floor, np.asarray(first.transl), offset)
-        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES, shape, world)
+        info = SessionInfo.from_fit(track, clip.clip_id, clip.fps, camera, KEYPOINT_NAMES, shape, world, age_bands)
         keypoints = (
             (f.frame, p.person)
             for f in spec.input(TrackOutput).frames()

@@ -83,6 +83,7 @@ def runs(tmp_path_factory):
         results[name]["height_m"] = session.document.height_m
         results[name]["age_years"] = session.document.age_years
         results[name]["arrays"] = session.arrays()
+        results[name]["npz"] = session.motion()
         table = pq.read_table(sorted((release_dir / "data").glob("*.parquet")), columns=["phenotype", "subject_id"])
         results[name]["parquet_phenotypes"] = {tuple(p) for p in table.column("phenotype").to_pylist()}
         subject = read_subject_message(session.file("mcap"))
@@ -108,6 +109,11 @@ def test_the_packaged_shape_is_the_generalised_one(runs):
     assert not np.allclose(run["arrays"]["joints3d"], np.array([r.joints3d for r in records]), atol=1e-3)
     assert run["manifest"]["shape_mitigation"]["mitigation"] == "age_band"
     assert "generalised by age band" in run["card"]
+    # The .npz names the age band the shape was generalised to, from the run's band edges.
+    edges = run["manifest"]["shape_mitigation"]["age_bands_years"]
+    low, high = run["npz"]["age_band_years"].tolist()
+    assert [low, high] in [edges[i:i + 2] for i in range(len(edges) - 1)] and low <= shape.age_years < high
+    assert float(run["npz"]["age_years"]) == shape.age_years and str(run["npz"]["gender"]) == "neutral"
     assert validate_record("released-shapes", run["shapes"].model_dump(mode="json"), REPO / "schemas") == []
     assert validate_record("release-manifest", run["manifest"], REPO / "schemas") == []
 

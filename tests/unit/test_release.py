@@ -344,10 +344,29 @@ def test_each_session_has_an_amass_like_npz_beside_its_shards(built):
             np.testing.assert_array_equal(npz["intrinsics"], session.camera.intrinsics)
             assert str(npz["gender"]) == "neutral" and str(npz["body_model"]) == "anny"
             assert "camera" in str(npz["coordinate_frame"]) and float(npz["height_m"]) == pytest.approx(session.document.height_m)
+            assert float(npz["age_years"]) == session.document.age_years
+            assert np.isnan(npz["age_band_years"]).all()  # these sessions were written without the run's age bands
         assert session.motion()["body_pose"].shape == (session.n_frames, 16, 3)
         # No build time in the zip: every entry carries the format's earliest date.
         with zipfile.ZipFile(path) as archive:
             assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+
+
+def test_the_npz_names_the_age_band_of_the_released_age(tmp_path):
+    from dataclasses import replace
+
+    from anonymizer.package.npz import SessionNpzWriter
+    from anonymizer.package.session import age_band
+
+    edges = (0.0, 1.0, 3.0, 6.0, 10.0, 14.0, 18.0, 65.0)
+    assert age_band(6.0, edges) == (6.0, 10.0) and age_band(5.99, edges) == (3.0, 6.0)
+    assert age_band(-1.0, edges) == (0.0, 1.0) and age_band(80.0, edges) == (18.0, 65.0)  # as the mitigation clamps
+    info = replace(with_ids(synthetic_session(8), "s1", "c1"), age_years=8.0, age_band_years=age_band(8.0, edges))
+    with SessionNpzWriter(tmp_path / "c1.npz", info) as writer:
+        for batch in synthetic_batches(info, batch_size=8):
+            writer.write(batch)
+    with np.load(tmp_path / "c1.npz", allow_pickle=False) as npz:
+        assert npz["age_band_years"].tolist() == [6.0, 10.0] and float(npz["age_years"]) == 8.0 and str(npz["gender"]) == "neutral"
 
 
 def test_a_damaged_npz_is_reported_by_verify(release):
