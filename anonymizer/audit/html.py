@@ -77,7 +77,7 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 {% if report.release %}<table class="stack" id="release"><tr><th>subject</th><th>clip</th><th>released</th><th>decided by</th></tr>
 {% for e in report.release %}<tr><td data-label="subject">{{ e.subject_id }}</td><td data-label="clip">{{ e.clip_id }}</td>
 <td data-label="released" class="{{ 'pass' if e.released else 'fail' }}">{{ 'released' if e.released else 'not released' }}</td>
-<td data-label="decided by">{% if e.released %}every gate passed{% if e.waived %} (waived: {{ e.waived | join(', ') }}){% endif %}{% else %}{{ e.decided_by | join('; ') }}{% endif %}</td></tr>{% endfor %}
+<td data-label="decided by">{% if e.released %}every gate passed{% if report.switched_off %} (switched off, not checked: {{ report.switched_off | map(attribute='gate') | join(', ') | replace('_', ' ') }}){% endif %}{% if e.waived %} (waived: {{ e.waived | join(', ') }}){% endif %}{% else %}{{ e.decided_by | join('; ') }}{% endif %}</td></tr>{% endfor %}
 </table>{% else %}<p class="fail">Nobody is released: no fitted subject reached the release gate.</p>{% endif %}
 
 <h2>Run gates</h2>

@@ -43,6 +43,7 @@ from anonymizer.audit.report import (
     released_subjects,
     track_gates,
 )
+from anonymizer.audit.review import reliable_adapters
 from anonymizer.package.config import GateCheck
 from anonymizer.package.gate import GateDecision, release_disagreement
 from anonymizer.pipeline.config import PipelineConfig, load_pipeline
@@ -119,6 +120,15 @@ def test_a_fake_adapter_names_its_own_model_and_is_a_stand_in():
     assert is_stand_in(describer) and is_stand_in(judge) and is_stand_in(ReliableDescriber(describer, CallPolicy()))
     assert is_stand_in(FunctionDescriber(lambda f, p: "x"))
     assert not is_stand_in(_RealLookingJudge())
+    # `anonymizer audit --describer fake-motion` swaps the adapter of the pipeline's describer and
+    # keeps its model name (Qwen): what measures is still the fake, and it says so.
+    pipeline = load_pipeline(REPO / "pipelines" / "default.toml")
+    action = pipeline.audit.action
+    assert action.describer.model == QWEN
+    action = action.model_copy(update={"describer": action.describer.model_copy(update={"adapter": "fake-motion"})})
+    config = pipeline.model_copy(update={"audit": pipeline.audit.model_copy(update={"action": action})})
+    reliable, _ = reliable_adapters(config, None)
+    assert f"{reliable.name}/{reliable.model}" == "fake-motion/frame-differences-v1" and is_stand_in(reliable)
 
 
 class _RealLookingJudge:
@@ -179,6 +189,11 @@ def test_the_release_section_follows_every_gate_and_the_package_gate(off):
         assert set(entry.decided_by) >= {g.name for g in subject.gates if not g.passed}
         assert report.passed == expected  # a PASS always releases someone, and a FAIL subject never is
         assert [s.gate for s in report.switched_off] == sorted(g.value for g in off)
+        if entry.released:  # a release past switched-off gates says they were not checked
+            html = render_html(report, {})
+            cell = re.search(r'<td data-label="decided by">(.*?)</td>', html).group(1)
+            names = ", ".join(g.value.replace("_", " ") for g in sorted(off, key=lambda g: g.value))
+            assert cell == ("every gate passed" + (f" (switched off, not checked: {names})" if off else ""))
 
 
 def test_an_unlabelled_fitted_subject_is_released_only_with_the_action_gate_off():
