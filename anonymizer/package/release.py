@@ -271,6 +271,10 @@ def build_release(
     sign_manifest(staging, signing_key)
     seal(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
+    if config.date_published is None:
+        # No date is made up (nor the build's taken: the same inputs give the same bytes), but a
+        # published dataset's Croissant should state one: mlcroissant warns without it.
+        logger.warning("release %s states no publication date (Croissant datePublished): set [package] date_published before publishing it", final)
     return final
 
 

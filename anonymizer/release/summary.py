@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
-from anonymizer.release.layout import CLIPS_DIR, LICENSE_FILE, VIDEO_FILE
+from anonymizer.release.layout import CLIPS_DIR, CROISSANT_FILE, LICENSE_FILE, VIDEO_FILE
 
 
 def release_info(release) -> dict[str, Any]:
@@ -43,11 +45,21 @@ def release_info(release) -> dict[str, Any]:
         "files": len(manifest.files),
         "bytes": sum(int(f.get("size", 0)) for f in manifest.files),
         "signed": (release.path / "manifest.sig").is_file(),
+        "date_published": _date_published(release.path / CROISSANT_FILE),
         "per_subject": {
             sid: {"sessions": len(subject.sessions), "frames": sum(s.n_frames for s in subject.sessions.values())}
             for sid, subject in release.subjects.items()
         },
     }
+
+
+def _date_published(croissant: Path) -> str | None:
+    """The Croissant metadata's ``datePublished`` (its date part), None where it states none."""
+    try:
+        stated = json.loads(croissant.read_text(encoding="utf-8")).get("datePublished")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return str(stated)[:10] if stated else None
 
 
 def info_lines(info: dict[str, Any]) -> list[str]:
@@ -65,5 +77,6 @@ def info_lines(info: dict[str, Any]) -> list[str]:
         f"  gate: overrides {', '.join(gate['overrides']) or 'none'}; waived {waived}"
         + (f" (reason: {gate['reason']})" if gate["reason"] else ""),
         f"  licence: {info['license']}" + (f" (terms in {info['license_file']})" if info["license_file"] else ""),
-        f"  {info['files']} files, {info['bytes'] / 1e6:.1f} MB, " + ("signed (manifest.sig)" if info["signed"] else "NOT signed"),
+        f"  {info['files']} files, {info['bytes'] / 1e6:.1f} MB, " + ("signed (manifest.sig)" if info["signed"] else "NOT signed")
+        + f"; published {info['date_published'] or '(no date stated)'}",
     ]

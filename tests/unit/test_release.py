@@ -405,14 +405,39 @@ def test_info_summarises_the_release_without_reading_frames(built):
     json.dumps(info)  # JSON-able, for --json
 
 
-def test_croissant_states_the_configured_date_and_homepage(tmp_path):
+def test_croissant_states_the_configured_date_and_homepage(tmp_path, caplog):
     import datetime
+    import logging
+
+    import mlcroissant
 
     config = CONFIG.model_copy(update={"date_published": datetime.date(2026, 11, 30), "homepage": "https://example.org/kids-motion"})
-    built = _build(tmp_path, config)
+    with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
+        built = _build(tmp_path, config)
+    assert "publication date" not in caplog.text
     document = json.loads((built / "croissant.json").read_text())
     assert document["datePublished"] == "2026-11-30" and document["url"] == "https://example.org/kids-motion"
+    issues = mlcroissant.Dataset(jsonld=str(built / "croissant.json")).metadata.issues
+    assert not issues.errors and not issues.warnings, issues.report()  # every recommended property stated
+    assert anonymizer.release.open(built).info()["date_published"] == "2026-11-30"
     assert verify_release(built) == []
+
+
+def test_a_release_without_a_date_says_so_where_the_steward_looks(built, tmp_path, caplog):
+    import logging
+
+    import mlcroissant
+
+    from anonymizer.release.summary import info_lines
+
+    info = anonymizer.release.open(built).info()
+    assert info["date_published"] is None and "published (no date stated)" in " ".join(info_lines(info))
+    # mlcroissant's one remark on such a release is the date.
+    warnings = mlcroissant.Dataset(jsonld=str(built / "croissant.json")).metadata.issues.warnings
+    assert len(warnings) == 1 and "datePublished" in next(iter(warnings))
+    with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
+        _build(tmp_path)
+    assert "states no publication date" in caplog.text and "date_published" in caplog.text
 
 
 def test_the_card_is_huggingface_hubs_with_task_categories_and_a_gated_access_form(built):
