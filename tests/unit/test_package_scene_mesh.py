@@ -124,6 +124,10 @@ def test_every_foxglove_message_decodes_with_the_foxglove_sdks_own_schema(posed)
     assert set(decoded) == {TOPIC_MESH, TOPIC_SCENE, TOPIC_CAMERA, TOPIC_ANNOTATIONS, TOPIC_TF}
     assert len(decoded[TOPIC_MESH]) == len(decoded[TOPIC_SCENE]) == len(decoded[TOPIC_CAMERA]) == N
     assert all(m.entities[0].models[0].data[:4] == b"glTF" for m in decoded[TOPIC_MESH])
+    names = list(info.keypoint_names)
+    indices = list(decoded[TOPIC_SCENE][0].entities[0].lines[0].indices)
+    pairs = {(names[a], names[b]) for a, b in zip(indices[0::2], indices[1::2])}
+    assert {("nose", "left_eye"), ("left_ear", "left_shoulder"), ("right_ear", "right_shoulder")} <= pairs  # the face joined to the body
     assert decoded[TOPIC_CAMERA][0].width == info.camera.width and decoded[TOPIC_CAMERA][0].K[0] == pytest.approx(info.camera.fx)
     detected = np.flatnonzero(batch.has_keypoints)
     assert len(decoded[TOPIC_ANNOTATIONS]) == len(detected) > 0
