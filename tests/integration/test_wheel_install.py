@@ -78,3 +78,22 @@ def test_the_installed_demo_runs_from_another_folder(installed, tmp_path):
     assert card.startswith("---\n") and "## Loading" in card  # rendered from the packaged template
     verified = subprocess.run([str(python.parent / "anonymizer"), "verify", str(manifest.parent)], cwd=elsewhere, capture_output=True, text=True)
     assert verified.returncode == 0, verified.stdout + verified.stderr
+
+
+def test_a_wheel_built_from_the_sdist_carries_them_too(tmp_path):
+    """pip installs from the sdist where no wheel fits: MANIFEST.in must put the folders in it."""
+    import tarfile
+
+    source = copy_sources(tmp_path / "src")
+    subprocess.run(
+        [sys.executable, "-c", f"from setuptools import build_meta; build_meta.build_sdist({str(tmp_path / 'sdist')!r})"],
+        cwd=source, check=True, capture_output=True, text=True,
+    )
+    (sdist,) = (tmp_path / "sdist").glob("*.tar.gz")
+    with tarfile.open(sdist) as archive:
+        archive.extractall(tmp_path / "unpacked", filter="data")
+    (project,) = (tmp_path / "unpacked").iterdir()
+    names = set(zipfile.ZipFile(build_wheel(project, tmp_path / "wheels")).namelist())
+    tracked = subprocess.run(["git", "ls-files", "pipelines", "release", "schemas"], cwd=Path(__file__).resolve().parents[2],
+                             check=True, capture_output=True, text=True).stdout.split()
+    assert tracked and {f"anonymizer/_resources/{path}" for path in tracked} <= names
