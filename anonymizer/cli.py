@@ -66,20 +66,25 @@ def _interrupted(out: Path) -> None:
     stages = sorted(kept, key=lambda stage: (order.index(stage) if stage in order else len(order), stage))
     per_stage = f" ({', '.join(f'{stage} {kept[stage]}' for stage in stages)})" if kept else ""
     console.print(
-        f"[bold red]interrupted:[/] {sum(kept.values())} finished stage output(s){per_stage} kept under {work}. "
+        f"[bold red]interrupted:[/] {sum(kept.values())} finished stage output(s){per_stage} kept under {escape(str(work))}. "
         "Run the same command again to resume: finished outputs are reused, the rest is redone.",
         soft_wrap=True,
     )
     raise typer.Exit(130)
 
 
-def _print_run(result) -> None:
+def _print_run(result, preview_stats=None) -> None:
+    """The stages' counts and real wall times (then the previews', when written), the clip
+    audits, the privacy scan, the notices and the failures."""
     from anonymizer.terminal import stage_units
 
     for stage, stats in result.stages.items():
         # The stage's real wall time, measured by the runner around its units (not a bar's clock).
         timing = f" in {format_seconds(stats.seconds)} ({stats.frames} {stage_units(stage)})" if stats.ran else ""
         console.print(f"  {stage:<10} ran {stats.ran}, cached {stats.cached}, failed {stats.failed}{timing}", markup=False)
+    if preview_stats is not None:
+        timing = f" in {format_seconds(preview_stats.seconds)} ({preview_stats.frames} frames)" if preview_stats.ran else ""
+        console.print(f"  {PREVIEW_STEP:<10} wrote {preview_stats.ran}, reused {preview_stats.cached}{timing}", markup=False)
     if result.report is not None:
         report = result.report
         for clip in report.clips:
@@ -103,38 +108,43 @@ def _print_run(result) -> None:
             console.print(f"  [red]{escape(failure.source)}[/] ({failure.stage}): {escape(failure.problem)}", soft_wrap=True)
 
 
-def _print_outcomes(result, previews: dict[str, Path], overrides_dir: Path | None) -> None:
-    """One line per input (people found, fitted, left out and why, released), then the release
-    folder, or what a steward does next when nobody was released. The next steps follow the
-    reasons that kept each subject out (a review, ``anonymizer audit`` or a gate switched off, the
-    report), per input and, when nobody was released, for the run."""
-    from anonymizer.pipeline.outcome import REVIEW_STEP, input_outcomes
+def _print_outcomes(result, previews: dict[str, Path], overrides_dir: Path | None, places=None) -> None:
+    """One line per input (people found, fitted, left out and why, released, or the stage it
+    failed at), then the release folder, or what a steward does next when nobody was released.
+    The next steps follow the reasons that kept each subject out (a review, ``anonymizer audit``
+    or a gate switched off, the report, a failure to fix), per input and, when nobody was
+    released, for the run; their commands name the run's folders (``places``, a RunPlaces)."""
+    from anonymizer.pipeline.outcome import FAILURE_STEP, RunPlaces, input_outcomes, review_step
 
+    places = places or RunPlaces()
     outcomes = input_outcomes(result)
     for outcome in outcomes:
         console.print(f"  {outcome.line()}", markup=False, highlight=False)
-        for step in outcome.next_steps():
+        for step in outcome.next_steps(places=places):
             console.print(f"    next: {step}", markup=False, highlight=False)
     for clip_id, folder in previews.items():
         console.print(f"  preview of {result.clips[clip_id]}: {folder}", markup=False, highlight=False)
     if result.released is not None and Path(result.released).is_dir():
         console.print(f"release: {result.released}", markup=False, highlight=False)
     else:
+        failures = bool(getattr(result, "failures", None))
         fitted = sum(o.fitted for o in outcomes)
         gated = sum(o.fitted for o in outcomes if o.packaged)
-        if not fitted:
+        tracked = sum(o.tracked for o in outcomes)
+        if not fitted and failures:
+            why, step = "no track was fitted", FAILURE_STEP
+        elif not fitted and tracked:
             why = "no track was fitted"
+            step = "see in the lines above why each input's tracks were left out (too short, too few visible keypoints, or dropped in a review)"
+        elif not fitted:
+            why, step = "no person was found in any input", "check the inputs show people"
         elif not gated:
             why = "no clip with a fitted track reached the package stage: see the failures above"
+            # No gate said why: the failures block the release, and the previews may still show unnamed tracks.
+            step = FAILURE_STEP + "; " + review_step("<input>", places)
         else:
             why = f"none of the {gated} fitted track(s) that reached the release gate passed it"
-        if not fitted:
-            step = "check the inputs show people (see the lines above)"
-        elif not gated:
-            # No gate said why: the failures block the release, and the previews may still show unnamed tracks.
-            step = "fix the failures above and " + REVIEW_STEP.format(source="<input>")
-        else:
-            steps = list(dict.fromkeys(s for o in outcomes for s in o.next_steps(source="<input>")))
+            steps = list(dict.fromkeys(s for o in outcomes for s in o.next_steps(source="<input>", places=places)))
             step = "; ".join(steps) or "nothing to fix if that is right: every refused track is one the steward confirmed as an adult or other"
         console.print(f"release: nobody released ({why}); no release folder was written. Next: {step}.", markup=False, highlight=False)
     console.print(f"report:  {result.report_path}", markup=False, highlight=False)
@@ -193,20 +203,25 @@ def run(
         logging.getLogger(__name__).info("override files: %s", overrides_dir)
     try:
         config = _with_runtime(_with_model_files(load_pipeline(pipeline), body_model_path, kid_template, vposer), device, workers)
+        _check_device(config.fit.device, "--device" if device is not None else pipeline)
         secret = load_secret(key_file)
         from anonymizer.fit.stage import make_fit_cues
 
         cues = make_fit_cues(camera, roster, overrides_dir)
         with native_stderr_to(private_dir / NATIVE_LOG), make_progress(quiet) as progress:
+            _build_anny_once(config)
             result = run_pipeline(config, input, out, private_dir, secret, progress=progress, fit_cues=cues)
-        write_run_record(private_dir, out, camera=camera, roster=roster, overrides_dir=overrides_dir)
-        previews = _write_previews(config, result, private_dir, overrides_dir, roster) if preview else {}
+            write_run_record(private_dir, out, camera=camera, roster=roster, overrides_dir=overrides_dir)
+            previews, preview_stats = _write_previews(config, result, private_dir, overrides_dir, roster, progress) if preview else ({}, None)
     except AnonymizerError as exc:
         _fail(exc)
     except KeyboardInterrupt:
         _interrupted(out)
-    _print_run(result)
-    _print_outcomes(result, previews, overrides_dir)
+    _print_run(result, preview_stats)
+    from anonymizer.pipeline.outcome import RunPlaces
+
+    places = RunPlaces(private_dir=str(private_dir), out=str(out), pipeline=str(pipeline), key_file=str(key_file) if key_file else None)
+    _print_outcomes(result, previews, overrides_dir, places)
     if result.failures:
         raise typer.Exit(1)
 
@@ -231,24 +246,91 @@ def _with_runtime(config, device: str | None, workers: int | None):
     return config
 
 
-def _write_previews(config, result, private_dir: Path, overrides_dir: Path | None, roster: Path | None) -> dict[str, Path]:
-    """The overlay preview of every fitted clip, in the private folder; clip id -> folder."""
+def _build_anny_once(config) -> None:
+    """On a machine that never built the anny body model, build it here, before any stage.
+
+    The stages build their body model in worker processes, whose log lines reach no terminal:
+    the first build there (about a minute) would pass unannounced. Built here, anny's own
+    notice ("building the anny body model ...") reaches the steward, and every worker then
+    loads it from anny's cache in a second. Once built, this does nothing.
+    """
+    if config.fit.body_model != "anny":
+        return
+    from anny.paths import get_anny_cache_path
+
+    cache = get_anny_cache_path()
+    if cache.is_dir() and any(cache.iterdir()):
+        return
+    from anonymizer.body.registry import load_body_model
+
+    load_body_model("anny", device="cpu")
+
+
+def _check_device(device: str, source) -> None:
+    """Refuse a torch device this machine lacks before any stage runs (else every clip's fit
+    fails alone, with torch's own words).
+
+    Raises:
+        ConfigError: ``device`` is no torch device, or names a CUDA or MPS device not present.
+    """
+    import torch
+
+    from anonymizer.core.errors import ConfigError
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigError(f"fit device {device!r} is not a torch device ({exc}); give cpu, cuda or cuda:N", source) from exc
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(f"fit device {device!r}: this machine's torch sees no CUDA GPU (torch {torch.__version__}); give --device cpu", source)
+        if parsed.index is not None and parsed.index >= count:
+            raise ConfigError(f"fit device {device!r}: torch sees {count} CUDA GPU(s), cuda:0 to cuda:{count - 1}", source)
+    elif parsed.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"fit device {device!r}: MPS is not available on this machine; give --device cpu", source)
+
+
+def _write_previews(config, result, private_dir: Path, overrides_dir: Path | None, roster: Path | None, progress):
+    """The overlay preview of every fitted clip, in the private folder, its frames counted on
+    ``progress`` as a stage's are; returns (clip id -> folder, the step's StageStats)."""
+    import time
+
     from anonymizer.core.artifacts import StageStore
-    from anonymizer.pipeline.runner import WORK_DIR
-    from anonymizer.review.preview import write_preview
+    from anonymizer.ingest.stage import IngestOutput
+    from anonymizer.pipeline.runner import WORK_DIR, StageStats
+    from anonymizer.review.preview import preview_dir, preview_is_current, write_preview
 
     store = StageStore(Path(result.out_dir) / WORK_DIR)
-    previews = {}
-    for clip_id, source in result.clips.items():
+    stats = StageStats()
+    previews, todo = {}, []
+    for clip_id in result.clips:
         keys = result.keys.get(clip_id, {})
         tracked = store.load("track", keys["track"]) if "track" in keys else None
         # A clip whose fit is sealed has a preview, whatever a later stage made of it.
         if tracked is None or not tracked.summary.get("tracks") or "fit" not in keys or store.load("fit", keys["fit"]) is None:
             continue  # nobody to look at, or no fit
+        if preview_is_current(private_dir, clip_id, keys["fit"], overrides_dir=overrides_dir, roster=roster):
+            previews[clip_id] = preview_dir(private_dir, clip_id)
+            stats.cached += 1
+        else:
+            todo.append(clip_id)
+    stats.frames = sum(IngestOutput.open(store.path("ingest", result.keys[c]["ingest"])).clip().n_frames for c in todo)
+    progress.start(PREVIEW_STEP, stats.frames)
+    started = time.perf_counter()
+    for clip_id in todo:
         previews[clip_id] = write_preview(
-            config, store, keys, clip_id, Path(source), private_dir, result.out_dir, overrides_dir=overrides_dir, roster=roster
-        )
-    return previews
+            config, store, result.keys[clip_id], clip_id, Path(result.clips[clip_id]), private_dir, result.out_dir,
+            overrides_dir=overrides_dir, roster=roster, progress=lambda n: progress.advance(PREVIEW_STEP, n),
+        )  # fmt: skip
+        stats.ran += 1
+    progress.finish(PREVIEW_STEP)
+    stats.seconds = time.perf_counter() - started if todo else 0.0
+    return {c: previews[c] for c in result.clips if c in previews}, stats
+
+
+# The progress name of the previews, written after the stages (not a stage: nothing reads them).
+PREVIEW_STEP = "preview"
 
 
 @app.command()
@@ -344,7 +426,12 @@ def demo(
     if not acc:
         console.print("[red]no fit to score against the ground truth[/]")
         raise typer.Exit(1)
-    _print_outcomes(outcome.result, {}, None)
+    from anonymizer.pipeline.outcome import RunPlaces
+
+    # The demo's key file lies in its private folder (anonymizer.demo.job writes it there).
+    key = private / "steward.key"
+    places = RunPlaces(private_dir=str(private), out=str(out), pipeline=str(pipeline), key_file=str(key) if key.is_file() else None)
+    _print_outcomes(outcome.result, {}, None, places)
     if outcome.html_path is not None:
         # The report a person reads (the line above is its JSON).
         console.print(f"html:    {outcome.html_path}", markup=False, highlight=False)
@@ -414,10 +501,10 @@ def _verify(release: Path, public_key: Optional[str] = None) -> None:
         _fail(exc)
     if problems:
         for problem in problems:
-            console.print(f"[red]{problem}[/]")
-        console.print(f"[bold red]{len(problems)} problem(s) in {release}[/]")
+            console.print(f"[red]{escape(problem)}[/]")
+        console.print(f"[bold red]{len(problems)} problem(s) in {escape(str(release))}[/]")
         raise typer.Exit(1)
-    console.print(f"{release}: every file, checksum, schema and CRC verified")
+    console.print(f"{release}: every file, checksum, schema and CRC verified", markup=False)
 
 
 @app.command()
@@ -478,7 +565,7 @@ def preview_command(
         render_preview(chosen, out, frames=frames, scale=scale)
     except AnonymizerError as exc:
         _fail(exc)
-    console.print(f"preview of {chosen.subject.subject_id}/{chosen.session_id}: {out}")
+    console.print(f"preview of {chosen.subject.subject_id}/{chosen.session_id}: {out}", markup=False)
 
 
 estimator_app = typer.Typer(help="The keypoint estimator of size and age (AionHMR-b-kp).", no_args_is_help=True)
@@ -597,11 +684,13 @@ def audit_command(
         if judge:
             action = action.model_copy(update={"judge": action.judge.model_copy(update={"adapter": judge})})
         config = config.model_copy(update={"audit": config.audit.model_copy(update={"action": action})})
+        _check_device(config.fit.device, pipeline)
         secret = load_secret(key_file)
         with native_stderr_to(private_dir / NATIVE_LOG), make_progress(quiet) as progress:
             from anonymizer.fit.stage import make_fit_cues
 
             cues = make_fit_cues(camera, roster, overrides_dir)
+            _build_anny_once(config)
             outcome = run_audit(config, read_labels(labels), out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:
         _fail(exc)
@@ -617,21 +706,23 @@ def audit_command(
                 f"  re-identification from {before.features}: top-1 {_pct(before.top1)} -> {_pct(after.top1)} "
                 f"({report.reidentification.mitigation}), chance {_pct(before.chance)}"
             )
+    # Every text below may hold TOML table names ([audit.gates.switched_off]) or a steward's
+    # reason in brackets: escaped, so Rich markup never swallows them.
     for subject in report.subjects:
         failed = [g.name for g in subject.gates if not g.passed]
-        console.print(f"  subject {subject.subject_id} ({subject.action}): {'pass' if subject.passed else 'FAIL: ' + '; '.join(failed)}")
+        console.print(escape(f"  subject {subject.subject_id} ({subject.action}): {'pass' if subject.passed else 'FAIL: ' + '; '.join(failed)}"))
     for item in report.missing:
-        console.print(f"  [red]missing:[/] {item}")
+        console.print(f"  [red]missing:[/] {escape(item)}")
     for flag in report.flags:
-        console.print(f"  [red]flagged:[/] {flag}")
+        console.print(f"  [red]flagged:[/] {escape(flag)}")
     for off in report.switched_off:
-        console.print(f"  gate switched off: {off.gate} ({off.reason})")
+        console.print(escape(f"  gate switched off: {off.gate} ({off.reason})"))
     for entry in report.release:
         why = "released" if entry.released else "not released: " + "; ".join(entry.decided_by)
-        console.print(f"  release {entry.subject_id}: {why}")
+        console.print(escape(f"  release {entry.subject_id}: {why}"))
     if report.stand_ins:
-        console.print(f"  [yellow]DRY RUN:[/] {', '.join(report.stand_ins)} stood in for a model; this is no decision")
-    console.print(f"audit: {report.decision}\nreport: {outcome.html_path}\n        {outcome.json_path}")
+        console.print(f"  [yellow]DRY RUN:[/] {escape(', '.join(report.stand_ins))} stood in for a model; this is no decision")
+    console.print(escape(f"audit: {report.decision}\nreport: {outcome.html_path}\n        {outcome.json_path}"))
     if not report.passed:
         raise typer.Exit(1)
 

@@ -4,7 +4,7 @@ The edge of the library (the CLI uses it; no stage imports it). Two kinds of pro
 
 * on a terminal, :class:`RichProgress`: one bar per stage that counts what the stage counts
   (frames for most, see ``anonymizer.pipeline.runner.PROGRESS_UNITS``) with a clock that runs
-  until the stage ends;
+  until the stage ends (:class:`StageClock`), not until its count is full;
 * anywhere else (``nohup``, CI, cron, a pipe), :class:`PlainProgress`: a plain log line when a
   stage starts, one every ``interval_s`` while it runs (even when no unit has reported, so a long
   fit is visibly alive), and one when it ends with its real wall time.
@@ -25,7 +25,8 @@ from typing import Iterator
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn
+from rich.text import Text
 
 # soft_wrap: Rich would otherwise fold every line at the terminal's width (80 columns when the
 # output is not a terminal), cutting paths in two.
@@ -33,6 +34,8 @@ console = Console(stderr=True, soft_wrap=True)
 
 # Seconds between two plain progress lines; ANONYMIZER_PROGRESS_INTERVAL_S changes it.
 DEFAULT_PROGRESS_INTERVAL_S = 30.0
+# No "working" line before this many seconds without a stage: the short gaps between stages say nothing.
+_MIN_IDLE_S = 1.0
 # Third-party loggers that speak at INFO or WARNING about things a steward cannot act on
 # (absl: mlcroissant's warning on every verify; datasets: "JAX version ... available").
 _QUIET_LOGGERS = {"absl": logging.ERROR, "anny": logging.WARNING, "matplotlib": logging.WARNING, "PIL": logging.WARNING,
@@ -116,17 +119,39 @@ def native_stderr_to(log_file: Path) -> Iterator[None]:
             terminal.close()
 
 
+class StageClock(ProgressColumn):
+    """A stage's wall time, from :meth:`RichProgress.start` to :meth:`RichProgress.finish`.
+
+    Rich's own elapsed column stops when the count reaches its total, and a unit still works
+    after its last item (writing and sealing its output, the worker shutting down): that clock
+    would show less than the stage took. This one runs until the stage is finished, so the bar
+    and the run's summary line read the same time.
+    """
+
+    def __init__(self, clock=time.monotonic):
+        super().__init__()
+        self._clock = clock
+
+    def render(self, task) -> Text:
+        started = task.fields.get("started")
+        if started is None:
+            return Text("-:--", style="progress.elapsed")
+        ended = task.fields.get("ended")
+        return Text(format_seconds((ended if ended is not None else self._clock()) - started), style="progress.elapsed")
+
+
 class RichProgress:
     """Progress bars on a terminal, one per stage, counting the stage's own items."""
 
-    def __init__(self, enabled: bool = True):
+    def __init__(self, enabled: bool = True, clock=time.monotonic):
         self.enabled = enabled
+        self._clock = clock
         self._bars = Progress(
             TextColumn("[bold]{task.description:<10}"),
             BarColumn(),
             MofNCompleteColumn(),
             TextColumn("{task.fields[units]}"),
-            TimeElapsedColumn(),
+            StageClock(clock),
             TimeRemainingColumn(),
             console=console,
             disable=not enabled,
@@ -141,22 +166,31 @@ class RichProgress:
         self._bars.__exit__(*exc)
 
     def start(self, stage: str, total: int) -> None:
-        self._tasks[stage] = self._bars.add_task(stage, total=max(total, 1), completed=0 if total else 1, units=stage_units(stage))
+        self._tasks[stage] = self._bars.add_task(
+            stage, total=max(total, 1), completed=0 if total else 1, units=stage_units(stage), started=self._clock(), ended=None,
+        )  # fmt: skip
 
     def advance(self, stage: str, n: int) -> None:
         self._bars.advance(self._tasks[stage], n)
 
     def finish(self, stage: str) -> None:
         task = self._tasks[stage]
-        self._bars.update(task, completed=self._bars.tasks[task].total)
+        self._bars.update(task, completed=self._bars.tasks[task].total, ended=self._clock())
+
+    def elapsed(self, stage: str) -> str:
+        """What the stage's clock shows now (``m:ss``)."""
+        task = self._bars.tasks[self._tasks[stage]]
+        return StageClock(self._clock).render(task).plain
 
 
 class PlainProgress:
     """Plain, periodic log lines for output that is not a terminal.
 
     ``stage: 120/480 frames (25 %), 1:02 elapsed`` every ``interval_s`` while a stage runs, a
-    line when it starts and one with its wall time when it ends. Thread-safe: units in a process
-    pool report from the executor's drain thread.
+    line when it starts and one with its wall time when it ends; between stages (or after the
+    last, while a full audit measures), ``working: 1:00 since the package stage ended`` once
+    no stage has run for ``interval_s``. Thread-safe: units in a process pool report from the
+    executor's drain thread.
     """
 
     def __init__(self, enabled: bool = True, interval_s: float | None = None, write=None):
@@ -172,6 +206,7 @@ class PlainProgress:
         self._started = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._ended: tuple[str, float] | None = None  # the last stage finished, and when
 
     def __enter__(self):
         if self.enabled:
@@ -194,6 +229,12 @@ class PlainProgress:
             with self._lock:
                 if self._stage is not None:
                     self._write(self._line())
+                elif self._ended is not None:
+                    # Between stages, or after the last (the full audit's measurements): still alive.
+                    last, at = self._ended
+                    idle = time.monotonic() - at
+                    if idle >= max(self.interval_s, _MIN_IDLE_S) and not self._stop.is_set():
+                        self._write(f"working: {format_seconds(idle)} since the {last} stage ended")
 
     def start(self, stage: str, total: int) -> None:
         with self._lock:
@@ -212,6 +253,7 @@ class PlainProgress:
                 elapsed = format_seconds(time.monotonic() - self._started)
                 self._write(f"{stage}: done, {self._done}/{self._total} {stage_units(stage)} in {elapsed}")
             self._stage = None
+            self._ended = (stage, time.monotonic())
 
 
 def make_progress(quiet: bool = False):

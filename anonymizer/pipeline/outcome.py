@@ -9,6 +9,7 @@ that kept each out; the source path lives in memory only (the outputs hold the c
 from __future__ import annotations
 
 import logging
+import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,16 +29,41 @@ LEFT_OUT_REASONS = {
 _STEWARD_REASONS = ("no consent record", "role ", "the roles file names another subject")
 # A refusal that is the steward's own decision, not a problem: nothing to do about it.
 _DECIDED_OTHER = ("role adult, confirmed", "role other, confirmed")
-# The next steps, in the order they are given.
+# The next steps, in the order they are given. The commands name the run's own folders and files
+# where the CLI knows them (``{private_dir}``, ``{out}``, ``{pipeline}``, ``{key}``), so a steward
+# can copy them; a placeholder in angle brackets stands for what only the steward knows.
 REVIEW_STEP = (
-    "look at the preview and name who is whom with `anonymizer review {source} --private-dir ... --name TRACK=LABEL` "
+    "look at the preview and name who is whom with `anonymizer review {source} --private-dir {private_dir}{key} --name TRACK=LABEL` "
     "(or --role, --merge, --drop; a release needs a roster child with consent), then run again"
 )
 MEASURE_STEP = (
-    "measure {what} with `anonymizer audit <pipeline> --labels <labels.csv> --out <out>`, "
+    "measure {what} with `anonymizer audit {pipeline} --labels <labels.csv> --out {out} --private-dir {private_dir}{key}`, "
     "or switch the gate off with a reason in [audit.gates.switched_off] ({keys})"
 )
 QUALITY_STEP = "see in the report (the `report:` line) which quality gate of the fit or its mesh video failed, and check the input"
+FAILURE_STEP = "fix the failures above (one line per input), then run the same command again: finished outputs are reused"
+
+
+@dataclass(frozen=True)
+class RunPlaces:
+    """What the steward's next commands name: the run's private folder, output folder, pipeline
+    file and key file (``None``: not known, shown as a placeholder)."""
+
+    private_dir: str | None = None
+    out: str | None = None
+    pipeline: str | None = None
+    key_file: str | None = None
+
+    def fields(self) -> dict[str, str]:
+        def shown(value: str | None, placeholder: str) -> str:
+            return shlex.quote(str(value)) if value is not None else placeholder
+
+        key = f" --key-file {shlex.quote(str(self.key_file))}" if self.key_file is not None else ""
+        return {"private_dir": shown(self.private_dir, "..."), "out": shown(self.out, "<out>"), "pipeline": shown(self.pipeline, "<pipeline>"), "key": key}
+
+
+def review_step(source: str = "<input>", places: RunPlaces = RunPlaces()) -> str:
+    return REVIEW_STEP.format(source=source if source.startswith("<") else shlex.quote(source), **places.fields())
 
 
 def _unmeasured_gate(reason: str) -> tuple[str, str] | None:
@@ -56,12 +82,12 @@ def _unmeasured_gate(reason: str) -> tuple[str, str] | None:
     return None
 
 
-def next_steps(refusals: list[list[str]], source: str = "<input>") -> list[str]:
+def next_steps(refusals: list[list[str]], source: str = "<input>", places: RunPlaces = RunPlaces()) -> list[str]:
     """What the steward does next, from each refused subject's reasons (``refusals``: one list of
     reasons per subject, the report's ``decided_by`` or the package gate's reasons): a review
     where the gate did not know who the track is, ``anonymizer audit`` (or a gate switched off)
     where a gate was not measured, the report where a quality gate failed. A subject the steward
-    confirmed as an adult or other needs nothing."""
+    confirmed as an adult or other needs nothing. ``places``: the run's folders the commands name."""
     review, quality = False, False
     unmeasured: dict[str, str] = {}
     for reasons in refusals:
@@ -78,9 +104,9 @@ def next_steps(refusals: list[list[str]], source: str = "<input>") -> list[str]:
                 quality = True
     steps = []
     if review:
-        steps.append(REVIEW_STEP.format(source=source))
+        steps.append(review_step(source, places))
     if unmeasured:
-        steps.append(MEASURE_STEP.format(what=" and ".join(unmeasured), keys=", ".join(unmeasured.values())))
+        steps.append(MEASURE_STEP.format(what=" and ".join(unmeasured), keys=", ".join(unmeasured.values()), **places.fields()))
     if quality:
         steps.append(QUALITY_STEP)
     return steps
@@ -98,22 +124,33 @@ class InputOutcome:
     reasons: dict[str, int] = field(default_factory=dict)  # the gate's reason -> refused tracks it applies to
     packaged: bool = False  # the package stage ran for this clip
     refusals: list[list[str]] = field(default_factory=list)  # each refused subject's reasons
+    failed_stage: str | None = None  # the stage at which this input failed (its problem is in the run's failures)
+    track_known: bool = True  # the track stage finished, so ``tracked`` is a count, not a blank
 
-    def next_steps(self, source: str | None = None) -> list[str]:
+    def next_steps(self, source: str | None = None, places: RunPlaces = RunPlaces()) -> list[str]:
         """:func:`next_steps` of this input's refused subjects (each reason its own subject when
-        only the counts are known)."""
-        return next_steps(self.refusals or [[r] for r in self.reasons], self.source if source is None else source)
+        only the counts are known); for an input that failed, fixing that failure."""
+        if self.failed_stage is not None:
+            return [FAILURE_STEP]
+        return next_steps(self.refusals or [[r] for r in self.reasons], self.source if source is None else source, places)
 
     def line(self) -> str:
-        """``<source>: 3 tracks found, 2 fitted (left out: 1 too short), 1 subject released (1 refused: ...)``."""
+        """``<source>: 3 tracks found, 2 fitted (left out: 1 too short), 1 subject released (1 refused: ...)``;
+        an input that failed says at which stage, after what it got to."""
+        failed = f"the {self.failed_stage} stage failed (see the failures above)" if self.failed_stage is not None else None
+        if not self.track_known:
+            return f"{self.source}: {failed or 'not tracked'}"
         if self.tracked == 0:
-            return f"{self.source}: no person found"
+            return f"{self.source}: " + (f"no person found, {failed}" if failed else "no person found")
         parts = [f"{self.tracked} track{'' if self.tracked == 1 else 's'} found"]
-        fitted = f"{self.fitted} fitted"
-        if self.left_out:
-            fitted += " (left out: " + ", ".join(f"{n} {LEFT_OUT_REASONS.get(r, r)}" for r, n in sorted(self.left_out.items())) + ")"
-        parts.append(fitted)
-        if self.packaged:
+        if self.failed_stage != "fit":  # a failed fit fitted nobody: "0 fitted" would read as a verdict
+            fitted = f"{self.fitted} fitted"
+            if self.left_out:
+                fitted += " (left out: " + ", ".join(f"{n} {LEFT_OUT_REASONS.get(r, r)}" for r, n in sorted(self.left_out.items())) + ")"
+            parts.append(fitted)
+        if failed:
+            parts.append(failed)
+        elif self.packaged:
             released = f"{self.released} subject{'' if self.released == 1 else 's'} released"
             if self.refused:
                 why = "; ".join(r if n == 1 else f"{r} ({n} tracks)" for r, n in sorted(self.reasons.items()))
@@ -128,18 +165,25 @@ def _summary(store: StageStore, stage: str, key: str | None) -> dict | None:
 
 
 def input_outcomes(result) -> list[InputOutcome]:
-    """Per input that reached the track stage (``result``: a RunResult), in input order."""
+    """Per input of the run (``result``: a RunResult), in input order: every input that reached
+    the track stage, and every one that failed before it."""
     from anonymizer.package.stage import PackageOutput
     from anonymizer.pipeline.runner import WORK_DIR
 
     store = StageStore(Path(result.out_dir) / WORK_DIR)
+    # The first stage each input failed at (a later stage never runs for it).
+    failed_at: dict[str, str] = {}
+    for failure in getattr(result, "failures", None) or []:
+        failed_at.setdefault(failure.source, failure.stage)
     outcomes = []
     for clip_id, source in result.clips.items():
         keys = result.keys.get(clip_id, {})
         track = _summary(store, "track", keys.get("track"))
         if track is None:
+            if source in failed_at:
+                outcomes.append(InputOutcome(source=source, clip_id=clip_id, failed_stage=failed_at[source], track_known=False))
             continue
-        outcome = InputOutcome(source=source, clip_id=clip_id, tracked=int(track.get("tracks", 0)))
+        outcome = InputOutcome(source=source, clip_id=clip_id, tracked=int(track.get("tracks", 0)), failed_stage=failed_at.get(source))
         fit = _summary(store, "fit", keys.get("fit"))
         if fit is not None:
             outcome.fitted = int(fit.get("tracks", 0))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -138,6 +138,20 @@ def _contact_sheet(thumbs: list[tuple[int, "object"]], path: Path, font) -> None
     sheet.save(path, format="PNG")
 
 
+def _resolved(path: Path | None) -> str | None:
+    return str(Path(path).resolve()) if path else None
+
+
+def preview_is_current(private_dir: Path, clip_id: str, fit_key: str, *, overrides_dir: Path | None = None, roster: Path | None = None) -> bool:
+    """Whether the clip's preview is whole and shows this fit, read with these steward files:
+    :func:`write_preview` would reuse it."""
+    existing = load_preview(private_dir, clip_id)
+    if existing is None or existing.fit_key != fit_key or (existing.overrides_dir, existing.roster) != (_resolved(overrides_dir), _resolved(roster)):
+        return False
+    final = preview_dir(private_dir, clip_id)
+    return (final / OVERLAY_FILE).is_file() and (final / SHEET_FILE).is_file()
+
+
 def write_preview(
     config,
     store: StageStore,
@@ -150,6 +164,7 @@ def write_preview(
     overrides_dir: Path | None = None,
     roster: Path | None = None,
     sheet_frames: int = 12,
+    progress: Callable[[int], None] = lambda n: None,
 ) -> Path:
     """Write (or reuse) the preview of one fitted clip; returns its folder.
 
@@ -158,6 +173,7 @@ def write_preview(
         store: the run's stage store; ``keys`` the clip's stage keys (ingest and fit are read).
         source: the clip's source, whose pixels the overlay shows.
         out_dir: the run's output folder, which the preview must stay out of.
+        progress: called with 1 after each frame of the overlay is written (not on reuse).
     Raises:
         PrivacyError: ``private_dir`` lies inside ``out_dir``.
     """
@@ -173,13 +189,8 @@ def write_preview(
 
     ensure_outside(private_dir, out_dir)
     final = preview_dir(private_dir, clip_id)
-    existing = load_preview(private_dir, clip_id)
-    same_files = (existing.overrides_dir, existing.roster) == (
-        str(Path(overrides_dir).resolve()) if overrides_dir else None, str(Path(roster).resolve()) if roster else None
-    ) if existing is not None else False
-    if existing is not None and existing.fit_key == keys["fit"] and same_files:
-        if (final / OVERLAY_FILE).is_file() and (final / SHEET_FILE).is_file():
-            return final
+    if preview_is_current(private_dir, clip_id, keys["fit"], overrides_dir=overrides_dir, roster=roster):
+        return final
     clip = IngestOutput.open(store.path("ingest", keys["ingest"])).clip()
     fit = FitOutput.open(store.path("fit", keys["fit"]))
     camera, tracks, records, roles = fit.camera(), fit.tracks(), fit.frames(), fit.roles()
@@ -230,12 +241,12 @@ def write_preview(
                 image = Image.fromarray(out)
                 _label(image, here, labels, colours, camera, font)
                 writer.write(np.asarray(image))
+                progress(1)
                 if index in sample:
                     thumb = image.resize((THUMB_WIDTH, max(1, round(clip.height * THUMB_WIDTH / clip.width))))
                     thumbs.append((index, thumb))
         _contact_sheet(thumbs, incomplete / SHEET_FILE, _font(12))
-        overrides = str(Path(overrides_dir).resolve()) if overrides_dir else None
-        roster_file = str(Path(roster).resolve()) if roster else None
+        overrides, roster_file = _resolved(overrides_dir), _resolved(roster)
         write_json_atomic(
             incomplete / TRACKS_FILE,
             PreviewTracks(

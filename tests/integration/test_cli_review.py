@@ -94,6 +94,11 @@ def test_progress_lines_count_frames_and_end_at_their_totals_off_a_terminal(stew
         # The summary gives the stage's real wall time: the same clock the done line read.
         (summary,) = [l for l in lines if l.startswith(f"{stage} ") and " ran " in l]
         assert summary.endswith(f"({total})"), summary
+    # The previews count their frames too (walk 16 + pair 8; the blank clip has nobody to show).
+    assert "preview: started, 24 frames" in lines, output
+    assert any(re.fullmatch(r"preview: done, 24/24 frames in \d+:\d\d", l) for l in lines), output
+    (summary,) = [l for l in lines if l.startswith("preview ") and " wrote " in l]
+    assert re.fullmatch(r"preview +wrote 2, reused 0 in \d+:\d\d \(24 frames\)", summary), summary
     # Periodic lines while the fit ran, though no unit reported between them.
     fit_lines = [l for l in lines if re.fullmatch(r"fit: \d+/32 person-frames \(\d+ %\), \d+:\d\d elapsed", l)]
     assert fit_lines, output
@@ -104,9 +109,11 @@ def test_progress_lines_count_frames_and_end_at_their_totals_off_a_terminal(stew
 def test_each_input_ends_with_its_line_and_no_missing_release_is_claimed(steward):
     output = steward["first"].stdout + steward["first"].stderr
     lines = _lines(output)
-    assert f"{steward['walk']}: 2 tracks found, 2 fitted" in lines, output
-    assert f"{steward['pair']}: 2 tracks found, 2 fitted" in lines
-    assert f"{steward['blank']}: no person found" in lines
+    # Every clip's audit stage fails here (see the module docstring): each line says so after what it got to.
+    failed = "the audit stage failed (see the failures above)"
+    assert f"{steward['walk']}: 2 tracks found, 2 fitted, {failed}" in lines, output
+    assert f"{steward['pair']}: 2 tracks found, 2 fitted, {failed}" in lines
+    assert f"{steward['blank']}: no person found, {failed}" in lines
     release = steward["out"] / "release"
     assert not any(l.startswith(f"release: {release}") for l in lines), output
     (said,) = [l for l in lines if l.startswith("release: ")]
@@ -195,13 +202,15 @@ def test_review_writes_the_overrides_and_the_next_run_merges_drops_and_names(ste
     monkeypatch.setattr(cli, "make_progress", lambda quiet: recorder)
     rerun = runner.invoke(app, steward["args"])
     lines = _lines(rerun.output)
-    assert f"{steward['walk']}: 2 tracks found, 1 fitted (left out: 1 merged into another by the steward)" in lines, rerun.output
-    assert f"{steward['pair']}: 2 tracks found, 1 fitted (left out: 1 dropped by the steward)" in lines
+    failed = "the audit stage failed (see the failures above)"
+    assert f"{steward['walk']}: 2 tracks found, 1 fitted (left out: 1 merged into another by the steward), {failed}" in lines, rerun.output
+    assert f"{steward['pair']}: 2 tracks found, 1 fitted (left out: 1 dropped by the steward), {failed}" in lines
     assert "fit        ran 2, cached 1, failed 0" in rerun.output, rerun.output  # the blank clip's fit is reused
     # Every stage that ran counted exactly its total (the fit: every tracked person-frame, the
     # merged and dropped ones included).
     assert recorder.totals["fit"] == 32 and recorder.done["fit"] == 32  # walk 16 + pair 2 x 8
     assert all(recorder.done[s] == recorder.totals[s] for s in ("ingest", "keypoints", "track", "fit", "render"))
+    assert recorder.totals["preview"] == recorder.done["preview"] == 24  # both refitted clips' previews redrawn
     walk = json.loads((steward["private"] / "preview" / steward["clips"]["walk"] / "tracks.json").read_text())
     (track,) = walk["tracks"]
     assert (track["track_id"], track["first_frame"], track["last_frame"]) == (0, 0, 15)
