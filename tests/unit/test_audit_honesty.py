@@ -7,18 +7,16 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 from itertools import product
 from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from anonymizer.audit.action import ActionClip, measure_action_preservation
 from anonymizer.audit.adapters import CallPolicy, FunctionDescriber, ReliableDescriber, ReliableJudge
 from anonymizer.audit.adapters.base import Judgement, is_stand_in
-from anonymizer.audit.adapters.fake import OverlapJudge, content_words
+from anonymizer.audit.adapters.fake import content_words
 from anonymizer.audit.adapters.registry import load_describer, load_judge
 from anonymizer.audit.config import ActionConfig, AdapterConfig, AuditConfig, GateConfig, SwitchableGate
 from anonymizer.audit.html import NOT_MEASURED, action_figures, kinematic_figures, reid_figures, render_html
@@ -47,7 +45,7 @@ from anonymizer.audit.review import reliable_adapters
 from anonymizer.package.config import GateCheck
 from anonymizer.package.gate import GateDecision, release_disagreement
 from anonymizer.pipeline.config import PipelineConfig, load_pipeline
-from chromium import chromium
+from chromium import browse, filled_rows
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = PipelineConfig()
@@ -371,63 +369,8 @@ def test_a_mitigation_that_raises_re_identification_is_flagged_and_fails():
 # --- the page in headless Chromium ------------------------------------------------------------------
 
 
-# Headless Chromium's window is at least 500 px wide, so the phone is an iframe of 390 CSS px
-# (an iPhone 12-15) in a wrapper page that reads the frame's layout (same origin under
-# --allow-file-access-from-files) onto its own <body>.
-_PHONE = """<!DOCTYPE html><html><body style="margin:0">
-<iframe id="page" src="PAGE" style="width:390px;height:2400px;border:0"></iframe>
-<script>
-document.getElementById("page").addEventListener("load", function () {
-  var doc = this.contentDocument;
-  doc.scrollingElement.scrollTop = SCROLL;
-  setTimeout(function () {
-    var right = 0, tables = doc.querySelectorAll("table");
-    for (var i = 0; i < tables.length; i++) { right = Math.max(right, Math.ceil(tables[i].getBoundingClientRect().right)); }
-    var out = document.body;
-    out.setAttribute("data-images-expected", doc.body.getAttribute("data-images-expected"));
-    out.setAttribute("data-images-loaded", doc.body.getAttribute("data-images-loaded"));
-    out.setAttribute("data-viewport-width", String(doc.documentElement.clientWidth));
-    out.setAttribute("data-scroll-width", String(doc.documentElement.scrollWidth));
-    out.setAttribute("data-tables-right", String(right));
-    out.setAttribute("data-scroll-top", String(Math.round(doc.scrollingElement.scrollTop)));
-  }, 200);
-});
-</script></body></html>
-"""
-
-
-def _browse(page: Path, tmp_path: Path, width: int | None, scroll: int = 0) -> tuple[dict[str, int], np.ndarray]:
-    """(numbers on the page's <body> after load, screenshot pixels) of ``page`` on a desktop
-    window 1200 px wide (``width`` None) or a phone ``width`` CSS px wide, scrolled down ``scroll`` px."""
-    browser = chromium()
-    if width is not None:
-        wrapper = page.with_name(f"phone-{width}{f'-at-{scroll}' if scroll else ''}.html")
-        wrapper.write_text(_PHONE.replace("PAGE", page.name).replace("390px", f"{width}px").replace("SCROLL", str(scroll)), encoding="utf-8")
-        page = wrapper
-    flags = [
-        "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-        "--disable-sync", "--no-first-run", "--hide-scrollbars", "--allow-file-access-from-files",
-        f"--user-data-dir={tmp_path / f'profile-{width}'}", "--virtual-time-budget=5000",
-        f"--window-size={1200 if width is None else 500},2400",
-    ]
-    dom = subprocess.run([browser, *flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
-    assert dom.returncode == 0, dom.stderr[-2000:]
-    body = re.search(r"<body([^>]*)>", dom.stdout).group(1)
-    numbers = {k: int(v) for k, v in re.findall(r'data-([a-z-]+)="(\d+)"', body)}
-    shot = tmp_path / f"{page.stem}.png"
-    run = subprocess.run([browser, *flags, f"--screenshot={shot}", page.as_uri()], capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0 and shot.is_file(), run.stderr[-2000:]
-    return numbers, np.asarray(Image.open(shot).convert("RGB"))
-
-
-def _filled_rows(pixels: np.ndarray, rgb: tuple[int, int, int]) -> np.ndarray:
-    """Rows where ``rgb`` covers a third of the width."""
-    fill = np.all(np.abs(pixels.astype(int) - rgb) <= 3, axis=-1)
-    return np.nonzero(fill.mean(axis=1) > 0.33)[0]
-
-
 def _banner_rows(pixels: np.ndarray) -> np.ndarray:
-    return _filled_rows(pixels, (255, 243, 205))  # the dry-run banner's fill, #fff3cd
+    return filled_rows(pixels, (255, 243, 205))  # the dry-run banner's fill, #fff3cd
 
 
 def _crowded_report():
@@ -446,7 +389,7 @@ def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path
     page.write_text(render_html(report, {report.clips[0].clip_id: [frame, frame]}), encoding="utf-8")
 
     for width in (390, 360):
-        phone, pixels = _browse(page, tmp_path, width)
+        phone, pixels = browse(page, tmp_path, width)
         assert phone["images-loaded"] == phone["images-expected"] >= 5
         assert phone["viewport-width"] == width
         assert phone["scroll-width"] <= width and phone["tables-right"] <= width  # nothing runs off a phone's screen
@@ -454,15 +397,15 @@ def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path
         assert len(rows) > 20 and rows.min() < 60  # the banner opens the page
 
     # Scrolled to the end, the banner still heads the screen: it is on every screenful, not only the first.
-    scrolled, pixels = _browse(page, tmp_path, 390, scroll=10**6)
+    scrolled, pixels = browse(page, tmp_path, 390, scroll=10**6)
     assert scrolled["scroll-top"] > 3000
     rows = _banner_rows(pixels[:, :390])
     assert len(rows) > 20 and rows.min() < 10
 
-    desktop, pixels = _browse(page, tmp_path, None)
+    desktop, pixels = browse(page, tmp_path, None)
     assert desktop["images-loaded"] == desktop["images-expected"]
     banner = _banner_rows(pixels)
     assert banner.min() < 60
-    flag = _filled_rows(pixels, (253, 231, 234))  # the raised re-identification, flagged (#fde7ea)
+    flag = filled_rows(pixels, (253, 231, 234))  # the raised re-identification, flagged (#fde7ea)
     assert len(flag) > 10 and banner[banner < 200].max() < flag.min() < 400  # below the top banner
     assert len(np.unique(pixels.reshape(-1, 3)[::7], axis=0)) > 200  # plots, not a blank page
