@@ -140,6 +140,15 @@ class StageClock(ProgressColumn):
         return Text(format_seconds((ended if ended is not None else self._clock()) - started), style="progress.elapsed")
 
 
+class _Remaining(TimeRemainingColumn):
+    """Rich's estimate of the time left, blank once the stage has ended (short of its total)."""
+
+    def render(self, task) -> Text:
+        if task.fields.get("ended") is not None:
+            return Text("")
+        return super().render(task)
+
+
 class RichProgress:
     """Progress bars on a terminal, one per stage, counting the stage's own items."""
 
@@ -152,7 +161,7 @@ class RichProgress:
             MofNCompleteColumn(),
             TextColumn("{task.fields[units]}"),
             StageClock(clock),
-            TimeRemainingColumn(),
+            _Remaining(),
             console=console,
             disable=not enabled,
         )
@@ -167,15 +176,21 @@ class RichProgress:
 
     def start(self, stage: str, total: int) -> None:
         self._tasks[stage] = self._bars.add_task(
-            stage, total=max(total, 1), completed=0 if total else 1, units=stage_units(stage), started=self._clock(), ended=None,
+            stage, total=total, completed=0, units=stage_units(stage), started=self._clock(), ended=None,  # nothing to do: 0/0
         )  # fmt: skip
 
     def advance(self, stage: str, n: int) -> None:
         self._bars.advance(self._tasks[stage], n)
 
     def finish(self, stage: str) -> None:
-        task = self._tasks[stage]
-        self._bars.update(task, completed=self._bars.tasks[task].total, ended=self._clock())
+        """Stop the stage's clock. The count stays what the units reported: a stage whose units
+        failed ends short of its total, as the plain lines and the summary say."""
+        self._bars.update(self._tasks[stage], ended=self._clock())
+
+    def counted(self, stage: str) -> tuple[int, int]:
+        """(items counted, total) of the stage's bar."""
+        task = self._bars.tasks[self._tasks[stage]]
+        return int(task.completed), int(task.total)
 
     def elapsed(self, stage: str) -> str:
         """What the stage's clock shows now (``m:ss``)."""
@@ -251,7 +266,9 @@ class PlainProgress:
         with self._lock:
             if self.enabled and stage == self._stage:
                 elapsed = format_seconds(time.monotonic() - self._started)
-                self._write(f"{stage}: done, {self._done}/{self._total} {stage_units(stage)} in {elapsed}")
+                # "ended" where the units did not count their total (one failed): not "done".
+                word = "done" if self._done >= self._total else "ended"
+                self._write(f"{stage}: {word}, {self._done}/{self._total} {stage_units(stage)} in {elapsed}")
             self._stage = None
             self._ended = (stage, time.monotonic())
 

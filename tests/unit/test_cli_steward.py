@@ -229,7 +229,29 @@ def test_plain_progress_says_it_is_working_after_the_last_stage():
         while not any(l.startswith("working: ") for l in lines) and time.monotonic() < deadline:
             time.sleep(0.05)
         progress.start("preview", 8)
+        progress.advance("preview", 8)
         progress.finish("preview")
     working = [l for l in lines if l.startswith("working: ")]
     assert working and all(l.endswith(" since the package stage ended") for l in working), lines
-    assert lines[-1].startswith("preview: done, 0/8 frames in ")
+    assert lines[-1].startswith("preview: done, 8/8 frames in ")
+
+
+def test_a_stage_that_failed_ends_short_of_its_total_on_the_bar_and_in_the_lines():
+    from anonymizer.terminal import PlainProgress
+
+    bars = RichProgress(enabled=False)
+    bars.start("audit", 24)
+    bars.advance("audit", 8)
+    bars.finish("audit")
+    assert bars.counted("audit") == (8, 24)  # not filled up to 24/24 by the end of the stage
+    bars.start("shapes", 0)
+    bars.finish("shapes")
+    assert bars.counted("shapes") == (0, 0)  # nothing to do reads 0/0, not 1/1
+    lines: list[str] = []
+    with PlainProgress(interval_s=60, write=lines.append) as plain:
+        plain.start("audit", 24)
+        plain.advance("audit", 8)
+        plain.finish("audit")
+        plain.start("shapes", 0)
+        plain.finish("shapes")
+    assert lines[1].startswith("audit: ended, 8/24 frames in ") and lines[3].startswith("shapes: done, 0/0 tracks in "), lines
