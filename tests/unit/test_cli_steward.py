@@ -255,3 +255,31 @@ def test_a_stage_that_failed_ends_short_of_its_total_on_the_bar_and_in_the_lines
         plain.start("shapes", 0)
         plain.finish("shapes")
     assert lines[1].startswith("audit: ended, 8/24 frames in ") and lines[3].startswith("shapes: done, 0/0 tracks in "), lines
+
+
+def test_audit_reads_the_camera_roster_and_overrides_the_run_used(tmp_path, monkeypatch):
+    import anonymizer.fit.stage as fit_stage
+    import anonymizer.pipeline.audit as full_audit
+    from anonymizer.pipeline.record import write_run_record
+
+    out, private = tmp_path / "out", tmp_path / "private"
+    camera, roster, overrides = tmp_path / "cam7.toml", tmp_path / "roster.csv", tmp_path / "overrides"
+    write_run_record(private, out, camera=camera, roster=roster, overrides_dir=overrides)
+    seen = []
+    monkeypatch.setattr(fit_stage, "make_fit_cues", lambda *files: seen.append(files) or None)
+
+    def stop(*args, **kwargs):
+        raise AnonymizerError("stopped by the test")
+
+    monkeypatch.setattr(full_audit, "run_audit", stop)
+    labels = tmp_path / "labels.csv"
+    labels.write_text("source,action,person\nclip.mp4,wave,P1\n")
+    key = tmp_path / "steward.key"
+    key.write_bytes(b"record-test-secret-0123456789abcdef")
+    base = ["audit", str(DEFAULT_PIPELINE), "--labels", str(labels), "--out", str(out), "--private-dir", str(private), "--key-file", str(key)]
+    assert CliRunner().invoke(app, base).exit_code == 2
+    assert seen == [(camera.resolve(), roster.resolve(), overrides.resolve())]
+    # What the steward gives again wins over the record.
+    other = tmp_path / "cam8.toml"
+    assert CliRunner().invoke(app, [*base, "--camera", str(other)]).exit_code == 2
+    assert seen[-1] == (other, roster.resolve(), overrides.resolve())
