@@ -181,7 +181,7 @@ class ReleaseEntry(_Frozen):
 
 
 class ReportScope(str, Enum):
-    PIPELINE = "pipeline"  # written by `anonymizer run`: fidelity, pixel and metadata checks
+    PIPELINE = "pipeline"  # written by `anonymizer run`: mesh-video agreement, pixel and metadata checks
     FULL = "full"  # written by `anonymizer audit`: also action preservation and re-identification
 
 

@@ -234,9 +234,13 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
 
 def _write_report(config, report: RunReport, html: str, out_dir: Path, sources: list[Path], secret: bytes) -> tuple[Path, Path]:
     """Write ``report/audit-full.json`` and ``report/audit.html``, after scanning both in memory
-    for every source token and the secret: a finding writes neither (:class:`PrivacyError`)."""
+    for every source token and the secret: a finding writes neither (:class:`PrivacyError`).
+
+    The run's ``report/audit.json`` is replaced by the same report: the release now obeys this
+    one, and the run's pipeline-scope report (which releases nobody while action preservation and
+    re-identification are on) would say otherwise about who is released."""
     from anonymizer.core.artifacts import write_json_atomic
-    from anonymizer.pipeline.runner import REPORT_DIR
+    from anonymizer.pipeline.runner import REPORT_DIR, REPORT_FILE
 
     tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
     findings = scan_bytes(FULL_REPORT_FILE, report.model_dump_json().encode("utf-8"), tokens, secret)
@@ -248,5 +252,6 @@ def _write_report(config, report: RunReport, html: str, out_dir: Path, sources: 
     json_path = report_dir / FULL_REPORT_FILE
     html_path = report_dir / HTML_REPORT_FILE
     write_json_atomic(json_path, report)
+    write_json_atomic(report_dir / REPORT_FILE, report)
     write_text_sealed(html_path, html)
     return json_path, html_path

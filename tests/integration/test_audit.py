@@ -22,6 +22,7 @@ from anonymizer.audit.review import read_labels
 from anonymizer.audit import stage as audit_stage
 from anonymizer.audit.stage import background_rgb8, source_frames
 from anonymizer.demo.synth import SynthSpec, synthesize_clip
+from anonymizer.package.gate import release_disagreement
 from anonymizer.pipeline.audit import run_audit
 from anonymizer.pipeline.config import ExecutorConfig, PipelineConfig
 from anonymizer.render.stage import mesh_colours
@@ -76,6 +77,14 @@ def test_full_report_is_complete_and_valid(audited):
     assert all(g.value is not None for s in report.subjects for g in s.gates if "stand-in" not in g.name)
     assert all(any("stand-in" in g.name and g.value is None for g in s.gates) for s in report.subjects)
     assert [e.released for e in report.release] == [False] * len(report.release) and len(report.release) >= 4
+    # What a reviewer reads: the fake names itself, a banner heads and ends the page, no PASS, and
+    # the release (none) is what the report's release section says.
+    html = audited["outcome"].html_path.read_text()
+    assert "Describer fake-motion/frame-differences-v1," in html and "Qwen" not in html
+    assert html.count('class="banner"') == 2 and 'class="decision dryrun">DRY RUN<' in html and ">PASS<" not in html
+    assert list((audited["out"] / "release").glob("*/*/manifest.json")) == [] and release_disagreement(report, None) == []
+    # The run's own report is replaced by this one, which the release obeys: no second account of who is released.
+    assert (audited["out"] / "report" / "audit.json").read_text() == audited["outcome"].json_path.read_text()
 
 
 def test_every_rendered_frame_was_checked_against_its_source(audited):
