@@ -33,6 +33,7 @@ SHEET_FILE = "contact-sheet.png"
 TRACKS_FILE = "tracks.json"
 MESH_OPACITY = 0.6  # of a mesh pixel over its source pixel: the child stays recognisable beneath
 THUMB_WIDTH = 320  # pixels, of each contact-sheet frame
+THUMB_LABEL_PX = 11  # font size of the labels on the contact sheet, whatever the clip's size
 SHEET_COLUMNS = 4
 
 
@@ -98,8 +99,9 @@ def _project(point: Iterable[float], camera) -> tuple[float, float] | None:
     return camera.fx * x / z + camera.cx, camera.fy * y / z + camera.cy
 
 
-def _label(image, records, labels: dict[int, str], colours: dict[int, tuple[int, int, int]], camera, font) -> None:
-    """Draw each record's label above its head (the highest projected joint)."""
+def _label(image, records, labels: dict[int, str], colours: dict[int, tuple[int, int, int]], camera, font, scale: float = 1.0) -> None:
+    """Draw each record's label above its head (the highest projected joint); ``scale``: of
+    ``image`` against the camera's frame (a thumbnail's)."""
     from PIL import ImageDraw
 
     draw = ImageDraw.Draw(image)
@@ -107,8 +109,8 @@ def _label(image, records, labels: dict[int, str], colours: dict[int, tuple[int,
         points = [p for p in (_project(j, camera) for j in record.joints3d) if p is not None]
         if not points:
             continue
-        x = float(np.mean([p[0] for p in points]))
-        y = float(min(p[1] for p in points))
+        x = scale * float(np.mean([p[0] for p in points]))
+        y = scale * float(min(p[1] for p in points))
         text = labels[record.track_id]
         left, top, right, bottom = draw.textbbox((0, 0), text, font=font)
         w, h = right - left, bottom - top
@@ -116,6 +118,16 @@ def _label(image, records, labels: dict[int, str], colours: dict[int, tuple[int,
         y0 = int(np.clip(y - h - 10, 0, max(image.height - h - 4, 0)))
         draw.rectangle((x0, y0, x0 + w + 4, y0 + h + 4), fill=(0, 0, 0))
         draw.text((x0 + 2 - left, y0 + 2 - top), text, fill=colours[record.track_id], font=font)
+
+
+def _thumbnail(image, records, labels: dict[int, str], colours: dict[int, tuple[int, int, int]], camera, font):
+    """``image`` (a composited source frame, unlabelled) at ``THUMB_WIDTH``, its labels drawn
+    after the resize so they stay readable (a label drawn at the frame's size and shrunk with it
+    was 6 pixels high on a 720p clip's sheet)."""
+    scale = THUMB_WIDTH / image.width
+    thumb = image.resize((THUMB_WIDTH, max(1, round(image.height * scale))))
+    _label(thumb, records, labels, colours, camera, font, scale)
+    return thumb
 
 
 def _contact_sheet(thumbs: list[tuple[int, "object"]], path: Path, font) -> None:
@@ -222,6 +234,7 @@ def write_preview(
     with sealed(final, folder=True) as incomplete:
         sample = set(np.unique(np.linspace(0, max(clip.n_frames - 1, 0), min(sheet_frames, max(clip.n_frames, 1))).round().astype(int)).tolist())
         font = _font(max(10, min(clip.width, clip.height) // 30))
+        thumb_font = _font(THUMB_LABEL_PX)
         body = build_body(config.fit) if tracks else None
         faces = body.faces.numpy() if body is not None else None
         by_frame: dict[int, list] = {}
@@ -239,12 +252,11 @@ def write_preview(
                     mask = np.any(drawn != background, axis=-1)
                     out[mask] = np.round((1 - MESH_OPACITY) * out[mask] + MESH_OPACITY * drawn[mask]).astype(np.uint8)
                 image = Image.fromarray(out)
+                if index in sample:
+                    thumbs.append((index, _thumbnail(image, here, labels, colours, camera, thumb_font)))
                 _label(image, here, labels, colours, camera, font)
                 writer.write(np.asarray(image))
                 progress(1)
-                if index in sample:
-                    thumb = image.resize((THUMB_WIDTH, max(1, round(clip.height * THUMB_WIDTH / clip.width))))
-                    thumbs.append((index, thumb))
         _contact_sheet(thumbs, incomplete / SHEET_FILE, _font(12))
         overrides, roster_file = _resolved(overrides_dir), _resolved(roster)
         write_json_atomic(

@@ -283,3 +283,24 @@ def test_audit_reads_the_camera_roster_and_overrides_the_run_used(tmp_path, monk
     other = tmp_path / "cam8.toml"
     assert CliRunner().invoke(app, [*base, "--camera", str(other)]).exit_code == 2
     assert seen[-1] == (other, roster.resolve(), overrides.resolve())
+
+
+def test_the_contact_sheet_labels_stay_readable_on_a_720p_clip():
+    """Each thumbnail is labelled after it is shrunk: the label of a 1280x720 frame is about 11
+    pixels high on the 320-pixel thumbnail, not a quarter of the frame's 24."""
+    import numpy as np
+    from PIL import Image
+
+    from anonymizer.review.preview import THUMB_WIDTH, _font, _thumbnail
+
+    camera = SimpleNamespace(fx=1000.0, fy=1000.0, cx=640.0, cy=360.0)
+    record = SimpleNamespace(track_id=0, joints3d=[(0.0, -0.5, 4.0), (0.0, 0.5, 4.0)])  # head at y = 235 px
+    frame = Image.new("RGB", (1280, 720), (128, 128, 128))
+    thumb = _thumbnail(frame, [record], {0: "track 0: child (proposed) 1.12 m"}, {0: (255, 200, 0)}, camera, _font(11))
+    assert thumb.size == (THUMB_WIDTH, 180)
+    pixels = np.asarray(thumb).astype(int)
+    box_rows = np.flatnonzero((pixels == 0).all(axis=-1).any(axis=1))  # the label's black box
+    text_rows = np.flatnonzero((np.abs(pixels - (255, 200, 0)).sum(axis=-1) < 60).any(axis=1))
+    assert box_rows.size and box_rows.max() - box_rows.min() + 1 >= 10, box_rows
+    assert text_rows.size >= 6  # the label's letters, in its track's colour
+    assert box_rows.max() < 235 * THUMB_WIDTH / 1280 + 2  # above the head, placed in the thumbnail's pixels
