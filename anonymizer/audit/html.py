@@ -65,7 +65,7 @@ Their scores measure nothing; this report cannot pass and releases nobody on the
 <p class="note">Pipeline {{ report.pipeline }} &middot; report {{ report.report_version }} &middot; scope {{ report.scope.value }}.
 Subjects appear under pseudonymous ids; no source frame, name or path is in this file.</p>
 <p><span class="decision {{ decision_class }}">{{ report.decision }}</span>
-<span class="note">{{ released | length }} of {{ report.release | length }} fitted subject(s) released.</span></p>
+<span class="note" id="released-count">{{ released | length }} of {{ fitted | length }} fitted subject(s) released{% if report.release | length > fitted | length %} ({{ report.release | selectattr('released') | list | length }} of {{ report.release | length }} sessions){% endif %}.</span></p>
 {% for f in report.flags %}<p class="flag">Flagged: {{ f }}</p>{% endfor %}
 {% if report.missing %}<h2>Missing measurements</h2><ul>{% for m in report.missing %}<li class="fail">{{ m }}</li>{% endfor %}</ul>{% endif %}
 {% if report.switched_off %}<h2>Gates switched off</h2>
@@ -382,7 +382,8 @@ def render_html(report: RunReport, thumbnails: dict[str, list[np.ndarray]]) -> s
         thumbnails=thumbs,
         images_expected=images,
         decision_class=decision_class,
-        released=[e for e in report.release if e.released],
+        released=sorted({e.subject_id for e in report.release if e.released}),
+        fitted=sorted({e.subject_id for e in report.release}),
         mean_r=_mean_r,
         fmt=_fmt,
         nm=_fmt(None),

@@ -216,6 +216,7 @@ def test_a_subject_in_two_clips_is_judged_in_each_and_released_all_or_none(tmp_p
     report = build_full_report(CONFIG, clips, 0, PRIVACY, _action(good), _reid(before=0.5, after=0.5), labelled, decisions=decisions)
     assert [(s.subject_id, s.clip_id, s.action) for s in report.subjects] == [("s1", "c1", "wave"), ("s1", "c2", "walk"), ("s2", "c3", "wave")]
     assert released_subjects(report) == {"s1", "s2"} and report.passed
+    assert ">2 of 2 fitted subject(s) released (3 of 3 sessions).<" in render_html(report, {})
 
     report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({**good, "c2": 45.0}), _reid(before=0.5, after=0.5), labelled, decisions=decisions)
     rows = {(s.subject_id, s.clip_id): s.passed for s in report.subjects}
@@ -225,6 +226,7 @@ def test_a_subject_in_two_clips_is_judged_in_each_and_released_all_or_none(tmp_p
     assert not entries[("s1", "c1")].released
     assert entries[("s1", "c1")].decided_by == ["kept out in clip c2 (a subject's sessions are released all or none)"]
     assert released_subjects(report) == {"s2"} and entries[("s2", "c3")].released
+    assert ">1 of 2 fitted subject(s) released (1 of 3 sessions).<" in render_html(report, {})
 
     # The release is checked by session: one holding a session the report did not release disagrees.
     def release_of(held: dict[str, list[str]]) -> Path:
