@@ -255,7 +255,8 @@ class PlainProgress:
         with self._lock:
             self._stage, self._done, self._total, self._started = stage, 0, total, time.monotonic()
             if self.enabled:
-                self._write(f"{stage}: started, {total} {stage_units(stage)}")
+                # A stage with nothing to count (all reused, or no input left) says so once.
+                self._write(f"{stage}: started, {total} {stage_units(stage)}" if total else f"{stage}: nothing to run (reused, or no input left)")
 
     def advance(self, stage: str, n: int) -> None:
         with self._lock:
@@ -264,7 +265,7 @@ class PlainProgress:
 
     def finish(self, stage: str) -> None:
         with self._lock:
-            if self.enabled and stage == self._stage:
+            if self.enabled and stage == self._stage and self._total:
                 elapsed = format_seconds(time.monotonic() - self._started)
                 # "ended" where the units did not count their total (one failed): not "done".
                 word = "done" if self._done >= self._total else "ended"

@@ -254,7 +254,7 @@ def test_a_stage_that_failed_ends_short_of_its_total_on_the_bar_and_in_the_lines
         plain.finish("audit")
         plain.start("shapes", 0)
         plain.finish("shapes")
-    assert lines[1].startswith("audit: ended, 8/24 frames in ") and lines[3].startswith("shapes: done, 0/0 tracks in "), lines
+    assert lines[1].startswith("audit: ended, 8/24 frames in ") and lines[2:] == ["shapes: nothing to run (reused, or no input left)"], lines
 
 
 def test_audit_reads_the_camera_roster_and_overrides_the_run_used(tmp_path, monkeypatch):
