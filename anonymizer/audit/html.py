@@ -101,7 +101,7 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 <tr><td data-label="scenario"><b>normalised preservation</b></td>{% if action.overall.normalised_preservation %}{% set n = action.overall.normalised_preservation %}<td data-label="value">{{ '%.3f' % n.mean }}</td><td data-label="95 % interval">{{ '%.3f' % n.low }} - {{ '%.3f' % n.high }}</td><td></td>{% else %}<td colspan="3" class="fail">not measured</td>{% endif %}</tr>
 </table>
 {% if action.failures %}<p class="fail">{{ action.failures | length }} model call(s) failed:</p><ul>{% for f in action.failures %}<li>{{ f.clip_id }}: {{ f.what }}: {{ f.problem }}</li>{% endfor %}</ul>{% endif %}
-{% else %}<p class="fail">Action preservation was not measured in this report.</p>{% endif %}
+{% else %}{% if 'action_preservation' in off %}<p class="off">Action preservation was not measured: its gate is switched off ({{ off['action_preservation'] }}).</p>{% else %}<p class="fail">Action preservation was not measured in this report.</p>{% endif %}{% endif %}
 {% for p in plots.action %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Mesh-video agreement with the fit (not accuracy)</h2>
@@ -135,7 +135,7 @@ group, and the correlation of each limb's joint-angle time series. This checks t
 </table>
 <p>The release holds the shapes of the "{{ reid.mitigation }}" rows: its mesh videos, shards, heights and 3D joints show them. Kinematic cost of the mitigation: mean distance of the released joints from the fitted ones {{ fmt(reid.kinematic_cost_mpjpe_mm) }}{{ ' mm' if reid.kinematic_cost_mpjpe_mm is not none else '' }};
 change of their projections' agreement with the detections (PCK@0.1, not accuracy) {{ fmt(reid.kinematic_cost_pck_010) }}.</p>
-{% else %}<p class="fail">Re-identification was not measured in this report.</p>{% endif %}
+{% else %}{% if 'reidentification' in off %}<p class="off">Re-identification was not measured: its gate is switched off ({{ off['reidentification'] }}).</p>{% else %}<p class="fail">Re-identification was not measured in this report.</p>{% endif %}{% endif %}
 {% for p in plots.reid %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Mesh videos (thumbnails)</h2>
@@ -384,6 +384,7 @@ def render_html(report: RunReport, thumbnails: dict[str, list[np.ndarray]]) -> s
         decision_class=decision_class,
         released=sorted({e.subject_id for e in report.release if e.released}),
         fitted=sorted({e.subject_id for e in report.release}),
+        off={g.gate: g.reason for g in report.switched_off},
         mean_r=_mean_r,
         fmt=_fmt,
         nm=_fmt(None),

@@ -132,6 +132,9 @@ def test_a_run_with_the_action_and_reid_gates_on_releases_nobody_and_says_why():
     (entry,) = build_run_report(one_off, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1")).release
     assert not entry.released and [d for d in entry.decided_by if "action" in d] == []
     assert build_run_report(one_off, [_clip("c1", "s1")], 0, PRIVACY).switched_off[0].reason == "no model here"
+    html = render_html(build_run_report(one_off, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1")), {})
+    assert '<p class="off">Action preservation was not measured: its gate is switched off (no model here).</p>' in html
+    assert '<p class="fail">Re-identification was not measured in this report.</p>' in html  # on, and unmeasured
 
 
 def test_switching_a_gate_off_needs_a_reason():
