@@ -220,7 +220,9 @@ def run(
     _print_run(result, preview_stats)
     from anonymizer.pipeline.outcome import RunPlaces
 
-    places = RunPlaces(private_dir=str(private_dir), out=str(out), pipeline=str(pipeline), key_file=str(key_file) if key_file else None)
+    places = RunPlaces(
+        private_dir=str(private_dir), out=str(out), pipeline=str(pipeline), key_file=str(key_file) if key_file else None, previews=preview,
+    )  # fmt: skip
     _print_outcomes(result, previews, overrides_dir, places)
     if result.failures:
         raise typer.Exit(1)

@@ -53,6 +53,7 @@ class RunPlaces:
     out: str | None = None
     pipeline: str | None = None
     key_file: str | None = None
+    previews: bool = True  # False: the run was told --no-preview, so there is none to look at yet
 
     def fields(self) -> dict[str, str]:
         def shown(value: str | None, placeholder: str) -> str:
@@ -63,7 +64,8 @@ class RunPlaces:
 
 
 def review_step(source: str = "<input>", places: RunPlaces = RunPlaces()) -> str:
-    return REVIEW_STEP.format(source=source if source.startswith("<") else shlex.quote(source), **places.fields())
+    step = REVIEW_STEP.format(source=source if source.startswith("<") else shlex.quote(source), **places.fields())
+    return step if places.previews else "run again without --no-preview to write the previews, then " + step
 
 
 def _unmeasured_gate(reason: str) -> tuple[str, str] | None:

@@ -101,6 +101,9 @@ def test_the_next_steps_are_commands_the_cli_accepts_naming_the_runs_own_folders
     labels.write_text("source,action,person\nmy clip.mp4,wave,P1\n")
     audited = CliRunner().invoke(app, [str(labels) if a == "<labels.csv>" else a for a in command(measure)])
     assert audited.exit_code == 2 and "stopped by the test" in audited.output, audited.output
+    # A run told --no-preview has no preview to look at: the step says to write it first.
+    (unseen,) = next_steps([["role child, unconfirmed"]], "a.mp4", RunPlaces(previews=False))
+    assert unseen.startswith("run again without --no-preview to write the previews, then look at the preview")
     # Where the CLI knows nothing, placeholders stand in.
     (plain,) = next_steps([["role child, unconfirmed"]])
     assert "`anonymizer review <input> --private-dir ... --name TRACK=LABEL`" in plain
