@@ -107,7 +107,8 @@ Subjects appear under pseudonymous ids; no source frame, name or path is in this
 <h2>Mesh-video agreement with the fit (not accuracy)</h2>
 <p class="note">Keypoints re-detected on the mesh video, compared with the detections the fit was fitted to: PCK@0.1 per joint
 group, and the correlation of each limb's joint-angle time series. This checks that the mesh video shows the fit. It is
-<b>not accuracy</b>: no ground truth is involved, and a fit that is wrong in the same way as the detections agrees fully.
+<b>not accuracy</b>: no ground truth is involved, and a fit that is wrong in the same way as the detections agrees fully
+(accuracy against ground truth is what <code>anonymizer eval</code> measures, on clips that have it).
 "not measured" means too few frames or a limb that hardly moved; it is not r = 0.</p>
 <table class="stack" id="agreement"><tr><th>clip</th><th>subject</th><th>agreement PCK@0.05</th><th>agreement PCK@0.1</th><th>mean angle r</th><th>re-detected</th><th>result</th></tr>
 {% for c in report.clips %}{% for t in c.tracks %}<tr class="track"><td data-label="clip">{{ c.clip_id }}</td><td data-label="subject">{{ t.subject_id }}</td>

@@ -262,6 +262,7 @@ def test_the_reviewer_reads_agreement_with_the_fit_not_accuracy():
     assert all("not accuracy" in n for n in names if "agreement" in n)
     html = render_html(report, {})
     assert "Mesh-video agreement with the fit (not accuracy)" in html and "<b>not accuracy</b>" in html
+    assert "accuracy against ground truth is what <code>anonymizer eval</code> measures" in html
     assert "Kinematic fidelity" not in html and "PCK@0.1 of re-detected keypoints" not in html
     titles = [fig.axes[0].get_title() for _, fig in kinematic_figures(report)]
     assert all("not accuracy" in t for t in titles)
