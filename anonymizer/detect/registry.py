@@ -27,6 +27,10 @@ class DetectorSettings(Protocol):
     def mediapipe(self) -> MediaPipeConfig: ...
     @property
     def onnx(self) -> OnnxTopDownConfig | None: ...
+    def plain(self) -> "DetectorSettings":
+        """The settings of the plain detection: themselves, or, in a confirmed child's search
+        (lowered ``min_detection_confidence``), the same with the plain threshold."""
+        ...
 
 
 def _mediapipe_multipose(config: DetectorSettings) -> PoseDetector:
@@ -69,7 +73,9 @@ DETECTORS: dict[DetectorKind, Callable[[DetectorSettings], PoseDetector]] = {
 
 
 def create_detector(config: DetectorSettings) -> PoseDetector:
-    """The detector ``config.detector`` names, ready to use (close it when done).
+    """The detector ``config.detector`` names, ready to use (close it when done); where
+    ``config.plain()`` has a higher threshold, a :class:`~anonymizer.detect.search.SearchDetector`
+    of the plain and the lowered one.
 
     Raises:
         ConfigError: the name is unknown, or names the importer (which reads files, not frames).
@@ -78,4 +84,15 @@ def create_detector(config: DetectorSettings) -> PoseDetector:
     kind = DetectorKind(config.detector)
     if kind not in DETECTORS:
         raise ConfigError(f"detector {kind.value!r} reads keypoint files; it has no frame detector")
-    return DETECTORS[kind](config)
+    plain = config.plain()
+    if plain.min_detection_confidence <= config.min_detection_confidence:
+        return DETECTORS[kind](config)
+    # A confirmed child's search: the lowered threshold's people, the plain one's where it sees only part of them.
+    from anonymizer.detect.search import SearchDetector
+
+    first = DETECTORS[kind](plain)
+    try:
+        return SearchDetector(first, DETECTORS[kind](config))
+    except BaseException:
+        first.close()
+        raise

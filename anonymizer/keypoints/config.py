@@ -47,11 +47,50 @@ class KeypointsConfig(BaseModel):
         return self
 
     def for_confirmed_child(self) -> "KeypointsConfig":
-        """This config with the lower of ``min_detection_confidence`` and ``confirmed_child_detection_confidence``."""
+        """This config with the lower of ``min_detection_confidence`` and
+        ``confirmed_child_detection_confidence``: a :class:`ConfirmedChildKeypointsConfig`, whose
+        detector adds the lowered threshold's people to the plain one's (itself when that
+        lowers nothing)."""
+        plain = self.plain()
         lowered = min(self.min_detection_confidence, self.confirmed_child_detection_confidence)
-        return KeypointsConfig.model_validate({**self.model_dump(), "min_detection_confidence": lowered})
+        if lowered >= plain.min_detection_confidence:
+            return plain
+        return ConfirmedChildKeypointsConfig.model_validate(
+            {**plain.model_dump(), "min_detection_confidence": lowered, "plain_detection_confidence": plain.min_detection_confidence}
+        )
+
+    def plain(self) -> "KeypointsConfig":
+        """The config of the plain detection: itself (a confirmed child's config restores its
+        plain threshold)."""
+        return self
 
     @property
     def import_config(self) -> ImportConfig:
         """The importer's settings (defaults when ``[keypoints.precomputed]`` is absent)."""
         return self.precomputed or ImportConfig()
+
+
+class ConfirmedChildKeypointsConfig(KeypointsConfig):
+    """A keypoints unit's config in a session the steward confirms a child in (made only by
+    :meth:`KeypointsConfig.for_confirmed_child`, never read from a pipeline file).
+
+    Its detector (:func:`anonymizer.detect.registry.create_detector`) runs the plain threshold
+    the lowered ``min_detection_confidence`` beside the plain ``plain_detection_confidence`` and
+    keeps the lowered threshold's people, except where it sees only part of a plain person (see
+    :mod:`anonymizer.detect.search`): at the lowered threshold the detector reports the plain
+    people with other poses, mostly better, sometimes only a part of them.
+    Its own type rather than a field of :class:`KeypointsConfig` because the pipeline file has no
+    say in it; its fields still key the unit, apart from the plain one's.
+    """
+
+    plain_detection_confidence: float = Field(ge=0, le=1, description="the threshold of the first, plain detection")
+
+    @model_validator(mode="after")
+    def _lowered_below_plain(self) -> "ConfirmedChildKeypointsConfig":
+        if not self.min_detection_confidence < self.plain_detection_confidence:
+            raise ValueError("min_detection_confidence must be below plain_detection_confidence")
+        return self
+
+    def plain(self) -> KeypointsConfig:
+        values = {**self.model_dump(exclude={"plain_detection_confidence"}), "min_detection_confidence": self.plain_detection_confidence}
+        return KeypointsConfig.model_validate(values)
