@@ -42,6 +42,10 @@ document.getElementById("page").addEventListener("load", function () {
     out.setAttribute("data-scroll-width", String(doc.documentElement.scrollWidth));
     out.setAttribute("data-tables-right", String(right));
     out.setAttribute("data-scroll-top", String(Math.round(doc.scrollingElement.scrollTop)));
+    var marks = doc.querySelectorAll(".nm"), shown = 0;
+    for (var j = 0; j < marks.length; j++) { var box = marks[j].getBoundingClientRect(); if (box.width > 0 && box.height > 0) { shown++; } }
+    out.setAttribute("data-not-measured", String(marks.length));
+    out.setAttribute("data-not-measured-shown", String(shown));
   }, 200);
 });
 </script></body></html>

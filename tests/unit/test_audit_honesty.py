@@ -100,8 +100,16 @@ def _decision(subject, released=True):
     return GateDecision(track_id=0, subject_id=subject, released=False, failed=[GateCheck.CONSENT], waived=[], reasons=["no consent record"])
 
 
-def _full(action, reid, subjects=("s1",), config=CONFIG, pck=None, admitted=None):
+def _unmeasured(clip: ClipAudit) -> ClipAudit:
+    """``clip`` with its track never seen on the mesh video (no frame compared: nothing measured)."""
+    track = clip.tracks[0].model_copy(update={"frames_compared": 0, "pck_005": 0.0, "pck_010": 0.0, "redetected_fraction": 0.0,
+                                              "angle_correlation": {}, "pck_010_by_group": {}, "passed": False})
+    return clip.model_copy(update={"tracks": [track], "passed": False})
+
+
+def _full(action, reid, subjects=("s1",), config=CONFIG, pck=None, admitted=None, unmeasured=()):
     clips = [_clip(f"c{s[1:]}", s, pck=(pck or {}).get(s, 0.9)) for s in subjects]
+    clips = [_unmeasured(c) if c.tracks[0].subject_id in unmeasured else c for c in clips]
     labelled = {(f"c{s[1:]}", s): "wave" for s in subjects}
     admitted = set(subjects) if admitted is None else admitted
     decisions = [(f"c{s[1:]}", _decision(s, s in admitted)) for s in subjects]
@@ -378,10 +386,10 @@ def _banner_rows(pixels: np.ndarray) -> np.ndarray:
 
 def _crowded_report():
     """Six subjects with real-length pseudonyms (s + 16 hex digits), failed gates, a refusal, a
-    raised re-identification, and a stand-in describer."""
+    track with nothing measured, a raised re-identification, and a stand-in describer."""
     subjects = tuple(f"s{n:016x}" for n in (0x3F2A9C, 0x7D11E0, 0xA04B5F, 0x19C7D2, 0xE5B318, 0x6A0F44))
     action = _action({f"c{s[1:]}": 70.0 for s in subjects}, stand_ins=["fake-motion/frame-differences-v1"])
-    return _full(action, _reid(before=0.25, after=0.5, chance=1 / 3), subjects, pck={subjects[1]: 0.5}, admitted=set(subjects) - {subjects[2]})
+    return _full(action, _reid(before=0.25, after=0.5, chance=1 / 3), subjects, pck={subjects[1]: 0.5}, admitted=set(subjects) - {subjects[2]}, unmeasured={subjects[3]})
 
 
 def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path):
@@ -396,6 +404,7 @@ def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path
         assert phone["images-loaded"] == phone["images-expected"] >= 5
         assert phone["viewport-width"] == width
         assert phone["scroll-width"] <= width and phone["tables-right"] <= width  # nothing runs off a phone's screen
+        assert phone["not-measured-shown"] == phone["not-measured"] >= 3  # every "not measured" is on screen
         rows = _banner_rows(pixels[:, :width])
         assert len(rows) > 20 and rows.min() < 60  # the banner opens the page
 
