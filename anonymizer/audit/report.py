@@ -173,6 +173,9 @@ def release_entries(
     The release takes a subject's sessions all or none (it admits subjects, not sessions), so a
     subject kept out of one clip is kept out of all: its other clips' entries name that clip.
 
+    A subject the report gates that has no decision (its clip was not packaged) is listed, not
+    released, so the release section names everyone the Subjects table does.
+
     Args:
         decisions: (clip id, the package gate's decision) of every fitted track.
         gates_of: (clip id, subject id) -> :func:`subject_gates` of that subject in that clip.
@@ -186,7 +189,10 @@ def release_entries(
         else:
             kept_out += [g.name for g in gates if not g.passed]
         kept_out_of[(clip_id, decision.subject_id)] = kept_out
+    for key in sorted(set(gates_of) - set(kept_out_of)):  # gated by the report, never reached the package gate
+        kept_out_of[key] = ["release gate: no decision (its clip has no complete package output)"]
     waived = {(c, d.subject_id): [getattr(w, "value", str(w)) for w in d.waived] for c, d in decisions}
+    waived = {key: waived.get(key, []) for key in kept_out_of}
     entries = []
     for (clip_id, subject_id), kept_out in kept_out_of.items():
         elsewhere = sorted(c for (c, s), k in kept_out_of.items() if s == subject_id and c != clip_id and k)

@@ -260,6 +260,18 @@ def test_a_subject_in_two_clips_is_judged_in_each_and_released_all_or_none(tmp_p
     ]
 
 
+def test_a_subject_whose_clip_was_not_packaged_is_listed_as_not_released():
+    clips = [_clip("c1", "s1"), _clip("c2", "s2")]
+    labelled = {("c1", "s1"): "wave", ("c2", "s2"): "wave"}
+    report = build_full_report(CONFIG, clips, 0, PRIVACY, _action({"c1": 70.0, "c2": 70.0}), _reid(before=0.5), labelled,
+                               decisions=[("c1", _decision("s1"))])
+    assert all(s.passed for s in report.subjects)
+    assert [(e.subject_id, e.released, e.decided_by) for e in report.release] == [
+        ("s1", True, []), ("s2", False, ["release gate: no decision (its clip has no complete package output)"])
+    ]
+    assert released_subjects(report) == {"s1"}
+
+
 # --- name what is measured ------------------------------------------------------------------------
 
 
