@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import re
 import string
+import datetime
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -77,6 +78,7 @@ class ReleaseStats:
     shape_mitigation: ReidConfig | None = None  # what the released shapes underwent; None: not recorded
     public_key: str | None = None  # the steward's raw Ed25519 public key, hex; None: not signed
     world_sessions: int = 0  # sessions with a gravity-aligned world frame (a calibrated camera and floor)
+    date_published: datetime.date | None = None  # see release.publication_date; None: none stated
 
 
 def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
@@ -231,6 +233,7 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "duration": _duration(stats.seconds),
         "fps_text": ", ".join(f"{f:g}" for f in stats.fps) or "-",
         "age_text": ages,
+        "date_text": stats.date_published.isoformat() if stats.date_published else "no date stated",
         "optional_files": "\n".join(optional[f] for f in stats.formats if f in optional),
         "phenotype_labels": ", ".join(stats.phenotype_labels),
         "n_bones": str(len(stats.pose_bones)),
@@ -372,10 +375,9 @@ def render_croissant(
     texts (with the responsible-AI fields), every data file of ``files`` with its digest (shards,
     MCAP, USDZ, GLB, BVH, npz, mesh videos, subject records, schemas: all but the documents at the
     release's root, which the card, licence and key are, and the manifest lists), and the frame table's
-    record set. ``datePublished`` is the configured ``date_published``; there is no ``url``
+    record set. ``datePublished`` is ``stats.date_published`` (the configured ``date_published``, else
+    the date the sessions were packaged: :func:`~anonymizer.package.release.publication_date`); there is no ``url``
     unless one is configured (a Hub address is the steward's to choose, not this code's)."""
-    import datetime
-
     import mlcroissant as mlc
 
     context = _context(config, stats, template_dir)
@@ -424,7 +426,7 @@ def render_croissant(
             *((f"phenotype_{label}", "sc:Float", False, f"body-model shape parameter {label!r}") for label in stats.phenotype_labels),
         )
     ]
-    published = config.date_published
+    published = stats.date_published
     metadata = mlc.Metadata(
         name=texts["name"],
         description=texts["description"],

@@ -70,7 +70,10 @@ class PackageConfig(BaseModel):
     override_reason: str | None = Field(None, description="why the overrides are justified (required with them)")
     card: CardConfig = CardConfig()
     date_published: datetime.date | None = Field(
-        None, description="publication date the Croissant metadata and card state (a date the steward sets; no build time is ever recorded)"
+        None,
+        description="publication date the Croissant metadata and card state; unset: the UTC date the newest released "
+        "session was packaged (recorded once in its package output, so a rebuild states the same date; no time of day "
+        "is recorded)",
     )
     homepage: str | None = Field(
         None, pattern=r"^https://", description="where the release is published (e.g. its Hugging Face dataset page); unset: no URL is stated"

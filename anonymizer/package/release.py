@@ -31,6 +31,7 @@ prefixed with the path (relative to the release) it concerns.
 
 from __future__ import annotations
 
+import datetime
 import json
 import logging
 import shutil
@@ -176,6 +177,16 @@ class PackagedSession:
     table_part: Path
     video: Path | None = None
     waived: tuple[GateCheck, ...] = field(default=())
+    date_packaged: datetime.date | None = None  # UTC date its package output was made; None: not recorded
+
+
+def publication_date(config: PackageConfig, sessions: list[PackagedSession]) -> datetime.date | None:
+    """The date a release of ``sessions`` states as published: ``[package] date_published``, else
+    the newest date the sessions were packaged on (decided once, when each package output was
+    made, so a rebuild from the same outputs states the same date); None when neither is known."""
+    if config.date_published is not None:
+        return config.date_published
+    return max((s.date_packaged for s in sessions if s.date_packaged is not None), default=None)
 
 
 def release_dir(root: Path, config: PackageConfig) -> Path:
@@ -195,6 +206,7 @@ def build_release(
 
     ``signing_key`` is the steward's (:func:`~anonymizer.package.signing.release_signing_key`):
     it signs the manifest, and the card and ``manifest.pub`` state its public half.
+    The card and the Croissant metadata state :func:`publication_date` as its publication date.
     ``shape_mitigation`` is the generalisation the sessions' shapes underwent; the manifest and
     the card state it.
 
@@ -271,10 +283,15 @@ def build_release(
     sign_manifest(staging, signing_key)
     seal(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
-    if config.date_published is None:
-        # No date is made up (nor the build's taken: the same inputs give the same bytes), but a
+    if stats.date_published is None:
+        # No date is made up (nor the clock read now: the same inputs give the same bytes), but a
         # published dataset's Croissant should state one: mlcroissant warns without it.
-        logger.warning("release %s states no publication date (Croissant datePublished): set [package] date_published before publishing it", final)
+        logger.warning(
+            "release %s states no publication date (Croissant datePublished): its package outputs recorded none; "
+            "set [package] date_published before publishing it", final,
+        )
+    elif config.date_published is None:
+        logger.info("release %s states %s, the date its newest session was packaged, as published ([package] date_published sets another)", final, stats.date_published)
     return final
 
 
@@ -346,6 +363,7 @@ def _stats(
         shape_mitigation=shape_mitigation,
         public_key=public_key.hex(),
         world_sessions=sum(1 for s in sessions if s.document.world is not None),
+        date_published=publication_date(config, sessions),
     )
 
 

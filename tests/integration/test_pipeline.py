@@ -98,6 +98,21 @@ def test_release_verifies_and_detects_a_flipped_byte(workspace, tmp_path):
     assert any(shard.name in p for p in problems)
 
 
+def test_the_demo_config_release_states_the_date_its_session_was_packaged(workspace):
+    """No [package] date_published (the demo's and the default config): the Croissant states the
+    UTC date the package output recorded when it was made, and mlcroissant has no remark."""
+    import mlcroissant
+
+    _, keys = _clip_keys(workspace["result"])
+    assert workspace["config"].package.date_published is None
+    packaged_on = json.loads((workspace["out"] / WORK_DIR / "package" / keys["package"] / MANIFEST_NAME).read_text())["summary"]["date_packaged"]
+    (croissant,) = (workspace["out"] / "release").glob("*/*/croissant.json")
+    assert json.loads(croissant.read_text())["datePublished"] == packaged_on
+    issues = mlcroissant.Dataset(jsonld=str(croissant)).metadata.issues
+    assert not issues.errors and not issues.warnings, issues.report()
+    assert f"Published: {packaged_on}." in (croissant.parent / "README.md").read_text()
+
+
 def test_rerun_is_a_noop(workspace):
     out = workspace["out"]
     before = {p: p.stat().st_mtime_ns for p in (out / WORK_DIR).rglob("*")}

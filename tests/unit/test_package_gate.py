@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -230,7 +231,12 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
     return keys
 
 
+PACKAGED_ON = datetime.date(2026, 12, 18)
+
+
 def _run_stage(tmp_path: Path, config: PackageConfig, roles, audit, monkeypatch) -> tuple[Path, dict]:
+    # The stage dates its output with today's UTC date: pinned, so no test straddles midnight.
+    monkeypatch.setattr(package_stage, "packaging_date", lambda: PACKAGED_ON)
     keys = _upstream(tmp_path / "work", roles, audit)
     spec = _unit(config, tmp_path / "work", keys)
     store = StageStore(tmp_path / "work")
@@ -243,7 +249,7 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     child, adult = _track(CHILD), _track(ADULT)
     roles = [_role(child), _role(adult, role=Role.ADULT)]
     folder, summary = _run_stage(tmp_path, PackageConfig(include_mesh_video=False), roles, _audit(child, adult), monkeypatch)
-    assert summary == {"subjects": [child.subject_id], "refused": 1, "waived": {}}
+    assert summary == {"subjects": [child.subject_id], "refused": 1, "waived": {}, "date_packaged": "2026-12-18"}
     assert sorted(p.name for p in (folder / "subjects").iterdir()) == [child.subject_id]
     decisions = package_stage.PackageOutput.open(folder).decisions()
     assert [(d.subject_id, d.released) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
@@ -254,6 +260,47 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     manifest = json.loads((release / "manifest.json").read_text())
     assert manifest["subjects"] == [child.subject_id] and manifest["gate"] == {"overrides": [], "reason": None, "waived": {}}
     assert verify_release(release) == []
+
+
+def test_a_release_without_a_configured_date_states_the_packaging_date(tmp_path, monkeypatch, caplog):
+    """No [package] date_published (the default and the demo's config): the release states the
+    date its package output recorded when it was made, and a rebuild from it keeps the bytes."""
+    import logging
+
+    import mlcroissant
+
+    import anonymizer.release
+
+    child, adult = _track(CHILD), _track(ADULT)
+    config = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    assert config.date_published is None
+    _run_stage(tmp_path, config, [_role(child), _role(adult, role=Role.ADULT)], _audit(child, adult), monkeypatch)
+    keys = {"c0000000000000001": {"package": "pkg"}}
+    with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
+        release = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY)
+    assert "publication date" not in caplog.text
+    croissant = json.loads((release / "croissant.json").read_text())
+    assert croissant["datePublished"] == "2026-12-18"
+    issues = mlcroissant.Dataset(jsonld=str(release / "croissant.json")).metadata.issues
+    assert not issues.errors and not issues.warnings, issues.report()
+    assert "Published: 2026-12-18." in (release / "README.md").read_text()
+    assert anonymizer.release.open(release).info()["date_published"] == "2026-12-18"
+    assert verify_release(release) == []
+
+    # Built again another day from the same sealed output: the date is the output's, nothing is touched.
+    monkeypatch.setattr(package_stage, "packaging_date", lambda: datetime.date(2027, 1, 2))
+    before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in release.rglob("*") if p.is_file()}
+    assert assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY) == release
+    assert {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in release.rglob("*") if p.is_file()} == before
+    # ...and a fresh build elsewhere from that output gives the same bytes.
+    again = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "elsewhere", KEY)
+    assert {p.relative_to(again): p.read_bytes() for p in again.rglob("*") if p.is_file()} == {
+        p.relative_to(release): b for p, (_, b) in before.items()
+    }
+    # A configured date wins over the packaging date.
+    dated = config.model_copy(update={"date_published": datetime.date(2027, 3, 1)})
+    other = assemble_release(_PipelineStub(dated), StageStore(tmp_path / "work"), keys, tmp_path / "dated", KEY)
+    assert json.loads((other / "croissant.json").read_text())["datePublished"] == "2027-03-01"
 
 
 def test_stage_without_roles_refuses_everyone_unless_overridden(tmp_path, monkeypatch):
