@@ -352,6 +352,35 @@ def test_each_session_has_an_amass_like_npz_beside_its_shards(built):
             assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}
 
 
+def _backticked(text: str, start: str, end: str) -> set[str]:
+    """The `names` the card's text lists between ``start`` and ``end``."""
+    part = text[text.index(start):text.index(end, text.index(start))]
+    return {name for quoted in re.findall(r"`([^`]+)`", part) for name in quoted.split()}
+
+
+def test_the_card_lists_what_the_npz_and_the_frame_table_hold(built):
+    """The card's key list of the .npz and its frame columns are the files' own: nothing listed
+    that a file lacks, nothing a loader needs left out (the age band was missing once)."""
+    import pyarrow.parquet as pq
+
+    card = (built / "README.md").read_text()
+    release = anonymizer.release.open(built)
+    with np.load(release.sessions[0].file("npz"), allow_pickle=False) as npz:
+        keys = set(npz.files)
+    world_keys = {"global_orient_world", "transl_world", "joints3d_world", "world_from_camera", "gravity_world"}
+    listed = _backticked(card, "gives a session as AMASS-like arrays", "Hugging Face `datasets`")
+    # Aliases and bookkeeping a loader does not need: AMASS's second names, the format version,
+    # the frame's wording (coordinate_frames names it), the world's fixed gravity and convention.
+    unlisted = {"mocap_framerate", "surface_model_type", "npz_version", "body_model", "coordinate_frame", "world_frame", "gravity_world"}
+    assert listed <= keys | world_keys, listed - keys - world_keys
+    assert keys - unlisted <= listed, keys - unlisted - listed
+    assert "age_band_years" in listed
+    columns = set(pq.ParquetFile(str(next(built.glob("data/*.parquet")))).schema_arrow.names)
+    listed = _backticked(card, "Frame columns:", "Units and frames")
+    named = {c for c in columns if c.startswith("phenotype_")}
+    assert listed - {"phenotype_<label>"} == columns - named and named, (listed ^ columns) - named
+
+
 def test_the_npz_names_the_age_band_of_the_released_age(tmp_path):
     from dataclasses import replace
 
