@@ -4,7 +4,9 @@ A unit is a top-level function and one picklable argument, so it can run in the 
 (:class:`InlineExecutor`), in a local process pool (:class:`ProcessExecutor`) or on a Ray cluster
 (:class:`anonymizer.pipeline.ray_executor.RayExecutor`). Units report progress through a
 callable they receive; in a process pool that callable puts counts on a managed queue that the
-driver drains. Each worker's compute threads follow the CPUs it really has
+driver drains, and the workers' log records travel the same way and are logged by the driver as
+its own (a worker's stderr is the run's native-output log). Each worker's compute threads follow
+the CPUs it really has
 (:mod:`anonymizer.core.threads`).
 
 Every process a :class:`ProcessExecutor` starts (the pool's workers and the queue's manager) dies
@@ -21,6 +23,7 @@ from concurrent.futures.process import BrokenProcessPool
 import ctypes
 import ctypes.util
 import logging
+import logging.handlers
 import multiprocessing
 from multiprocessing.managers import SyncManager
 import os
@@ -35,6 +38,8 @@ from anonymizer.core.threads import limit_threads, plan_threads, thread_environm
 
 logger = logging.getLogger(__name__)
 
+# The channel's unit index of a log record a worker forwards (progress counts carry 0, 1, ...).
+_LOG_RECORD = -1
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 _WATCHDOG_PERIOD_S = 0.5
 # Exit status of a worker whose driver died: 128 + SIGKILL, as if the kernel had killed it.
@@ -122,10 +127,37 @@ def _die_with_driver(driver_pid: int) -> None:
     _watch_driver(driver_pid)
 
 
-def _start_worker(driver_pid: int, threads: int) -> None:
-    """Initializer of a pool worker: die with the driver, and size OpenMP/MKL before they load."""
+class _ChannelLogHandler(logging.handlers.QueueHandler):
+    """Puts a worker's log records on the driver's channel (formatted, so they pickle)."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        self.queue.put((_LOG_RECORD, record))
+
+
+def _forward_logs(channel, level: int) -> None:
+    """Send this worker's ``anonymizer`` log records of ``level`` and above to the driver, which
+    logs them as its own (:func:`_replay`): a worker's stderr is the driver's native-output log,
+    so its lines would reach no terminal and no log a steward reads."""
+    package = logging.getLogger(__name__.split(".")[0])
+    package.setLevel(level)
+    package.addHandler(_ChannelLogHandler(channel))
+    package.propagate = False
+
+
+def _replay(record: logging.LogRecord) -> None:
+    """Log a record a worker forwarded as if the driver had logged it."""
+    target = logging.getLogger(record.name)
+    if target.isEnabledFor(record.levelno):
+        target.handle(record)
+
+
+def _start_worker(driver_pid: int, threads: int, channel=None, log_level: int = logging.WARNING) -> None:
+    """Initializer of a pool worker: die with the driver, size OpenMP/MKL before they load, and
+    forward its log records to the driver through ``channel``."""
     _die_with_driver(driver_pid)
     os.environ.update(thread_environment(threads))
+    if channel is not None:
+        _forward_logs(channel, log_level)
 
 
 def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int) -> Any:
@@ -150,13 +182,14 @@ class ProcessExecutor:
         self.threads_per_worker = threads_per_worker
         self.plan = plan_threads(workers, threads_per_worker)
 
-    def _pool(self, context, workers: int) -> futures.ProcessPoolExecutor:
+    def _pool(self, context, workers: int, channel) -> futures.ProcessPoolExecutor:
+        level = logging.getLogger(__name__.split(".")[0]).getEffectiveLevel()
         return futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(), self.plan.threads)
+            max_workers=workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(), self.plan.threads, channel, level)
         )
 
     def _isolated(self, context, channel, fn: UnitFn, unit: Any, index: int) -> tuple[int, Any, BaseException | None]:
-        with self._pool(context, 1) as pool:
+        with self._pool(context, 1, channel) as pool:
             future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.plan.threads)
             try:
                 return index, future.result(), None
@@ -176,16 +209,19 @@ class ProcessExecutor:
             def drain() -> None:
                 while not stop.is_set() or not channel.empty():
                     try:
-                        index, n = channel.get(timeout=0.1)
+                        index, item = channel.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    on_progress(index, n)
+                    if index == _LOG_RECORD:
+                        _replay(item)
+                    else:
+                        on_progress(index, item)
 
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
             try:
                 remaining = list(range(len(units)))
-                with self._pool(context, self.plan.workers) as pool:
+                with self._pool(context, self.plan.workers, channel) as pool:
                     pending = {
                         pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.plan.threads): i
                         for i in remaining
