@@ -136,7 +136,7 @@ class _ChannelLogHandler(logging.handlers.QueueHandler):
 
 def _forward_logs(channel, level: int) -> None:
     """Send this worker's ``anonymizer`` log records of ``level`` and above to the driver, which
-    logs them as its own (:func:`_replay`): a worker's stderr is the driver's native-output log,
+    logs them as its own (:func:`replay_log_record`): a worker's stderr is the driver's native-output log,
     so its lines would reach no terminal and no log a steward reads."""
     package = logging.getLogger(__name__.split(".")[0])
     package.setLevel(level)
@@ -144,8 +144,9 @@ def _forward_logs(channel, level: int) -> None:
     package.propagate = False
 
 
-def _replay(record: logging.LogRecord) -> None:
-    """Log a record a worker forwarded as if the driver had logged it."""
+def replay_log_record(record: logging.LogRecord) -> None:
+    """Log a record a worker forwarded as if the driver had logged it (the process pool's and the
+    Ray executor's workers)."""
     target = logging.getLogger(record.name)
     if target.isEnabledFor(record.levelno):
         target.handle(record)
@@ -213,7 +214,7 @@ class ProcessExecutor:
                     except queue.Empty:
                         continue
                     if index == _LOG_RECORD:
-                        _replay(item)
+                        replay_log_record(item)
                     else:
                         on_progress(index, item)
 

@@ -29,6 +29,7 @@ Ray is imported only when a :class:`RayExecutor` connects, so the library works 
 from __future__ import annotations
 
 import logging
+import logging.handlers
 import socket
 import uuid
 from pathlib import Path
@@ -36,7 +37,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from anonymizer.core.errors import AnonymizerError
 from anonymizer.core.threads import limit_threads, usable_cpus
-from anonymizer.pipeline.executor import Progress, UnitFn, WorkerDied
+from anonymizer.pipeline.executor import Progress, UnitFn, WorkerDied, replay_log_record
 
 logger = logging.getLogger(__name__)
 
@@ -139,14 +140,35 @@ def _check_node(unit: Any) -> None:
             raise CodeMismatch(node, stage, here, driver_version)
 
 
-def _run_on_node(fn: UnitFn, unit: Any, progress: _RayProgress, threads: int) -> Any:
-    """The Ray task: check the node, size the thread pools, run the unit."""
-    _check_node(unit)
-    limit_threads(max(1, min(threads, usable_cpus())))
+class _BoxLogHandler(logging.handlers.QueueHandler):
+    """Sends a unit's log records (formatted, as plain dicts) to the driver's box."""
+
+    def __init__(self, box):
+        super().__init__(None)
+        self.box = box
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        self.box.log.remote(vars(record))
+
+
+def _run_on_node(fn: UnitFn, unit: Any, progress: _RayProgress, threads: int, log_level: int = logging.WARNING) -> Any:
+    """The Ray task: check the node, size the thread pools, run the unit, its ``anonymizer`` log
+    records of ``log_level`` and above sent to the driver (which logs them as its own)."""
+    package = logging.getLogger(__name__.split(".")[0])
+    handler = _BoxLogHandler(progress.box)
+    saved = package.level, package.propagate
+    package.setLevel(log_level)
+    package.addHandler(handler)
+    package.propagate = False
     try:
+        _check_node(unit)
+        limit_threads(max(1, min(threads, usable_cpus())))
         return fn(unit, progress)
     finally:
-        progress.flush()
+        package.removeHandler(handler)
+        package.setLevel(saved[0])
+        package.propagate = saved[1]
+        progress.flush()  # after the records: one caller's calls reach the box in order
 
 
 def _progress_box_class():
@@ -158,14 +180,20 @@ def _progress_box_class():
 
         def __init__(self) -> None:
             self.counts: dict[int, dict[str, int]] = {}
+            self.records: list[dict] = []
 
         def add(self, index: int, attempt: str, done: int) -> None:
             attempts = self.counts.setdefault(index, {})
             attempts[attempt] = max(done, attempts.get(attempt, 0))
 
-        def take(self) -> dict[int, int]:
-            """For each unit, the most any of its attempts has done."""
-            return {index: max(attempts.values()) for index, attempts in self.counts.items()}
+        def log(self, record: dict) -> None:
+            self.records.append(record)
+
+        def take(self) -> tuple[dict[int, int], list[dict]]:
+            """For each unit, the most any of its attempts has done; and the log records sent
+            since the last call."""
+            records, self.records = self.records, []
+            return {index: max(attempts.values()) for index, attempts in self.counts.items()}, records
 
     return ProgressBox
 
@@ -259,6 +287,7 @@ class RayExecutor:
         # restarts a GPU task's worker after every call.
         task = ray.remote(max_calls=0)(_run_on_node)
         refs = {}
+        level = logging.getLogger(__name__.split(".")[0]).getEffectiveLevel()
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         try:
             for index, unit in enumerate(units):
@@ -273,7 +302,7 @@ class RayExecutor:
                     max_retries=self.max_retries,
                     retry_exceptions=False,  # a unit's own error is its outcome, as in a local run
                     name=f"{getattr(unit, 'stage', 'unit')}:{index}",
-                ).remote(fn, unit, _RayProgress(box, index), threads)
+                ).remote(fn, unit, _RayProgress(box, index), threads, level)
                 refs[ref] = index
             reported: dict[int, int] = {}
             pending = list(refs)
@@ -289,7 +318,10 @@ class RayExecutor:
 
     @staticmethod
     def _drain(ray, box, reported: dict[int, int], on_progress: Callable[[int, int], None]) -> None:
-        for index, done in ray.get(box.take.remote()).items():
+        counts, records = ray.get(box.take.remote())
+        for record in records:
+            replay_log_record(logging.makeLogRecord(record))
+        for index, done in counts.items():
             step = done - reported.get(index, 0)
             if step > 0:
                 reported[index] = done

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import sys
@@ -122,6 +123,23 @@ def test_a_units_progress_reaches_the_driver_before_its_outcome(local_ray):
     for index in (0, 1):
         done_at = events.index(("done", index))
         assert sum(e[2] for e in events[:done_at] if e[0] == "progress" and e[1] == index) == 5
+
+
+def _logging_unit(unit, progress):
+    log = logging.getLogger("anonymizer.fit.stage")
+    log.debug("unit %s: a debug line", unit)
+    log.info("unit %s: fitted", unit)
+    progress(1)
+    return unit
+
+
+def test_a_units_log_records_reach_the_driver_at_its_level(local_ray, caplog):
+    # A Ray worker's stderr is the run's native-output log: its records travel the progress box.
+    caplog.set_level(logging.INFO, logger="anonymizer")
+    for _, _, error in local_ray.run(_logging_unit, ["a", "b"], lambda i, n: None):
+        assert error is None
+    lines = sorted(r.getMessage() for r in caplog.records if r.name == "anonymizer.fit.stage")
+    assert lines == ["unit a: fitted", "unit b: fitted"]
 
 
 def _touch(unit, progress):
