@@ -53,6 +53,8 @@ corrupted chunk would otherwise read through silently), and raises
 from __future__ import annotations
 
 import functools
+import io
+import itertools
 import logging
 import math
 import struct
@@ -60,13 +62,15 @@ import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import zstandard
 from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader
+from mcap.data_stream import ReadDataStream
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Schema
 from mcap.stream_reader import CRCValidationError
 
 from anonymizer.core.errors import StageError, VerificationError
@@ -150,7 +154,8 @@ _CAMERA_IN_VIEW = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # quaternion x, y
 
 # Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8) + crc (4),
 # followed by the 8-byte closing magic.
-_MAGIC_LEN = 8
+_MAGIC = b"\x89MCAP0\r\n"  # at both ends of the file
+_MAGIC_LEN = len(_MAGIC)
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 _DATA_END_LEN = 1 + 8 + 4  # opcode, length, data_section_crc
 _OPCODE_FOOTER = 0x02
@@ -398,24 +403,9 @@ class RawMessage:
     data: bytes
 
 
-class _BoundedFile:
-    """A file whose reads never ask for more than what is left.
-
-    A damaged length field can claim exabytes; the mcap reader would ask the file for all of it
-    at once and fail with ``MemoryError`` instead of a short read that it reports as damage.
-    """
-
-    def __init__(self, handle: IO[bytes], size: int):
-        self._handle = handle
-        self._size = size
-
-    def read(self, size: int = -1) -> bytes:
-        left = max(0, self._size - self._handle.tell())
-        return self._handle.read(left if size is None or size < 0 else min(size, left))
-
-
 def _check_end_records(path: Path) -> None:
-    """Check the records the mcap reader trusts blindly: the footer, its summary CRC, DataEnd.
+    """Check the records the mcap reader trusts blindly: the closing magic, the footer, its
+    summary CRC, DataEnd.
 
     The reader never checks the summary CRC, and it skips records of unknown opcode, so one
     flipped bit in the DataEnd opcode would silently skip the data-section CRC check.
@@ -427,6 +417,8 @@ def _check_end_records(path: Path) -> None:
     with open(path, "rb") as handle:
         handle.seek(footer_at)
         footer = handle.read(_FOOTER_LEN)
+        if handle.read(_MAGIC_LEN) != _MAGIC:
+            raise VerificationError([f"{path}: no MCAP magic at the end of the file"])
         opcode, length, summary_start, _summary_offset_start, summary_crc = struct.unpack(
             "<BQQQI", footer
         )
@@ -448,35 +440,120 @@ def _check_end_records(path: Path) -> None:
         raise VerificationError([f"{path}: summary CRC mismatch"])
 
 
-def iter_mcap_messages(path: str | Path) -> Iterator[RawMessage]:
-    """Every message of an MCAP file in file order, with every CRC the file carries checked.
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length of the body
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_OPCODE_SCHEMA = 0x03
+_OPCODE_CHANNEL = 0x04
+_OPCODE_MESSAGE = 0x05
+_OPCODE_CHUNK = 0x06
 
-    Chunk CRCs and the data-section CRC are checked while streaming; the footer, DataEnd and
-    summary CRC first. Raises :class:`VerificationError` naming the file if any check fails, a
-    record is damaged, or a channel is not protobuf.
+
+def _records(buffer: memoryview, where: str) -> Iterator[tuple[int, memoryview]]:
+    """``(opcode, body)`` of every record of a chunk's decompressed records, in order."""
+    at, end = 0, len(buffer)
+    while at < end:
+        if end - at < _RECORD_HEAD.size:
+            raise VerificationError([f"{where}: truncated record in a chunk"])
+        opcode, length = _RECORD_HEAD.unpack_from(buffer, at)
+        at += _RECORD_HEAD.size
+        if length > end - at:
+            raise VerificationError([f"{where}: a record runs past its chunk"])
+        yield opcode, buffer[at:at + length]
+        at += length
+
+
+def _chunk_records(body: bytes, where: str) -> memoryview:
+    """A Chunk record's records, decompressed and checked against its CRC."""
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise VerificationError([f"{where}: chunk compression {chunk.compression!r} (the shards use zstd)"])
+    if len(data) != chunk.uncompressed_size:
+        raise VerificationError([f"{where}: chunk of {len(data)} bytes, its record says {chunk.uncompressed_size}"])
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise VerificationError([f"{where}: chunk CRC mismatch"])
+    return memoryview(data)
+
+
+def iter_mcap_messages(path: str | Path, topics: frozenset[str] | None = None) -> Iterator[RawMessage]:
+    """Every message (of ``topics``, default all) of an MCAP file in file order, with every CRC
+    the file carries checked: the other topics' messages are checked as bytes, not copied out.
+
+    The footer, DataEnd and summary CRC are checked first; then the data section is read record
+    by record, its CRC computed as it goes and compared with DataEnd's, and each chunk's CRC
+    checked when it is decompressed. Raises :class:`VerificationError` naming the file if any
+    check fails, a record is damaged, or a channel is not protobuf.
+
+    The records are split here rather than by the ``mcap`` library's readers, which parse every
+    field of every record in Python (message indexes included): they took 0.5 s of a
+    13,500-frame shard's 0.9 s (and ``read_session_mcap`` 47 s at 135,000 frames). Schema,
+    Channel and Chunk records are still read with the library's record classes; a shard's
+    messages are the same either way (tests compare the two).
     """
     path = Path(path)
     _check_end_records(path)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+
+    def parse(opcode: int, body: memoryview) -> RawMessage | None:
+        if opcode == _OPCODE_MESSAGE:
+            if len(body) < _MESSAGE_HEAD.size:
+                raise VerificationError([f"{path}: truncated message record"])
+            channel_id, _sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+            channel = channels.get(channel_id)
+            if channel is None:
+                raise VerificationError([f"{path}: message on channel {channel_id}, which no Channel record declares"])
+            if topics is not None and channel.topic not in topics:
+                return None
+            schema = schemas.get(channel.schema_id)
+            if schema is None or schema.encoding != ENCODING or channel.message_encoding != ENCODING:
+                raise VerificationError([f"{path}: channel {channel.topic} is not {ENCODING}"])
+            return RawMessage(
+                topic=channel.topic, schema_name=schema.name, schema_data=schema.data,
+                log_time=log_time, publish_time=publish_time, data=bytes(body[_MESSAGE_HEAD.size:]),
+            )
+        if opcode == _OPCODE_SCHEMA:
+            schema = Schema.read(ReadDataStream(io.BytesIO(body)))
+            schemas[schema.id] = schema
+        elif opcode == _OPCODE_CHANNEL:
+            channel = Channel.read(ReadDataStream(io.BytesIO(body)))
+            channels[channel.id] = channel
+        return None
+
     try:
         size = path.stat().st_size
         with open(path, "rb") as handle:
-            # A record longer than the file is damage; the default limit (4 GiB) would try to
-            # allocate it first.
-            reader = NonSeekingReader(
-                _BoundedFile(handle, size),  # type: ignore[arg-type]
-                validate_crcs=True, record_size_limit=size
-            )
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is None or schema.encoding != ENCODING or channel.message_encoding != ENCODING:
-                    raise VerificationError([f"{path}: channel {channel.topic} is not {ENCODING}"])
-                yield RawMessage(
-                    topic=channel.topic,
-                    schema_name=schema.name,
-                    schema_data=schema.data,
-                    log_time=message.log_time,
-                    publish_time=message.publish_time,
-                    data=message.data,
-                )
+            magic = handle.read(_MAGIC_LEN)
+            if magic != _MAGIC:
+                raise VerificationError([f"{path}: not an MCAP file (no magic)"])
+            crc = zlib.crc32(magic)
+            while True:
+                head = handle.read(_RECORD_HEAD.size)
+                if len(head) < _RECORD_HEAD.size:
+                    raise VerificationError([f"{path}: the data section ends without a DataEnd record"])
+                opcode, length = _RECORD_HEAD.unpack(head)
+                # A damaged length can claim exabytes: never ask for more than the file holds.
+                if length > size - handle.tell():
+                    raise VerificationError([f"{path}: a record of {length} bytes runs past the end of the file"])
+                body = handle.read(length)
+                if opcode == _OPCODE_DATA_END:
+                    (data_section_crc,) = struct.unpack_from("<I", body)
+                    if data_section_crc != 0 and data_section_crc != crc:
+                        raise VerificationError([f"{path}: data section CRC mismatch"])
+                    return
+                crc = zlib.crc32(body, zlib.crc32(head, crc))
+                if opcode == _OPCODE_CHUNK:
+                    for inner, record in _records(_chunk_records(body, str(path)), str(path)):
+                        message = parse(inner, record)
+                        if message is not None:
+                            yield message
+                else:
+                    message = parse(opcode, memoryview(body))
+                    if message is not None:
+                        yield message
     except _DECODE_ERRORS as exc:
         raise VerificationError([f"{path}: damaged MCAP ({type(exc).__name__}: {exc})"]) from exc
 
@@ -490,9 +567,7 @@ def iter_decoded(path: str | Path, topics: frozenset[str] | None = None) -> Iter
     """``(raw, message)`` for every message (of ``topics``, default all), decoded with the schema
     embedded in the file. Every chunk is read and CRC-checked either way."""
     path = Path(path)
-    for raw in iter_mcap_messages(path):
-        if topics is not None and raw.topic not in topics:
-            continue
+    for raw in iter_mcap_messages(path, topics):
         try:
             cls = _classes_of(raw.schema_data).get(raw.schema_name)
             if cls is None:
@@ -537,9 +612,16 @@ class SessionArrays:
     world_from_camera: np.ndarray | None = None  # (4, 4) from /tf; None: no world frame
 
 
-def read_session_mcap(path: str | Path) -> SessionArrays:
+# What read_session_mcap decodes: the Foxglove scene and annotations repeat the arrays for viewing.
+_ARRAY_TOPICS = frozenset({TOPIC_SUBJECT, TOPIC_BODY_PARAMS, TOPIC_JOINTS_3D, TOPIC_KEYPOINTS_2D, TOPIC_CAMERA, TOPIC_TF})
+
+
+def read_session_mcap(path: str | Path, *, decode_viewing_topics: bool = False) -> SessionArrays:
     """Read a shard written by :class:`SessionMcapWriter` into arrays, every CRC checked.
 
+    Only the topics the arrays come from are decoded; ``decode_viewing_topics`` decodes the
+    skeleton scene and the image annotations too (verification does), though nothing is read
+    from them. The mesh is never decoded: it is most of the file's bytes and none of the arrays.
     Raises :class:`VerificationError` naming the file on damage, on an ``anonymizer`` schema this
     code does not read, or on messages that do not fit the session (wrong sizes, frames or
     times).
@@ -555,8 +637,8 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
     points: dict[int, list[float]] = {}
     cameras: dict[int, list[float]] = {}
     world_from_camera = None
-    # The mesh is most of the file's bytes and none of the arrays: its messages are not decoded.
-    for raw, message in iter_decoded(path, frozenset(TOPIC_SCHEMAS) - {TOPIC_MESH}):
+    decoded = frozenset(TOPIC_SCHEMAS) - {TOPIC_MESH} if decode_viewing_topics else _ARRAY_TOPICS
+    for raw, message in iter_decoded(path, decoded):
         if raw.topic == TOPIC_SUBJECT:
             subject = message
         elif raw.topic == TOPIC_BODY_PARAMS:
@@ -585,24 +667,38 @@ def read_session_mcap(path: str | Path) -> SessionArrays:
         arrays = SessionArrays(
             subject=subject,
             frame=frames,
-            global_orient=np.array([b.global_orient for b in bodies], dtype=np.float32).reshape(n, 3),
-            transl=np.array([b.transl for b in bodies], dtype=np.float32).reshape(n, 3),
-            body_pose=np.array([b.body_pose for b in bodies], dtype=np.float32).reshape(n, nb, 3),
-            reprojection_error_px=np.array([b.reprojection_error_px for b in bodies], dtype=np.float32),
-            observed=np.array([b.observed for b in bodies], dtype=bool),
-            joints3d=np.array([joints[f] for f in frames.tolist()], dtype=np.float32).reshape(n, k, 3),
-            joints_observed=np.array([joints_seen[f] for f in frames.tolist()], dtype=bool).reshape(n, k),
+            global_orient=_stacked([b.global_orient for b in bodies], 3, np.float32),
+            transl=_stacked([b.transl for b in bodies], 3, np.float32),
+            body_pose=_stacked([b.body_pose for b in bodies], nb * 3, np.float32).reshape(n, nb, 3),
+            reprojection_error_px=np.fromiter((b.reprojection_error_px for b in bodies), np.float32, count=n),
+            observed=np.fromiter((b.observed for b in bodies), bool, count=n),
+            joints3d=_stacked([joints[f] for f in frames.tolist()], k * 3, np.float32).reshape(n, k, 3),
+            joints_observed=_stacked([joints_seen[f] for f in frames.tolist()], k, bool),
             keypoints2d=np.full((n, k, 3), np.nan, dtype=np.float32),
             has_keypoints=np.isin(frames, list(points)),
-            camera_k=np.array([cameras[f] for f in frames.tolist()], dtype=np.float64).reshape(n, 9),
+            camera_k=_stacked([cameras[f] for f in frames.tolist()], 9, np.float64),
             world_from_camera=world_from_camera,
         )
     except (KeyError, ValueError) as exc:
         raise VerificationError([f"{path}: messages do not fit the session ({type(exc).__name__}: {exc})"]) from exc
     if points:
         rows = np.searchsorted(frames, sorted(points))
-        arrays.keypoints2d[rows] = np.array([points[f] for f in sorted(points)], dtype=np.float32).reshape(-1, k, 3)
+        try:
+            arrays.keypoints2d[rows] = _stacked([points[f] for f in sorted(points)], k * 3, np.float32).reshape(-1, k, 3)
+        except ValueError as exc:
+            raise VerificationError([f"{path}: messages do not fit the session ({type(exc).__name__}: {exc})"]) from exc
     return arrays
+
+
+def _stacked(rows: list[Any], width: int, dtype: type) -> np.ndarray:
+    """(len(rows), width) array of repeated protobuf fields of ``width`` values each.
+
+    ``np.fromiter`` over the values is about 3 times faster than ``np.array`` walking each field
+    as a sequence; a row of another length raises ``ValueError``, as a ragged ``np.array`` does.
+    """
+    if any(len(row) != width for row in rows):
+        raise ValueError(f"a row does not have {width} values")
+    return np.fromiter(itertools.chain.from_iterable(rows), dtype, count=len(rows) * width).reshape(len(rows), width)
 
 
 def _transform_matrix(transform: Any) -> np.ndarray:
@@ -671,7 +767,7 @@ def verify_session_mcap(path: str | Path) -> list[str]:
     """Every problem with a shard: CRCs, schemas, and each message against the session."""
     path = Path(path)
     try:
-        arrays = read_session_mcap(path)
+        arrays = read_session_mcap(path, decode_viewing_topics=True)
     except VerificationError as exc:
         return list(exc.problems)
     problems = []

@@ -251,6 +251,35 @@ def test_mcap_every_flipped_byte_is_detected(tmp_path, info):
     assert missed == []
 
 
+def test_our_record_split_reads_what_the_mcap_library_reads(tmp_path, info):
+    """iter_mcap_messages splits records itself (the library's readers parse every field in
+    Python): the same messages, in the same order, as the library's reader with its CRC checks on."""
+    from mcap.reader import NonSeekingReader
+
+    from anonymizer.package.mcap_shard import iter_mcap_messages
+
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    with open(path, "rb") as handle:
+        library = [
+            (c.topic, s.name, s.data, m.log_time, m.publish_time, m.data)
+            for s, c, m in NonSeekingReader(handle, validate_crcs=True).iter_messages(log_time_order=False)
+        ]
+    ours = [(r.topic, r.schema_name, r.schema_data, r.log_time, r.publish_time, r.data) for r in iter_mcap_messages(path)]
+    assert ours == library and len(ours) > 5 * N_FRAMES
+
+
+def test_a_record_length_past_the_file_is_damage_not_a_huge_read(tmp_path, info):
+    path = tmp_path / "session.mcap"
+    _write(path, info)
+    damaged = bytearray(path.read_bytes())
+    # The first record after the magic is the Header: claim 2**62 bytes for it.
+    struct.pack_into("<Q", damaged, 8 + 1, 1 << 62)
+    path.write_bytes(damaged)
+    with pytest.raises(VerificationError, match="runs past the end of the file"):
+        read_session_mcap(path)
+
+
 def test_mcap_writer_refuses_bad_streams(tmp_path, info):
     batches = list(synthetic_batches(info, batch_size=5))
     with pytest.raises(StageError, match="starts at frame"):
