@@ -45,8 +45,9 @@ a child. Messages are written in time order in zstd chunks with CRCs, a data-sec
 summary CRC.
 
 The writer streams: memory holds one chunk (1 MiB) and one batch of frames however long the
-session. The reader turns CRC validation on, which the ``mcap`` reader leaves off by default (a
-corrupted chunk would otherwise read through silently), and raises
+session. The reader checks every CRC the file carries, which the ``mcap`` library's readers
+leave off by default (a corrupted chunk would otherwise read through silently); it splits the
+records itself, for speed (:func:`iter_mcap_messages`), and raises
 :class:`~anonymizer.core.errors.VerificationError` naming the file.
 """
 
