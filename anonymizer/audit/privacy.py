@@ -17,6 +17,7 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import av
 
@@ -141,17 +142,86 @@ def _occurs(needle: _Needle, data: bytes) -> bool:
     return False
 
 
-def _mcap_payloads(path: Path) -> bytes:
+def _occurs_in(needle: _Needle, data: bytes, lo: int, hi: int) -> bool:
+    """Whether ``needle`` occurs in ``data`` starting at a byte in [lo, hi) (``data`` holds the
+    context around that range: :data:`_WINDOW_BEFORE` bytes before, :func:`_after` after)."""
+    if not needle.whole_token:
+        start = data.find(needle.data, lo)
+        return 0 <= start < hi
+    start = data.find(needle.data, lo)
+    while 0 <= start < hi:
+        end = start + len(needle.data)
+        if _whole_token(data, start, end, needle) and (not needle.word or _used_as_name(data, start, end, needle)):
+            return True
+        start = data.find(needle.data, start + 1)
+    return False
+
+
+def _mcap_payloads(path: Path) -> Iterator[bytes]:
+    """Each message's payload of an MCAP file, then its metadata records."""
     from mcap.reader import make_reader
 
-    parts = []
     with open(path, "rb") as handle:
         reader = make_reader(handle)
         for schema, channel, message in reader.iter_messages():
-            parts.append(message.data)
+            yield message.data
         for meta in reader.iter_metadata():
-            parts.append(repr(meta.metadata).encode("utf-8"))
-    return b"\n".join(parts)
+            yield repr(meta.metadata).encode("utf-8")
+
+
+# Files are scanned in windows of this many bytes, so the scan's memory does not grow with a
+# file's size (a long session's MCAP shard or mesh video) ...
+_WINDOW = 4 << 20
+# ... each read with this much context before it: a URL's lookback (UTF-16) and a character.
+_WINDOW_BEFORE = 2 * (_URL_LOOKBACK + 2)
+
+
+def _after(needles: list[_Needle]) -> int:
+    """Bytes of context a window needs after its range: the longest needle, a file extension and
+    its dot (UTF-16), and a timestamp's length."""
+    return max([len(n.data) for n in needles] + [0]) + 2 * (_MAX_EXTENSION + 3) + 32
+
+
+class _Scan:
+    """Findings of one file, gathered over windows of its content (each needle once)."""
+
+    def __init__(self, name: str, needles: list[_Needle]):
+        self.name = name
+        self.needles = needles
+        encoded_name = name.encode("utf-8").lower()
+        self.found = {n.what for n in needles if _occurs(n, encoded_name)}
+        self.timestamp = False
+
+    def window(self, data: bytes, lo: int, hi: int) -> None:
+        """Look for every needle starting in ``data[lo:hi]``; the rest of ``data`` is context."""
+        lowered = data.lower()
+        for needle in self.needles:
+            if needle.what not in self.found and _occurs_in(needle, lowered, lo, hi):
+                self.found.add(needle.what)
+        if not self.timestamp:
+            self.timestamp = any(lo <= m.start() < hi for m in _TIMESTAMP.finditer(data, max(0, lo - 1), hi + 32))
+
+    def whole(self, data: bytes) -> None:
+        self.window(data, 0, len(data))
+
+    def findings(self) -> list[LeakFinding]:
+        whats = list(dict.fromkeys(n.what for n in self.needles if n.what in self.found))
+        return [LeakFinding(file=self.name, what=w) for w in whats] + (
+            [LeakFinding(file=self.name, what="date and time stamp")] if self.timestamp else []
+        )
+
+
+def _scan_file(scan: _Scan, path: Path) -> int:
+    """Feed a file's bytes to ``scan`` window by window; return its size."""
+    size = path.stat().st_size
+    after = _after(scan.needles)
+    with open(path, "rb") as handle:
+        for start in range(0, size, _WINDOW):
+            begin = max(0, start - _WINDOW_BEFORE)
+            handle.seek(begin)
+            data = handle.read(start + _WINDOW + after - begin)
+            scan.window(data, start - begin, min(start + _WINDOW, size) - begin)
+    return size
 
 
 def _audio_streams(path: Path) -> int:
@@ -209,16 +279,9 @@ def _needle_list(tokens: list[SensitiveToken], secret: bytes | None) -> list[_Ne
 
 def scan_bytes(name: str, data: bytes, tokens: list[SensitiveToken], secret: bytes | None) -> list[LeakFinding]:
     """Findings in one file's content before it is written (``name``: its path relative to the output)."""
-    findings = []
-    seen = set()
-    lowered, encoded_name = data.lower(), name.encode("utf-8").lower()
-    for needle in _needle_list(tokens, secret):
-        if needle.what not in seen and (_occurs(needle, lowered) or _occurs(needle, encoded_name)):
-            findings.append(LeakFinding(file=name, what=needle.what))
-            seen.add(needle.what)
-    if _TIMESTAMP.search(data):
-        findings.append(LeakFinding(file=name, what="date and time stamp"))
-    return findings
+    scan = _Scan(name, _needle_list(tokens, secret))
+    scan.whole(data)
+    return scan.findings()
 
 
 def sensitive_tokens(path: Path, ingest_config) -> list[SensitiveToken]:
@@ -247,12 +310,18 @@ def scan_outputs(root: Path, tokens: list[SensitiveToken], secret: bytes | None)
     files = 0
     total = 0
     audio = 0
+    needles = _needle_list(tokens, secret)
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
         rel = path.relative_to(root).as_posix()
-        data = path.read_bytes()
+        scan = _Scan(rel, needles)
+        size = _scan_file(scan, path)
         if path.suffix == ".mcap":
+            # Payloads are searched one by one (each is whole: a string never spans two), in
+            # their decompressed form, so a compressed chunk hides nothing.
             try:
-                data = data + b"\n" + _mcap_payloads(path)
+                for payload in _mcap_payloads(path):
+                    scan.whole(payload)
+                    size += len(payload) + 1
             except Exception as exc:  # noqa: BLE001 - an unreadable shard is a finding, not a crash
                 findings.append(LeakFinding(file=rel, what=f"unreadable MCAP ({type(exc).__name__})"))
         suffix = path.suffix.lower()
@@ -262,8 +331,8 @@ def scan_outputs(root: Path, tokens: list[SensitiveToken], secret: bytes | None)
         if suffix in _IMAGE_SUFFIXES:
             findings.extend(LeakFinding(file=rel, what=what) for what in _image_metadata(path))
         files += 1
-        total += len(data)
-        findings.extend(scan_bytes(rel, data, tokens, secret))
+        total += size
+        findings.extend(scan.findings())
     if findings:
         logger.warning("privacy scan: %d finding(s) under %s", len(findings), root)
     return PrivacyAudit(

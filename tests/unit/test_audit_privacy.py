@@ -5,6 +5,7 @@ from __future__ import annotations
 from fractions import Fraction
 
 import av
+import pytest
 import numpy as np
 from PIL import Image
 
@@ -84,3 +85,54 @@ def test_a_report_is_scanned_before_it_is_written(tmp_path):
     assert scan_bytes("audit.html", b"<p>clip c1</p>", tokens, SECRET) == []
     leaks = scan_bytes("audit.html", b"<p>Bob's first steps</p>", tokens, SECRET)
     assert [f.what for f in leaks] == ["source metadata or timestamp"]
+
+
+def _filler(rng: np.random.Generator, n: int) -> bytes:
+    """``n`` bytes of lowercase words and spaces (text with word boundaries everywhere)."""
+    return bytes(rng.choice(list(b"abcdefghij  "), size=n).tolist())
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_file_scanned_in_windows_finds_what_the_whole_file_shows(tmp_path, monkeypatch, seed):
+    """Files are read in windows (memory flat in a file's size): a name or timestamp straddling
+    a window's edge is found, and a name inside a longer word across the edge is still not."""
+    import anonymizer.audit.privacy as privacy
+
+    monkeypatch.setattr(privacy, "_WINDOW", 4096)
+    rng = np.random.default_rng(seed)
+    tokens = [SensitiveToken("birthday-clip", "source file name")]
+    for offset in range(-14, 3, 4):  # the name or stamp starts 14 bytes before the edge ... 2 after
+        cut = 4096 * 3 + offset + int(rng.integers(0, 2))
+        for planted, want in (
+            (b" birthday-clip ", ["source file name"]),
+            (b" xbirthday-clipx ", []),  # inside a longer word: not the name
+            (b" 2024-05-01T10:22:03 ", ["date and time stamp"]),
+        ):
+            data = _filler(rng, cut - 1) + planted + _filler(rng, 9000)
+            (tmp_path / "out").mkdir(exist_ok=True)
+            (tmp_path / "out" / "frames.json").write_bytes(data)
+            found = [f.what for f in scan_outputs(tmp_path / "out", tokens, None).findings]
+            assert found == want == [f.what for f in scan_bytes("frames.json", data, tokens, None)], (offset, planted)
+
+
+def test_the_scans_memory_does_not_grow_with_a_files_size(tmp_path):
+    import tracemalloc
+
+    rng = np.random.default_rng(5)
+    tokens = [SensitiveToken("birthday-clip", "source file name")]
+    block = _filler(rng, 1 << 20)
+    peaks = {}
+    for megabytes in (4, 48):
+        out = tmp_path / f"out{megabytes}"
+        out.mkdir()
+        with open(out / "session.bin", "wb") as handle:
+            for _ in range(megabytes):
+                handle.write(block)
+            handle.write(b" birthday-clip ")
+        tracemalloc.start()
+        audit = scan_outputs(out, tokens, None)
+        peaks[megabytes] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        assert [f.what for f in audit.findings] == ["source file name"]
+    # A window and its lowered copy (~8 MB), whatever the file's size: 12x the file, same memory.
+    assert peaks[48] < peaks[4] + 2.0 and peaks[48] < 16.0, peaks
