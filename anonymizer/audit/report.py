@@ -205,6 +205,18 @@ def release_entries(
     return sorted(entries, key=lambda e: (e.clip_id, e.subject_id))
 
 
+def withheld_for_privacy(entries: Iterable[ReleaseEntry], privacy: PrivacyAudit) -> list[ReleaseEntry]:
+    """``entries`` with nobody released when the privacy scan found anything in the outputs: a
+    source's name, path, timestamp or metadata, the secret, or audio. The scan runs over the
+    release too, so a release it found anything in must not stand, whoever its gates admit."""
+    entries = list(entries)
+    if privacy.passed:
+        return entries
+    what = sorted({f.what for f in privacy.findings}) + (["audio streams"] if privacy.audio_streams_in_outputs else [])
+    reason = f"privacy scan: {len(privacy.findings)} finding(s) in the outputs ({', '.join(what)})"
+    return [e.model_copy(update={"released": False, "decided_by": [*e.decided_by, reason]}) for e in entries]
+
+
 def released_subjects_of(entries: Iterable[ReleaseEntry]) -> set[str]:
     return {e.subject_id for e in entries if e.released}
 
@@ -272,7 +284,7 @@ def build_run_report(
             missing.append(
                 f"{what}: {NOT_MEASURED_BY_RUN}; the release needs it (or [audit.gates.switched_off] {gate.value} with a reason)"
             )
-    release = pipeline_release(config, clips, decisions)
+    release = withheld_for_privacy(pipeline_release(config, clips, decisions), privacy)
     gates = _run_gates(failed_inputs, privacy)
     complete = not missing
     return RunReport(
@@ -350,7 +362,7 @@ def build_full_report(
     for clip_id, decision in decisions:
         if (clip_id, decision.subject_id) not in gates_of:  # fitted, not labelled: no action measured for it
             gates_of[(clip_id, decision.subject_id)] = subject_gates(config, decision.subject_id, by_clip.get(clip_id), None, reid, ReportScope.FULL)
-    release = release_entries(decisions, gates_of)
+    release = withheld_for_privacy(release_entries(decisions, gates_of), privacy)
 
     gates = _run_gates(failed_inputs, privacy)
     if action is not None and action_on:

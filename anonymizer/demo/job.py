@@ -13,6 +13,7 @@ and ``report/audit.html``) and the release's dataset card state.
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,7 @@ logger = logging.getLogger(__name__)
 
 DEMO_HEIGHT_Z = 1.2  # the demo child's height, in SD of the WHO reference above its age's median
 KEYPOINTS_ONLY_FRAMES = 24
+DEMO_RECORDED = 1714557600  # 2024-05-01 10:00 UTC: the file date of the demo's clip, as an archive recording's
 HTML_REPORT_FILE = "audit.html"
 DEMO_SWITCHED_OFF = {
     SwitchableGate.ACTION_PRESERVATION: (
@@ -129,6 +131,9 @@ def run_demo(
     if truth is None:
         logger.info("synthesising the demo clip: an anny child (%.0f y) doing '%s', %g s at %dx%d", spec.age_years, action, seconds, width, height)
         truth = synthesize_clip(spec, video, truth_path)
+        # The clip stands for an archive recording: dated as one made before the demo runs, so
+        # the release may state the day it is built (it never states a source's date).
+        os.utime(video, (DEMO_RECORDED, DEMO_RECORDED))
     cues = write_demo_roster(private_dir, video, secret, spec)
     result = run_pipeline(config, [video], out_dir, private_dir, secret, progress=progress, fit_cues=cues)
     accuracy = {}

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import datetime
 import json
+from typing import Iterable
 from pathlib import Path
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -15,19 +15,16 @@ from anonymizer.package.card import TEMPLATE_DIR, template_files
 from anonymizer.package.config import GateCheck
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.messages import SessionDocument, parse_document
-from anonymizer.package.release import PackagedSession, build_release, publication_date
-from anonymizer.package.stage import CLIPS_DIR, DATE_PACKAGED, PARTS_DIR, SESSIONS_DIR, SUBJECTS_DIR
+from anonymizer.package.release import PackagedSession, build_release, built_date, publication_date
+from anonymizer.package.stage import CLIPS_DIR, PARTS_DIR, SESSIONS_DIR, SUBJECTS_DIR
 from anonymizer.render.stage import VIDEO_FILE
 
 
 def packaged_sessions(folder: Path, summary: dict) -> list[PackagedSession]:
-    """The sessions one package-stage output holds, with the gate checks waived for each and the
-    date the output was packaged on (its summary's; None in an output from before it was recorded)."""
+    """The sessions one package-stage output holds, with the gate checks waived for each."""
     from anonymizer.package.mcap_shard import read_subject_message
 
     waived = summary.get("waived", {})
-    packaged_on = summary.get(DATE_PACKAGED)
-    date_packaged = datetime.date.fromisoformat(packaged_on) if packaged_on else None
     sessions = []
     for path in sorted((folder / SESSIONS_DIR).glob("*/*.json")):
         subject_id = path.parent.name
@@ -49,18 +46,15 @@ def packaged_sessions(folder: Path, summary: dict) -> list[PackagedSession]:
             table_part=folder / PARTS_DIR / subject_id / f"{document.session_id}.parquet",
             video=video if video.is_file() else None,
             waived=tuple(GateCheck(c) for c in waived.get(subject_id, [])),
-            date_packaged=date_packaged,
         ))
     return sessions
 
 
-def release_build_key(
-    config, package_keys: dict[str, str], admitted: set[str] | None = None, date_published: datetime.date | None = None
-) -> str:
-    """Hash of what a release is made of: code, package config, package outputs, templates, the
-    subjects the report admits, the gates switched off (the card states them) and the publication
-    date (:func:`~anonymizer.package.release.publication_date`: a package output remade on
-    another day under the same key makes the release state that day)."""
+def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None) -> str:
+    """Hash of what a release is made of: code, package config (with a configured publication
+    date), package outputs, templates, the subjects the report admits and the gates switched off
+    (the card states them). Not the day it is built on: a release whose key is unchanged keeps
+    the date it states (:func:`~anonymizer.package.release.publication_date`)."""
     templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
     return sha256_bytes(canonical_json({
         "code_version": code_version(__name__),  # this module and the package stage it reads
@@ -69,7 +63,6 @@ def release_build_key(
         "templates": templates,
         "admitted": sorted(admitted) if admitted is not None else None,
         "switched_off": {g.value: r for g, r in sorted(config.audit.gates.switched_off.items(), key=lambda i: i[0].value)},
-        "date_published": date_published.isoformat() if date_published else None,
     }))[:24]
 
 
@@ -95,6 +88,7 @@ def assemble_release(
     final: Path,
     signing_key: Ed25519PrivateKey,
     admitted: set[str] | None = None,
+    withheld: Iterable[str] = (),
 ) -> Path | None:
     """Build ``<final>/<dataset name>/<version>/`` from every clip's package output.
 
@@ -103,7 +97,9 @@ def assemble_release(
     the release folder, or None when no subject passed the gate. A rebuild from the same package outputs, config and
     templates leaves the release untouched. ``admitted``: the subjects the run's report releases
     (:func:`anonymizer.audit.report.released_subjects`); a packaged session of anyone else is left
-    out. None admits every packaged session.
+    out. None admits every packaged session. ``withheld``: the sources' names, metadata and
+    timestamps, none of which the release may state as its date
+    (:func:`~anonymizer.package.release.publication_date`).
     """
     sessions: list[PackagedSession] = []
     package_keys = {}
@@ -114,8 +110,11 @@ def assemble_release(
         package_keys[clip_id] = clip_keys["package"]
         packaged = packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary)
         sessions.extend(s for s in packaged if admitted is None or s.subject_id in admitted)
-    published = publication_date(config.package, sessions)
+    build = release_build_key(config, package_keys, admitted)
+    built, published = built_date(Path(final), card_config(config), build)
+    if sessions and not built:
+        published = publication_date(config.package, withheld)
     return build_release(
-        card_config(config), sessions, Path(final), build=release_build_key(config, package_keys, admitted, published),
-        signing_key=signing_key, shape_mitigation=config.audit.reid,
+        card_config(config), sessions, Path(final), build=build, signing_key=signing_key, shape_mitigation=config.audit.reid,
+        date_published=published,
     )

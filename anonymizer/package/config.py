@@ -71,9 +71,8 @@ class PackageConfig(BaseModel):
     card: CardConfig = CardConfig()
     date_published: datetime.date | None = Field(
         None,
-        description="publication date the Croissant metadata and card state; unset: the UTC date the newest released "
-        "session was packaged (recorded once in its package output, so a rebuild states the same date; no time of day "
-        "is recorded)",
+        description="publication date the Croissant metadata and card state; unset: the UTC day the release is built "
+        "(kept while its content is unchanged; none where that day is a source's recording, file or metadata date)",
     )
     homepage: str | None = Field(
         None, pattern=r"^https://", description="where the release is published (e.g. its Hugging Face dataset page); unset: no URL is stated"

@@ -37,7 +37,7 @@ import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, Iterable
 
 import jsonschema
 import yaml
@@ -177,16 +177,32 @@ class PackagedSession:
     table_part: Path
     video: Path | None = None
     waived: tuple[GateCheck, ...] = field(default=())
-    date_packaged: datetime.date | None = None  # UTC date its package output was made; None: not recorded
 
 
-def publication_date(config: PackageConfig, sessions: list[PackagedSession]) -> datetime.date | None:
-    """The date a release of ``sessions`` states as published: ``[package] date_published``, else
-    the newest date the sessions were packaged on (decided once, when each package output was
-    made, so a rebuild from the same outputs states the same date); None when neither is known."""
+def today_utc() -> datetime.date:
+    return datetime.datetime.now(datetime.timezone.utc).date()
+
+
+def publication_date(config: PackageConfig, withheld: Iterable[str] = ()) -> datetime.date | None:
+    """The date a release built now states as published: ``[package] date_published``, else
+    today's UTC date, unless ``withheld`` (every source's names, metadata and timestamps) holds
+    it: a release published the day a session was recorded or its file written would tell that
+    day, so it then states none (and says so).
+
+    A release whose build key (:func:`~anonymizer.package.assemble.release_build_key`: content,
+    config, admitted subjects, not this date) is unchanged is left as it is, so it keeps the date
+    it was first built on; a rebuild of other content states the day it is built."""
     if config.date_published is not None:
         return config.date_published
-    return max((s.date_packaged for s in sessions if s.date_packaged is not None), default=None)
+    today = today_utc()
+    forms = (today.isoformat(), today.strftime("%Y:%m:%d"), today.strftime("%Y%m%d"))
+    if any(form in text for text in withheld for form in forms):
+        logger.warning(
+            "the release states no publication date: today (%s) is a date of a source (its recording, file or metadata date), "
+            "which a stated date would reveal; set [package] date_published to another day before publishing", today,
+        )
+        return None
+    return today
 
 
 def release_dir(root: Path, config: PackageConfig) -> Path:
@@ -201,12 +217,14 @@ def build_release(
     build: str,
     signing_key: Ed25519PrivateKey,
     shape_mitigation: ReidConfig | None = None,
+    date_published: datetime.date | None = None,
 ) -> Path | None:
     """Build ``<root>/<name>/<version>/`` from packaged sessions; return it (None if no session).
 
     ``signing_key`` is the steward's (:func:`~anonymizer.package.signing.release_signing_key`):
     it signs the manifest, and the card and ``manifest.pub`` state its public half.
-    The card and the Croissant metadata state :func:`publication_date` as its publication date.
+    The card and the Croissant metadata state ``date_published`` (the pipeline's
+    :func:`publication_date`), else the configured ``date_published``, as its publication date.
     ``shape_mitigation`` is the generalisation the sessions' shapes underwent; the manifest and
     the card state it.
 
@@ -250,7 +268,7 @@ def build_release(
     )
 
     waived = {s.subject_id: sorted(set(s.waived), key=list(GateCheck).index) for s in sessions if s.waived}
-    stats = _stats(config, sessions, by_subject, videos, waived, shape_mitigation, public_key)
+    stats = _stats(config, sessions, by_subject, videos, waived, shape_mitigation, public_key, date_published or config.date_published)
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
     _write_text(staging / PUBLIC_KEY_FILE, public_key_pem(public_key), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
@@ -284,14 +302,10 @@ def build_release(
     seal(staging, final)
     logger.info("release %s: %d subjects, %d frames, %d files", final, len(by_subject), stats.n_frames, len(manifest.files))
     if stats.date_published is None:
-        # No date is made up (nor the clock read now: the same inputs give the same bytes), but a
-        # published dataset's Croissant should state one: mlcroissant warns without it.
-        logger.warning(
-            "release %s states no publication date (Croissant datePublished): its package outputs recorded none; "
-            "set [package] date_published before publishing it", final,
-        )
+        # A published dataset's Croissant should state one: mlcroissant warns without it.
+        logger.warning("release %s states no publication date (Croissant datePublished): set [package] date_published before publishing it", final)
     elif config.date_published is None:
-        logger.info("release %s states %s, the date its newest session was packaged, as published ([package] date_published sets another)", final, stats.date_published)
+        logger.info("release %s states %s, the day it was built, as published ([package] date_published sets another)", final, stats.date_published)
     return final
 
 
@@ -342,7 +356,7 @@ def _copy_subjects(
 
 def _stats(
     config: PackageConfig, sessions: list[PackagedSession], by_subject: dict[str, list[PackagedSession]], videos: dict[str, Path],
-    waived: dict[str, list[GateCheck]], shape_mitigation: ReidConfig | None, public_key: bytes,
+    waived: dict[str, list[GateCheck]], shape_mitigation: ReidConfig | None, public_key: bytes, date_published: datetime.date | None,
 ) -> ReleaseStats:
     """What the card, the licence and the Croissant metadata say of the release."""
     first = sessions[0]
@@ -363,8 +377,24 @@ def _stats(
         shape_mitigation=shape_mitigation,
         public_key=public_key.hex(),
         world_sessions=sum(1 for s in sessions if s.document.world is not None),
-        date_published=publication_date(config, sessions),
+        date_published=date_published,
     )
+
+
+def built_date(root: Path, config: PackageConfig, build: str) -> tuple[bool, datetime.date | None]:
+    """(whether the release of ``config`` under ``root`` is of this ``build`` already, the date
+    it states): a rebuild of the same build (a damaged file restored) states the same date."""
+    folder = release_dir(root, config)
+    try:
+        if ReleaseManifest.model_validate_json((folder / MANIFEST_NAME).read_text(encoding="utf-8")).build != build:
+            return False, None
+        stated = json.loads((folder / CROISSANT_FILE).read_text(encoding="utf-8")).get("datePublished")
+    except (ValidationError, ValueError, OSError):
+        return False, None
+    try:
+        return True, datetime.date.fromisoformat(str(stated)[:10]) if stated else None
+    except ValueError:
+        return True, None
 
 
 def _unchanged(final: Path, build: str, public_key: bytes) -> bool:

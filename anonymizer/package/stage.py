@@ -15,14 +15,13 @@ mitigation generalised them; skeleton formats are rigged from the released pheno
 session is read once, in batches, and fanned out to every writer, so memory stays flat in the
 session's length.
 
-The output's summary records ``date_packaged``, the UTC date the output was made: a release
-built without ``[package] date_published`` states the newest of its sessions' dates as its
-publication date, so a rebuild from the same (reused) outputs states the same date.
+No date is recorded here: an output under the run's folder holding the day it was made would
+hold a source's date whenever a session is packaged the day it was recorded (the privacy scan
+finds it). The release states its publication date (:func:`anonymizer.package.release.publication_date`).
 """
 
 from __future__ import annotations
 
-import datetime
 import itertools
 import json
 import logging
@@ -82,12 +81,7 @@ class PackageOutput(StageOutput):
 
 
 SKELETON_FORMATS = ("usd", "bvh", "gltf")  # the formats posed with a rig
-DATE_PACKAGED = "date_packaged"  # the summary's key of the UTC date the output was made
 
-
-def packaging_date() -> datetime.date:
-    """Today in UTC: the date a package output records once, when it is made."""
-    return datetime.datetime.now(datetime.timezone.utc).date()
 
 
 def formats(config: PackageConfig) -> list[str]:
@@ -298,7 +292,6 @@ def run(spec, folder: Path, progress) -> dict:
         "subjects": sorted(sessions),
         "refused": len(decisions) - len(sessions),
         "waived": {d.subject_id: [c.value for c in d.waived] for d in decisions if d.released and d.waived},
-        DATE_PACKAGED: packaging_date().isoformat(),
     }
 
 

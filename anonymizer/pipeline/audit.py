@@ -27,7 +27,7 @@ import numpy as np
 
 from anonymizer.audit.action import ActionClip, measure_action_preservation, sample_frames, sample_indices
 from anonymizer.audit.html import render_html, thumbnail_frames
-from anonymizer.audit.privacy import scan_bytes, sensitive_tokens
+from anonymizer.audit.privacy import scan_bytes, scan_outputs, sensitive_tokens
 from anonymizer.audit.records import ReleasedShape, RunReport
 from anonymizer.audit.reid import TrackFeatures
 from anonymizer.audit.report import build_full_report, released_subjects
@@ -149,7 +149,18 @@ def run_audit(
         decisions,
     )
     # The release obeys this report: rebuilt with exactly the subjects it releases.
-    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report))
+    tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
+    withheld = [t.text for t in tokens]
+    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld)
+    if released is not None:
+        # The release is rebuilt for other subjects than the run's: scanned again, and withdrawn
+        # (with the report releasing nobody) where the scan finds anything in it.
+        privacy = scan_outputs(run.out_dir, tokens, secret)
+        if not privacy.passed:
+            report = build_full_report(
+                config, [audits[c] for c in sorted(audits)], len(run.failures), privacy, action, reid, evidence.labelled, evidence.missing, decisions
+            )  # fmt: skip
+            released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld)
     disagreement = release_disagreement(report, released)
     if disagreement:
         raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))

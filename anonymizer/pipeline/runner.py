@@ -223,10 +223,10 @@ def _run_locked(config, inputs, out_dir: Path, private_dir: Path, secret: bytes,
     # The release holds exactly whom the report releases: one list of gates decides both.
     decisions = package_decisions(store, {c: result.keys[c] for c in live})
     admitted = released_subjects_of(pipeline_release(config, _clip_audits(store, result, live), decisions))
-    result.released = assemble_release(
-        config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), admitted
-    )
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
+    result.released = assemble_release(
+        config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), admitted, [t.text for t in tokens]
+    )
     result.report = _write_report(config, store, result, live, tokens, secret, decisions)
     return result
 
@@ -468,6 +468,12 @@ def _write_report(
     # Scan before the report exists; the report holds no token, only where findings were.
     privacy = scan_outputs(result.out_dir, tokens, secret)
     report = build_run_report(config, clip_audits, len(result.failures), privacy, decisions)
+    if not privacy.passed and result.released is not None:
+        # The scan found something in the outputs: the report releases nobody, and the release
+        # it scanned is withdrawn (assemble_release removes a release that admits nobody).
+        result.released = assemble_release(
+            config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), released_subjects_of(report.release)
+        )  # fmt: skip
     disagreement = release_disagreement(report, result.released)
     if disagreement:
         raise StageError("package", "release", "the release disagrees with the report: " + "; ".join(disagreement))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import datetime
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -22,6 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 SCHEMAS = REPO / "schemas"
 SECRET = b"integration-test-secret-0123456789"
 SOURCE_NAME = "alice-birthday-2024"
+RECORDED = 1714557600  # 2024-05-01 10:00 UTC
 
 pytestmark = pytest.mark.slow
 
@@ -34,13 +37,16 @@ def workspace(tmp_path_factory):
     source.parent.mkdir(parents=True)
     spec = SynthSpec(action="wave", seconds=0.8, fps=25, width=480, height=360)
     truth = synthesize_clip(spec, source, private / "truth.json")
+    os.utime(source, (RECORDED, RECORDED))  # an archive recording's file date, as the demo's
     # As the demo: no vision-language model and one clip, so action preservation and
     # re-identification are switched off with its reasons, and the child is released.
     config = demo_config(PipelineConfig(executor=ExecutorConfig(kind="inline")))
     out = root / "out"
     cues = write_demo_roster(private, source, SECRET, spec)
+    days = {datetime.datetime.now(datetime.timezone.utc).date()}
     result = run_pipeline(config, [source], out, private, SECRET, fit_cues=cues)
-    return {"root": root, "out": out, "private": private, "source": source, "truth": truth, "config": config, "result": result, "cues": cues}
+    days.add(datetime.datetime.now(datetime.timezone.utc).date())
+    return {"days": days, "root": root, "out": out, "private": private, "source": source, "truth": truth, "config": config, "result": result, "cues": cues}
 
 
 def _clip_keys(result):
@@ -98,19 +104,20 @@ def test_release_verifies_and_detects_a_flipped_byte(workspace, tmp_path):
     assert any(shard.name in p for p in problems)
 
 
-def test_the_demo_config_release_states_the_date_its_session_was_packaged(workspace):
+def test_the_demo_config_release_states_the_day_it_was_built(workspace):
     """No [package] date_published (the demo's and the default config): the Croissant states the
-    UTC date the package output recorded when it was made, and mlcroissant has no remark."""
+    UTC day the release was built, no output of the run holds that day otherwise, and mlcroissant
+    has no remark."""
     import mlcroissant
 
-    _, keys = _clip_keys(workspace["result"])
     assert workspace["config"].package.date_published is None
-    packaged_on = json.loads((workspace["out"] / WORK_DIR / "package" / keys["package"] / MANIFEST_NAME).read_text())["summary"]["date_packaged"]
     (croissant,) = (workspace["out"] / "release").glob("*/*/croissant.json")
-    assert json.loads(croissant.read_text())["datePublished"] == packaged_on
+    stated = json.loads(croissant.read_text())["datePublished"]
+    assert stated in {d.isoformat() for d in workspace["days"]}
     issues = mlcroissant.Dataset(jsonld=str(croissant)).metadata.issues
     assert not issues.errors and not issues.warnings, issues.report()
-    assert f"Published: {packaged_on}." in (croissant.parent / "README.md").read_text()
+    assert f"Published: {stated}." in (croissant.parent / "README.md").read_text()
+    assert not [p for p in (workspace["out"] / WORK_DIR).rglob("*.json") if stated.encode() in p.read_bytes()]
 
 
 def test_rerun_is_a_noop(workspace):
@@ -220,3 +227,22 @@ def test_cli_eval_prints_the_metrics(workspace, tmp_path):
     assert result.exit_code == 0, result.output
     metrics = json.loads(result.output.strip().splitlines()[-1])
     assert metrics["frames"] >= 15 and metrics["pa_mpjpe_mm"] < 90.0 and "roster_age" in metrics["scale_cues"]
+
+
+def test_a_release_the_privacy_scan_finds_a_source_in_is_withdrawn(workspace, tmp_path):
+    """A card text naming the source (a steward's slip) puts the source's name in the release:
+    the scan finds it, the report releases nobody, naming the scan, and no release stands."""
+    out = tmp_path / "out-leak"
+    shutil.copytree(workspace["out"], out)
+    config = workspace["config"]
+    card = config.package.card.model_copy(update={"description": f"Sessions recorded as {SOURCE_NAME}."})
+    leaky = config.model_copy(update={"package": config.package.model_copy(update={"card": card})})
+    result = run_pipeline(leaky, [workspace["source"]], out, workspace["private"], SECRET, fit_cues=workspace["cues"])
+    report = result.report
+    assert not report.privacy.passed and report.decision != "PASS"
+    assert report.release and not any(e.released for e in report.release)
+    assert all(any(r.startswith("privacy scan:") for r in e.decided_by) for e in report.release)
+    assert result.released is None
+    assert not any((out / "release").rglob("README.md"))
+    # The findings name the release's card where the scan found the name (it was built, then withdrawn).
+    assert any(f.file.startswith("release/") and f.file.endswith("README.md") for f in report.privacy.findings)

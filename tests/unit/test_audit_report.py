@@ -121,6 +121,26 @@ def test_a_report_that_releases_nobody_does_not_pass():
     assert not build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, PRIVACY).passed  # no decision at all
 
 
+def test_a_privacy_finding_releases_nobody_in_either_report():
+    from anonymizer.audit.records import LeakFinding
+
+    leaked = PRIVACY.model_copy(update={"findings": [LeakFinding(file="release/x/README.md", what="source name")], "passed": False})
+    audio = PRIVACY.model_copy(update={"audio_streams_in_outputs": 1, "passed": False})
+    for privacy, what in ((leaked, "source name"), (audio, "audio streams")):
+        report = build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, privacy, _admitted("s1"))
+        assert not report.passed and released_subjects(report) == set()
+        (entry,) = report.release
+        assert not entry.released and entry.decided_by[-1].startswith("privacy scan:") and what in entry.decided_by[-1]
+    # Nothing found: the same subject is released.
+    assert released_subjects(build_run_report(RUN_ONLY, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1"))) == {"s1"}
+    # The full report too: a subject every gate passes is kept out by the scan.
+    labelled = {("c1", "s1"): "wave"}
+    full = build_full_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _action({"c1": 70.0}), _reid(0.5), labelled, decisions=_admitted("s1"))
+    assert released_subjects(full) == {"s1"}
+    full = build_full_report(CONFIG, [_clip("c1", "s1")], 0, leaked, _action({"c1": 70.0}), _reid(0.5), labelled, decisions=_admitted("s1"))
+    assert released_subjects(full) == set() and not full.passed
+
+
 def test_a_run_with_the_action_and_reid_gates_on_releases_nobody_and_says_why():
     report = build_run_report(CONFIG, [_clip("c1", "s1")], 0, PRIVACY, _admitted("s1"))
     assert not report.passed and not report.complete and released_subjects(report) == set()

@@ -231,12 +231,7 @@ def _upstream(root: Path, roles: list[TrackRole] | None, audit: ClipAudit) -> di
     return keys
 
 
-PACKAGED_ON = datetime.date(2026, 12, 18)
-
-
 def _run_stage(tmp_path: Path, config: PackageConfig, roles, audit, monkeypatch) -> tuple[Path, dict]:
-    # The stage dates its output with today's UTC date: pinned, so no test straddles midnight.
-    monkeypatch.setattr(package_stage, "packaging_date", lambda: PACKAGED_ON)
     keys = _upstream(tmp_path / "work", roles, audit)
     spec = _unit(config, tmp_path / "work", keys)
     store = StageStore(tmp_path / "work")
@@ -249,7 +244,7 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     child, adult = _track(CHILD), _track(ADULT)
     roles = [_role(child), _role(adult, role=Role.ADULT)]
     folder, summary = _run_stage(tmp_path, PackageConfig(include_mesh_video=False), roles, _audit(child, adult), monkeypatch)
-    assert summary == {"subjects": [child.subject_id], "refused": 1, "waived": {}, "date_packaged": "2026-12-18"}
+    assert summary == {"subjects": [child.subject_id], "refused": 1, "waived": {}}  # no date: see test_a_release_without_...
     assert sorted(p.name for p in (folder / "subjects").iterdir()) == [child.subject_id]
     decisions = package_stage.PackageOutput.open(folder).decisions()
     assert [(d.subject_id, d.released) for d in decisions] == [(child.subject_id, True), (adult.subject_id, False)]
@@ -262,22 +257,28 @@ def test_stage_packages_only_what_the_gate_lets_through(tmp_path, monkeypatch):
     assert verify_release(release) == []
 
 
-def test_a_release_without_a_configured_date_states_the_packaging_date(tmp_path, monkeypatch, caplog):
+def test_a_release_without_a_configured_date_states_the_day_it_was_first_built(tmp_path, monkeypatch, caplog):
     """No [package] date_published (the default and the demo's config): the release states the
-    date its package output recorded when it was made, and a rebuild from it keeps the bytes."""
+    UTC day it is built on and keeps it while its content is unchanged; the package output holds
+    no date (it lies under the run's folder, which the privacy scan reads); a day that is a
+    source's date is never stated."""
     import logging
 
     import mlcroissant
 
+    import anonymizer.package.release as release_module
     import anonymizer.release
 
+    monkeypatch.setattr(release_module, "today_utc", lambda: datetime.date(2026, 12, 18))
     child, adult = _track(CHILD), _track(ADULT)
     config = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
     assert config.date_published is None
-    _run_stage(tmp_path, config, [_role(child), _role(adult, role=Role.ADULT)], _audit(child, adult), monkeypatch)
+    folder, _ = _run_stage(tmp_path, config, [_role(child), _role(adult, role=Role.ADULT)], _audit(child, adult), monkeypatch)
+    assert not any(b"2026-12-18" in p.read_bytes() for p in folder.rglob("*") if p.is_file())
     keys = {"c0000000000000001": {"package": "pkg"}}
+    sources = ["/archive/camera7/session.mp4", "2026-11-30", "2026-11-30T09:14:00"]
     with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
-        release = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY)
+        release = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY, withheld=sources)
     assert "publication date" not in caplog.text
     croissant = json.loads((release / "croissant.json").read_text())
     assert croissant["datePublished"] == "2026-12-18"
@@ -287,19 +288,24 @@ def test_a_release_without_a_configured_date_states_the_packaging_date(tmp_path,
     assert anonymizer.release.open(release).info()["date_published"] == "2026-12-18"
     assert verify_release(release) == []
 
-    # Built again another day from the same sealed output: the date is the output's, nothing is touched.
-    monkeypatch.setattr(package_stage, "packaging_date", lambda: datetime.date(2027, 1, 2))
+    # Built again another day from the same outputs: nothing is touched, the date stays.
+    monkeypatch.setattr(release_module, "today_utc", lambda: datetime.date(2027, 1, 2))
     before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in release.rglob("*") if p.is_file()}
-    assert assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY) == release
+    assert assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY, withheld=sources) == release
     assert {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in release.rglob("*") if p.is_file()} == before
-    # ...and a fresh build elsewhere from that output gives the same bytes.
-    again = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "elsewhere", KEY)
-    assert {p.relative_to(again): p.read_bytes() for p in again.rglob("*") if p.is_file()} == {
-        p.relative_to(release): b for p, (_, b) in before.items()
-    }
-    # A configured date wins over the packaging date.
+    # ... and a damaged file restored by a rebuild comes back with the same date.
+    (release / "README.md").write_text("tampered")
+    assert assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "release", KEY, withheld=sources) == release
+    assert {p: b for p, (_, b) in before.items()} == {p: p.read_bytes() for p in release.rglob("*") if p.is_file()}
+    # A fresh build on a day that is a source's date states none, and says so.
+    monkeypatch.setattr(release_module, "today_utc", lambda: datetime.date(2026, 11, 30))
+    with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
+        fresh = assemble_release(_PipelineStub(config), StageStore(tmp_path / "work"), keys, tmp_path / "fresh", KEY, withheld=sources)
+    assert "datePublished" not in json.loads((fresh / "croissant.json").read_text())
+    assert "states no publication date" in caplog.text
+    # A configured date wins.
     dated = config.model_copy(update={"date_published": datetime.date(2027, 3, 1)})
-    other = assemble_release(_PipelineStub(dated), StageStore(tmp_path / "work"), keys, tmp_path / "dated", KEY)
+    other = assemble_release(_PipelineStub(dated), StageStore(tmp_path / "work"), keys, tmp_path / "dated", KEY, withheld=sources)
     assert json.loads((other / "croissant.json").read_text())["datePublished"] == "2027-03-01"
 
 

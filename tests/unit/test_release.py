@@ -469,31 +469,42 @@ def test_a_release_without_a_date_says_so_where_the_steward_looks(built, tmp_pat
     assert "states no publication date" in caplog.text and "date_published" in caplog.text
 
 
-def test_without_a_configured_date_the_release_states_its_newest_packaging_date(built, tmp_path, caplog):
-    """Each package output records the UTC date it was made; the release states the newest of
-    its sessions' (the date its content was last packaged), read from the outputs, never the clock."""
+def test_without_a_configured_date_the_release_states_the_day_it_is_built_unless_a_source_holds_it(built, tmp_path, caplog, monkeypatch):
+    """The release states the UTC day it is built on, except a day that is a source's date (its
+    recording, file or metadata date: publishing that day would reveal it); a configured date wins."""
     import datetime
     import logging
 
     import mlcroissant
 
+    import anonymizer.package.release as release_module
     from anonymizer.package.release import publication_date
 
-    work = built.parents[2] / "work"
-    dates = ("2026-12-17", "2026-12-18", "2026-11-02")
-    sessions = [s for k, d in enumerate(dates) for s in packaged_sessions(work / f"package-{k}", {"date_packaged": d})]
-    assert publication_date(CONFIG, sessions) == datetime.date(2026, 12, 18)
-    assert publication_date(CONFIG.model_copy(update={"date_published": datetime.date(2027, 1, 5)}), sessions) == datetime.date(2027, 1, 5)
+    monkeypatch.setattr(release_module, "today_utc", lambda: datetime.date(2026, 12, 18))
+    assert publication_date(CONFIG) == datetime.date(2026, 12, 18)
+    assert publication_date(CONFIG, ["/archive/lab/session-3.mp4", "2026-11-02", "2026-11-02T09:14:00"]) == datetime.date(2026, 12, 18)
     with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
-        dated = build_release(CONFIG, sessions, tmp_path / "release", build="build-dated", signing_key=KEY)
+        for withheld in (["2026-12-18"], ["2026-12-18T09:14:00"], ["2026:12:18 09:14:00"], ["VID_20261218_091400"]):
+            assert publication_date(CONFIG, withheld) is None, withheld
+    assert caplog.text.count("states no publication date") == 4 and "date_published" in caplog.text
+    dated = CONFIG.model_copy(update={"date_published": datetime.date(2027, 1, 5)})
+    assert publication_date(dated, ["2026-12-18"]) == datetime.date(2027, 1, 5)
+
+    work = built.parents[2] / "work"
+    sessions = [s for k in range(3) for s in packaged_sessions(work / f"package-{k}", {})]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="anonymizer.package.release"):
+        release = build_release(
+            CONFIG, sessions, tmp_path / "release", build="build-dated", signing_key=KEY, date_published=publication_date(CONFIG)
+        )
     assert "publication date" not in caplog.text
-    assert json.loads((dated / "croissant.json").read_text())["datePublished"] == "2026-12-18"
-    issues = mlcroissant.Dataset(jsonld=str(dated / "croissant.json")).metadata.issues
+    assert json.loads((release / "croissant.json").read_text())["datePublished"] == "2026-12-18"
+    issues = mlcroissant.Dataset(jsonld=str(release / "croissant.json")).metadata.issues
     assert not issues.errors and not issues.warnings, issues.report()
-    assert "Published: 2026-12-18." in (dated / "README.md").read_text()
+    assert "Published: 2026-12-18." in (release / "README.md").read_text()
     assert "Published: no date stated." in (built / "README.md").read_text()
-    assert anonymizer.release.open(dated).info()["date_published"] == "2026-12-18"
-    assert verify_release(dated) == []
+    assert anonymizer.release.open(release).info()["date_published"] == "2026-12-18"
+    assert verify_release(release) == []
 
 
 def test_the_card_is_huggingface_hubs_with_task_categories_and_a_gated_access_form(built):
