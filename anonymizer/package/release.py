@@ -234,7 +234,7 @@ def build_release(
     """
     final = release_dir(root, config)
     if not sessions:
-        logger.warning("no subject passed the release gate: no release written at %s", final)
+        logger.info("no subject passed the release gate: no release written at %s", final)
         if final.exists():
             shutil.rmtree(final)
         return None
