@@ -709,10 +709,11 @@ def audit_command(
                 f"({report.reidentification.mitigation}), chance {_pct(before.chance)}"
             )
     # Every text below may hold TOML table names ([audit.gates.switched_off]) or a steward's
-    # reason in brackets: escaped, so Rich markup never swallows them.
+    # reason in brackets: escaped, so Rich markup never swallows them. A subject's lines name
+    # the clip: a child in two clips has a row of gates and a release entry in each.
     for subject in report.subjects:
         failed = [g.name for g in subject.gates if not g.passed]
-        console.print(escape(f"  subject {subject.subject_id} ({subject.action}): {'pass' if subject.passed else 'FAIL: ' + '; '.join(failed)}"))
+        console.print(escape(f"  subject {subject.subject_id} in clip {subject.clip_id} ({subject.action}): {'pass' if subject.passed else 'FAIL: ' + '; '.join(failed)}"))
     for item in report.missing:
         console.print(f"  [red]missing:[/] {escape(item)}")
     for flag in report.flags:
@@ -721,7 +722,7 @@ def audit_command(
         console.print(escape(f"  gate switched off: {off.gate} ({off.reason})"))
     for entry in report.release:
         why = "released" if entry.released else "not released: " + "; ".join(entry.decided_by)
-        console.print(escape(f"  release {entry.subject_id}: {why}"))
+        console.print(escape(f"  release {entry.subject_id} in clip {entry.clip_id}: {why}"))
     if report.stand_ins:
         console.print(f"  [yellow]DRY RUN:[/] {escape(', '.join(report.stand_ins))} stood in for a model; this is no decision")
     console.print(escape(f"audit: {report.decision}\nreport: {outcome.html_path}\n        {outcome.json_path}"))

@@ -137,7 +137,7 @@ def test_bracketed_text_in_the_audit_summary_and_verify_survives_rich(tmp_path, 
     report = SimpleNamespace(
         action_preservation=None, reidentification=None, subjects=[], missing=["re-identification: see [audit.reid]"], flags=[],
         switched_off=[SimpleNamespace(gate="reidentification", reason="one clip [nobody to link]")],
-        release=[SimpleNamespace(subject_id="s1", released=False, decided_by=[reason])], stand_ins=[], decision="incomplete", passed=False,
+        release=[SimpleNamespace(subject_id="s1", clip_id="c1", released=False, decided_by=[reason])], stand_ins=[], decision="incomplete", passed=False,
     )  # fmt: skip
     run = SimpleNamespace(stages={}, report=None, notices=[], failures=[])
     done = SimpleNamespace(report=report, run=run, html_path=tmp_path / "audit.html", json_path=tmp_path / "audit-full.json")
@@ -150,7 +150,7 @@ def test_bracketed_text_in_the_audit_summary_and_verify_survives_rich(tmp_path, 
                                        "--private-dir", str(tmp_path / "private"), "--key-file", str(key), "--quiet"])
     assert audited.exit_code == 1, audited.output
     text = " ".join(audited.output.split())
-    assert f"release s1: not released: {reason}" in text
+    assert f"release s1 in clip c1: not released: {reason}" in text
     assert "see [audit.reid]" in text and "one clip [nobody to link]" in text
 
     monkeypatch.setattr(release, "verify_release", lambda folder, schema_dir=None, public_key=None: ["croissant.json: [recordSet] has no field"])
@@ -307,3 +307,37 @@ def test_the_contact_sheet_labels_stay_readable_on_a_720p_clip():
     assert box_rows.size and box_rows.max() - box_rows.min() + 1 >= 10, box_rows
     assert text_rows.size >= 6  # the label's letters, in its track's colour
     assert box_rows.max() < 235 * THUMB_WIDTH / 1280 + 2  # above the head, placed in the thumbnail's pixels
+
+
+def _audit_outcome(tmp_path, report):
+    run = SimpleNamespace(stages={}, report=None, notices=[], failures=[])
+    return SimpleNamespace(report=report, run=run, html_path=tmp_path / "audit.html", json_path=tmp_path / "audit-full.json")
+
+
+def _audit_args(tmp_path, out, private):
+    labels = tmp_path / "labels.csv"
+    labels.write_text("source,action,person\nclip.mp4,wave,P1\n")
+    key = tmp_path / "steward.key"
+    key.write_bytes(b"audit-cli-test-secret-0123456789ab")
+    return ["audit", str(DEFAULT_PIPELINE), "--labels", str(labels), "--out", str(out), "--private-dir", str(private), "--key-file", str(key), "--quiet"]
+
+
+def test_the_audit_summary_names_the_clip_of_each_subject_line(tmp_path, monkeypatch):
+    """A child in two clips has a row of gates and a release entry per clip: each line names its
+    clip, so the two are told apart (they printed twice, identically)."""
+    import anonymizer.pipeline.audit as full_audit
+
+    gate = SimpleNamespace(name="agreement", passed=False)
+    report = SimpleNamespace(
+        action_preservation=None, reidentification=None, missing=[], flags=[], switched_off=[], stand_ins=[], decision="FAIL", passed=False,
+        subjects=[SimpleNamespace(subject_id="s1", clip_id="ca", action="wave", gates=[], passed=True),
+                  SimpleNamespace(subject_id="s1", clip_id="cb", action="walk", gates=[gate], passed=False)],
+        release=[SimpleNamespace(subject_id="s1", clip_id="ca", released=False, decided_by=["kept out in clip cb"]),
+                 SimpleNamespace(subject_id="s1", clip_id="cb", released=False, decided_by=["agreement"])],
+    )  # fmt: skip
+    monkeypatch.setattr(full_audit, "run_audit", lambda *a, **k: _audit_outcome(tmp_path, report))
+    audited = CliRunner().invoke(app, _audit_args(tmp_path, tmp_path / "out", tmp_path / "private"))
+    assert audited.exit_code == 1, audited.output
+    lines = [l.strip() for l in audited.output.splitlines()]
+    assert "subject s1 in clip ca (wave): pass" in lines and "subject s1 in clip cb (walk): FAIL: agreement" in lines, lines
+    assert "release s1 in clip ca: not released: kept out in clip cb" in lines and "release s1 in clip cb: not released: agreement" in lines, lines
