@@ -663,21 +663,29 @@ def audit_command(
     overrides_dir: Optional[Path] = typer.Option(None, "--overrides-dir", help="override files (default: the folder the run of --out used)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars"),
 ) -> None:
-    """Measure action preservation and re-identification risk; write report/audit.html and audit-full.json."""
+    """Measure action preservation and re-identification risk; write report/audit.html and audit-full.json.
+
+    Without --camera, --roster or --overrides-dir, the files the last run or audit of --out used
+    are read (recorded in --private-dir), else <private-dir>/overrides when it exists.
+    """
     from anonymizer.audit.review import read_labels
     from anonymizer.core.pseudonym import load_secret
     from anonymizer.pipeline.audit import run_audit
     from anonymizer.pipeline.config import load_pipeline
-    from anonymizer.pipeline.record import read_run_record
+    from anonymizer.pipeline.record import read_run_record, write_run_record
+    from anonymizer.review.overrides import default_overrides_dir
 
     _setup_logging(quiet)
-    # The steward's files the run used (recorded in the private folder): the audit's rerun of
-    # the pipeline must see the same cues, or every fit would be redone without them.
+    # The steward's files the last run or audit of --out used (recorded in the private folder):
+    # the audit's rerun of the pipeline must see the same cues, or every fit would be redone
+    # without them.
     record = read_run_record(private_dir, out)
     if record is not None:
         camera = camera or record.camera
         roster = roster or record.roster
         overrides_dir = overrides_dir or record.overrides_dir
+    if overrides_dir is None and default_overrides_dir(private_dir).is_dir():
+        overrides_dir = default_overrides_dir(private_dir)  # where `anonymizer review` writes, as `run` reads it
     try:
         config = load_pipeline(pipeline)
         action = config.audit.action
@@ -692,6 +700,10 @@ def audit_command(
             from anonymizer.fit.stage import make_fit_cues
 
             cues = make_fit_cues(camera, roster, overrides_dir)
+            # Recorded as `run` records its files, before the pipeline runs: the stage outputs
+            # it makes under --out are made with these cues, even when a measurement then fails,
+            # so a later audit of a folder no `run` made (given no --roster) refits with them too.
+            write_run_record(private_dir, out, camera=camera, roster=roster, overrides_dir=overrides_dir)
             _build_anny_once(config)
             outcome = run_audit(config, read_labels(labels), out, private_dir, secret, progress=progress, fit_cues=cues)
     except AnonymizerError as exc:

@@ -1,9 +1,10 @@
 """The steward's files a run used, kept so that later commands need not be told them again.
 
-``anonymizer run`` records its ``--camera``, ``--roster`` and ``--overrides-dir`` (absolute
-paths) in ``<private-dir>/runs/<digest of the output folder>.json``; ``anonymizer audit`` and
-``anonymizer review`` read them back for the same ``--out``. The record names the steward's
-files, so it lives in the private folder, never under ``--out``.
+``anonymizer run`` and ``anonymizer audit`` (which runs the pipeline too, and may be the first
+command on an output folder) record the ``--camera``, ``--roster`` and ``--overrides-dir`` they
+ran with (absolute paths) in ``<private-dir>/runs/<digest of the output folder>.json``; a later
+``anonymizer audit`` of the same ``--out`` reads them back where it is not given them. The record
+names the steward's files, so it lives in the private folder, never under ``--out``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ RUNS_DIR = "runs"
 
 
 class RunRecord(BaseModel):
-    """What one output folder's last run was given beyond its pipeline and inputs."""
+    """What one output folder's last run (or audit) was given beyond its pipeline and inputs."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 

@@ -341,3 +341,39 @@ def test_the_audit_summary_names_the_clip_of_each_subject_line(tmp_path, monkeyp
     lines = [l.strip() for l in audited.output.splitlines()]
     assert "subject s1 in clip ca (wave): pass" in lines and "subject s1 in clip cb (walk): FAIL: agreement" in lines, lines
     assert "release s1 in clip ca: not released: kept out in clip cb" in lines and "release s1 in clip cb: not released: agreement" in lines, lines
+
+
+def test_a_second_audit_of_a_folder_no_run_made_uses_the_files_the_first_was_given(tmp_path, monkeypatch):
+    """An audit on a fresh output folder records its camera, roster and override folder as
+    `run` does: the next audit given none of them refits with the same cues, not without the
+    roster (its children became unconfirmed)."""
+    import anonymizer.fit.stage as fit_stage
+    import anonymizer.pipeline.audit as full_audit
+    from anonymizer.pipeline.record import read_run_record
+
+    out, private = tmp_path / "out", tmp_path / "private"
+    camera, roster, overrides = tmp_path / "cam7.toml", tmp_path / "roster.csv", tmp_path / "steward" / "overrides"
+    seen = []
+    monkeypatch.setattr(fit_stage, "make_fit_cues", lambda *files: seen.append(files) or None)
+    report = SimpleNamespace(action_preservation=None, reidentification=None, subjects=[], missing=[], flags=[], switched_off=[], release=[],
+                             stand_ins=[], decision="FAIL", passed=False)  # fmt: skip
+    monkeypatch.setattr(full_audit, "run_audit", lambda *a, **k: _audit_outcome(tmp_path, report))
+    args = _audit_args(tmp_path, out, private)
+    assert read_run_record(private, out) is None  # no `anonymizer run` made this folder
+    first = CliRunner().invoke(app, [*args, "--camera", str(camera), "--roster", str(roster), "--overrides-dir", str(overrides)])
+    assert first.exit_code == 1, first.output
+    second = CliRunner().invoke(app, args)
+    assert second.exit_code == 1, second.output
+    assert seen[-1] == (camera.resolve(), roster.resolve(), overrides.resolve()), seen
+    # A failed audit records them too: its pipeline's outputs were made with them.
+    def stop(*a, **k):
+        raise AnonymizerError("stopped by the test")
+
+    monkeypatch.setattr(full_audit, "run_audit", stop)
+    other, fresh = tmp_path / "roster2.csv", tmp_path / "out2"
+    assert CliRunner().invoke(app, [*_audit_args(tmp_path, fresh, private), "--roster", str(other)]).exit_code == 2
+    assert read_run_record(private, fresh).roster == other.resolve()
+    # Where nothing was recorded or given, the folder `anonymizer review` writes is read, as `run` reads it.
+    (private / "overrides").mkdir(parents=True)
+    assert CliRunner().invoke(app, _audit_args(tmp_path, tmp_path / "out3", private)).exit_code == 2
+    assert seen[-1] == (None, None, private / "overrides"), seen
