@@ -151,6 +151,15 @@ class AuditConfig(_Frozen):
         description="a track passes when its mesh-video agreement reaches this: PCK@0.1 of keypoints re-detected on "
         "the mesh video against the detections the fit was fitted to (agreement of the render with the fit, not accuracy)",
     )
+    redetect_every: int = Field(
+        3,
+        ge=1,
+        description="re-detect the mesh video's keypoints on every n-th frame (0, n, 2n, ...) for the agreement with the "
+        "fit, where the clip still gets redetect_min_frames compared frames; the pixel-leak check sees every frame",
+    )
+    redetect_min_frames: int = Field(
+        60, ge=1, description="frames a clip's agreement is measured on at least: a shorter clip is re-detected on more (or every) frame"
+    )
     pixel_leak: PixelLeakConfig = PixelLeakConfig()
     action: ActionConfig = ActionConfig()
     reid: ReidConfig = ReidConfig()

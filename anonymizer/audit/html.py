@@ -117,7 +117,8 @@ group, and the correlation of each limb's joint-angle time series. This checks t
 <td data-label="result" class="{{ 'pass' if t.passed else 'fail' }}">{{ 'pass' if t.passed else 'FAIL' }}</td></tr>{% endfor %}{% endfor %}
 {% if not report.clips | map(attribute='tracks') | select | list %}<tr><td colspan="7" data-label="agreement">{{ nm }}: no fitted track was audited</td></tr>{% endif %}
 </table>
-{% for p in plots.kinematics %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
+{% for c in report.clips if c.redetect_every > 1 %}<p class="note">Clip {{ c.clip_id }}: agreement measured on one frame in {{ c.redetect_every }} (frames 0, {{ c.redetect_every }}, {{ 2 * c.redetect_every }}, ...{% if c.tracks %}; up to {{ c.tracks | map(attribute='frames_compared') | max }} frames per track{% endif %}); the pixel and metadata checks saw every frame.</p>
+{% endfor %}{% for p in plots.kinematics %}<img class="plot" alt="{{ p.alt }}" src="{{ p.src }}">{% endfor %}
 
 <h2>Could anyone find out who the child is?</h2>
 <h3>Pixels and metadata</h3>

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from anonymizer.shapes.records import RELEASED_SHAPES_VERSION, ReleasedShape, ReleasedShapes  # noqa: F401 - part of the report's vocabulary
 
-REPORT_VERSION = "2.1.0"  # 2.1.0: release section, switched-off gates, stand-ins, flags
+REPORT_VERSION = "2.2.0"  # 2.1.0: release section, switched-off gates, stand-ins, flags; 2.2.0: a clip's redetect_every
 
 
 class _Frozen(BaseModel):
@@ -64,6 +64,9 @@ class ClipAudit(_Frozen):
     mesh_video_audio_streams: int = Field(ge=0)
     mesh_video_codec: str
     pixel_leak: PixelLeakAudit
+    redetect_every: int = Field(
+        1, ge=1, description="the agreement with the fit was measured on frames 0, n, 2n, ... (1: every frame); the pixel-leak check saw every frame"
+    )
     passed: bool
 
 

@@ -7,11 +7,15 @@ against the source frame of the same index. The source is read only when the run
 over (``spec.source``); its path is never written. Without it the pixel-leak check records that
 frames were not compared, and fails.
 
-Cost: both checks still see every frame. The pixel-leak check works in a window around the meshes
-and remembers each colour's verdict (:mod:`anonymizer.audit.pixels`), with the same figures as a
-whole-frame test. The re-detection (two MediaPipe landmarker runs a frame, most of what is left)
-is not sampled: a frame stride would be an honest reduction only if the clip audit said which
-frames were compared, and that is a new field of its record and schema.
+Cost: the pixel-leak check sees every frame (a leak may be a single frame); it works in a window
+around the meshes and remembers each colour's verdict (:mod:`anonymizer.audit.pixels`), with the
+same figures as a whole-frame test. The re-detection (the detector run again on the mesh video,
+most of the audit's time) runs on every ``redetect_every``-th frame (:func:`redetect_stride`):
+PCK and the per-joint-group shares over frames 0, n, 2n, ... estimate those over every frame
+without bias (a fit and its render change little between neighbouring frames), and the clip
+audit records the stride (``ClipAudit.redetect_every``), so a reader sees what was compared.
+A clip keeps at least ``redetect_min_frames`` compared frames, so a short clip (the demo's) is
+re-detected on every frame and its joint-angle correlations rest on enough points.
 """
 
 from __future__ import annotations
@@ -99,6 +103,12 @@ class _TrackTally:
         self.angles_redetected: dict[str, list[float]] = {name: [] for name in LIMB_ANGLES}
 
 
+def redetect_stride(n_frames: int, config) -> int:
+    """Every how many frames the mesh video is re-detected: ``config.redetect_every``, or less
+    where the clip would then get fewer than ``config.redetect_min_frames`` compared frames."""
+    return max(1, min(config.redetect_every, n_frames // max(config.redetect_min_frames, 1)))
+
+
 def run(spec: Unit, folder: Path, progress) -> dict:
     config = spec.config
     pipeline = spec.pipeline
@@ -115,14 +125,15 @@ def run(spec: Unit, folder: Path, progress) -> dict:
     else:
         logger.warning("audit of clip %s: no source given; the pixel-leak check cannot compare frames", spec.clip_id)
         sources = iter(())
+    stride = redetect_stride(clip.n_frames, config)
     # The pipeline's own detector re-detects: it sees every person the original stage could.
     with closing(create_detector(pipeline.keypoints)) as detector:
         renders = read_video_frames(video)
-        for frame_rgb, original, source in zip_longest(renders, originals, sources):
+        for index, (frame_rgb, original, source) in enumerate(zip_longest(renders, originals, sources)):
             if frame_rgb is None:
                 raise AnonymizerError(f"audit of clip {spec.clip_id}: the mesh video has fewer frames than the clip")
             pixels.add(frame_rgb, source)
-            if original is None:
+            if original is None or index % stride:
                 progress(1)
                 continue
             candidates = detector.detect(frame_rgb)
@@ -179,6 +190,7 @@ def run(spec: Unit, folder: Path, progress) -> dict:
         mesh_video_audio_streams=audio,
         mesh_video_codec=codec,
         pixel_leak=leak,
+        redetect_every=stride,
         passed=audio == 0 and leak.passed and all(a.passed for a in audits),
     )
     AuditOutput.write(folder, result)

@@ -93,6 +93,33 @@ def test_every_rendered_frame_was_checked_against_its_source(audited):
         assert clip.pixel_leak.passed, clip.pixel_leak
 
 
+def test_a_re_detection_stride_is_recorded_and_estimates_the_every_frame_agreement(audited, tmp_path):
+    """[audit] redetect_every = 2 on these 20-frame clips (with redetect_min_frames low enough to
+    allow it): the agreement is measured on frames 0, 2, 4, ..., the clip audit and the page say
+    so, the pixel check still sees every frame, and PCK stays close to the every-frame figure."""
+    import shutil
+
+    from anonymizer.audit.html import render_html
+    from anonymizer.pipeline.runner import run_pipeline
+
+    out = tmp_path / "out"
+    shutil.copytree(audited["out"], out)
+    config = audited["config"]
+    strided = config.model_copy(update={"audit": config.audit.model_copy(update={"redetect_every": 2, "redetect_min_frames": 8})})
+    run = audited["outcome"].run
+    result = run_pipeline(strided, [Path(s) for s in run.clips.values()], out, audited["private"], SECRET)
+    assert result.stages["audit"].ran == len(CLIPS) and result.stages["fit"].ran == 0
+    every = {c.clip_id: c for c in audited["outcome"].report.clips}
+    for clip in result.report.clips:
+        assert clip.redetect_every == 2 and every[clip.clip_id].redetect_every == 1
+        assert clip.pixel_leak.frames_checked == clip.frames == 20
+        for track, full in zip(clip.tracks, every[clip.clip_id].tracks):
+            assert full.frames_compared == 20 and track.frames_compared == 10
+            assert abs(track.pck_010 - full.pck_010) <= 0.1 and abs(track.redetected_fraction - full.redetected_fraction) <= 0.15
+    html = render_html(result.report, {})
+    assert "agreement measured on one frame in 2 (frames 0, 2, 4, ...; up to 10 frames per track)" in html
+
+
 def test_action_scenarios_order_as_expected(audited):
     action = audited["outcome"].report.action_preservation
     s = action.overall.scenarios

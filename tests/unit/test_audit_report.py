@@ -241,3 +241,13 @@ def test_angle_correlation_needs_motion_and_frames():
     assert angle_correlation(np.sin(t), -np.sin(t)) == pytest.approx(-1.0)
     assert angle_correlation(np.full(30, 1.0), np.sin(t)) is None
     assert angle_correlation(np.sin(t[:3]), np.sin(t[:3])) is None
+
+
+@pytest.mark.parametrize("n_frames,stride", [(0, 1), (20, 1), (119, 1), (120, 2), (179, 2), (180, 3), (135_000, 3)])
+def test_the_re_detection_stride_keeps_a_short_clip_whole(n_frames, stride):
+    from anonymizer.audit.stage import redetect_stride
+
+    config = AuditConfig()
+    assert (config.redetect_every, config.redetect_min_frames) == (3, 60)
+    assert redetect_stride(n_frames, config) == stride
+    assert redetect_stride(n_frames, config.model_copy(update={"redetect_every": 1})) == 1
