@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from typing import Iterable
 from pathlib import Path
 
@@ -11,7 +12,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from anonymizer.core.artifacts import StageStore
 from anonymizer.core.codeversion import code_version
 from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file
-from anonymizer.package.card import TEMPLATE_DIR, template_files
+from anonymizer.detect.config import DetectorKind
+from anonymizer.package.card import TEMPLATE_DIR, RunFacts, template_files
 from anonymizer.package.config import GateCheck
 from anonymizer.package.errors import ReleaseError
 from anonymizer.package.messages import SessionDocument, parse_document
@@ -50,11 +52,33 @@ def packaged_sessions(folder: Path, summary: dict) -> list[PackagedSession]:
     return sessions
 
 
-def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None) -> str:
+def model_name(path: Path) -> str:
+    """A model file's name for the documents: its stem, never the folder it lies in (a path can
+    name a person or a place), with anything but letters, digits and ``._+-`` as ``_``."""
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", Path(path).stem) or "unnamed"
+
+
+def run_facts(config, flags: Iterable[str] | None = None) -> RunFacts:
+    """What the card states of the run beyond its sessions: the ``[keypoints]`` detector (with the
+    ONNX models' names where ``onnx-topdown`` ran), the gates switched off with their reasons and
+    ``flags``, the full audit report's (:attr:`~anonymizer.audit.records.RunReport.flags`; None
+    where no full audit built the release)."""
+    keypoints = config.keypoints
+    onnx = keypoints.onnx if keypoints.detector is DetectorKind.ONNX_TOPDOWN else None
+    return RunFacts(
+        detector=keypoints.detector.value,
+        detector_models=(model_name(onnx.detector_model), model_name(onnx.pose_model)) if onnx is not None else (),
+        audit_flags=tuple(flags) if flags is not None else None,
+        switched_off=tuple(sorted((g.value, r) for g, r in config.audit.gates.switched_off.items())),
+    )
+
+
+def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None, facts: RunFacts | None = None) -> str:
     """Hash of what a release is made of: code, package config (with a configured publication
-    date), package outputs, templates, the subjects the report admits and the gates switched off
-    (the card states them). Not the day it is built on: a release whose key is unchanged keeps
-    the date it states (:func:`~anonymizer.package.release.publication_date`)."""
+    date), package outputs, templates, the subjects the report admits and what the card states of
+    the run (``facts``, else :func:`run_facts` without flags: the detector, the gates switched off,
+    the audit's flags). Not the day it is built on: a release whose key is unchanged keeps the
+    date it states (:func:`~anonymizer.package.release.publication_date`)."""
     templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
     return sha256_bytes(canonical_json({
         "code_version": code_version(__name__),  # this module and the package stage it reads
@@ -62,7 +86,7 @@ def release_build_key(config, package_keys: dict[str, str], admitted: set[str] |
         "packages": sorted(package_keys.items()),
         "templates": templates,
         "admitted": sorted(admitted) if admitted is not None else None,
-        "switched_off": {g.value: r for g, r in sorted(config.audit.gates.switched_off.items(), key=lambda i: i[0].value)},
+        "facts": (facts or run_facts(config)).key(),
     }))[:24]
 
 
@@ -89,6 +113,7 @@ def assemble_release(
     signing_key: Ed25519PrivateKey,
     admitted: set[str] | None = None,
     withheld: Iterable[str] = (),
+    flags: Iterable[str] | None = None,
 ) -> Path | None:
     """Build ``<final>/<dataset name>/<version>/`` from every clip's package output.
 
@@ -99,7 +124,9 @@ def assemble_release(
     (:func:`anonymizer.audit.report.released_subjects`); a packaged session of anyone else is left
     out. None admits every packaged session. ``withheld``: the sources' names, metadata and
     timestamps, none of which the release may state as its date
-    (:func:`~anonymizer.package.release.publication_date`).
+    (:func:`~anonymizer.package.release.publication_date`). ``flags``: the full audit report's
+    (:attr:`~anonymizer.audit.records.RunReport.flags`), which the card lists under its known
+    risks; None where no full audit decided the release (the card then says none are known).
     """
     sessions: list[PackagedSession] = []
     package_keys = {}
@@ -110,11 +137,12 @@ def assemble_release(
         package_keys[clip_id] = clip_keys["package"]
         packaged = packaged_sessions(store.path("package", clip_keys["package"]), manifest.summary)
         sessions.extend(s for s in packaged if admitted is None or s.subject_id in admitted)
-    build = release_build_key(config, package_keys, admitted)
+    facts = run_facts(config, flags)
+    build = release_build_key(config, package_keys, admitted, facts)
     built, published = built_date(Path(final), card_config(config), build)
     if sessions and not built:
         published = publication_date(config.package, withheld)
     return build_release(
         card_config(config), sessions, Path(final), build=build, signing_key=signing_key, shape_mitigation=config.audit.reid,
-        date_published=published,
+        date_published=published, facts=facts,
     )

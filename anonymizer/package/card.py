@@ -59,6 +59,26 @@ motion = session.arrays()  # numpy: motion["body_pose"] is (frames, bones, 3)'''
 
 
 @dataclass(frozen=True)
+class RunFacts:
+    """What the documents state of the run that made the release, which its sessions do not hold
+    (:func:`~anonymizer.package.assemble.run_facts`). The release's build key holds them, so a
+    change of any rebuilds the card."""
+
+    detector: str | None = None  # the run's [keypoints] detector (a DetectorKind value); None: not recorded
+    detector_models: tuple[str, ...] = ()  # onnx-topdown: the person detector's and pose model's names, never paths
+    audit_flags: tuple[str, ...] | None = None  # the full audit report's flags; None: no full audit built the release
+    switched_off: tuple[tuple[str, str], ...] = ()  # (gate, the steward's reason) of each gate switched off
+
+    def key(self) -> dict[str, Any]:
+        """Canonical form, for the build key."""
+        return {
+            "detector": self.detector, "detector_models": list(self.detector_models),
+            "audit_flags": list(self.audit_flags) if self.audit_flags is not None else None,
+            "switched_off": [list(pair) for pair in sorted(self.switched_off)],
+        }
+
+
+@dataclass(frozen=True)
 class ReleaseStats:
     """What the documents say about the release's contents."""
 
@@ -79,6 +99,7 @@ class ReleaseStats:
     public_key: str | None = None  # the steward's raw Ed25519 public key, hex; None: not signed
     world_sessions: int = 0  # sessions with a gravity-aligned world frame (a calibrated camera and floor)
     date_published: datetime.date | None = None  # see release.publication_date; None: none stated
+    facts: RunFacts = RunFacts()
 
 
 def shape_text(mitigation: ReidConfig | None, body_model: str = "anny") -> str:
@@ -140,6 +161,60 @@ def world_text(stats: ReleaseStats) -> str:
         f"{stats.world_sessions} of {stats.n_sessions} sessions also state their motion in {convention}; "
         f"the other {stats.n_sessions - stats.world_sessions} have {absent}."
     )
+
+
+# What each [keypoints] detector is, in the card's and the Croissant file's words.
+_DETECTOR_TEXTS = {
+    "mediapipe-multipose": "MediaPipe PoseLandmarker (the `mediapipe-multipose` detector: several people a frame)",
+    "mediapipe-blazepose": "MediaPipe BlazePose (the `mediapipe-blazepose` detector: the legacy single-person graph)",
+    "import": "a detector outside this pipeline (the `import` detector: keypoints read from files beside the sources; "
+    "what computed them is not recorded)",
+}
+
+
+def detector_text(facts: RunFacts) -> str:
+    """The keypoint detector the run used: its ``[keypoints] detector`` and, for ``onnx-topdown``,
+    the models' names."""
+    if facts.detector is None:
+        return "a keypoint detector this release did not record"
+    if facts.detector == "onnx-topdown":
+        person, pose = (*facts.detector_models, None, None)[:2]
+        named = f" (person detector `{person}`, pose model `{pose}`)" if person and pose else ""
+        return f"an ONNX person detector and top-down pose model{named} (the `onnx-topdown` detector)"
+    return _DETECTOR_TEXTS.get(facts.detector, f"the `{facts.detector}` detector")
+
+
+def risks_text(facts: RunFacts) -> str:
+    """The card's section on what the audit flagged, and the gates switched off past it."""
+    if facts.audit_flags is None:
+        text = (
+            "None known: no full audit (`anonymizer audit`) built this release, and the audit of `anonymizer run` "
+            "does not measure re-identification or action preservation. `anonymizer audit` measures them, rebuilds "
+            "the release from its report and lists here what that report flags (such as a shape mitigation that "
+            "raised re-identification)."
+        )
+    elif not facts.audit_flags:
+        text = "None: the audit report (`anonymizer audit`) flagged nothing."
+    else:
+        listed = "\n".join(f"- {flag}" for flag in facts.audit_flags)
+        text = f"The audit report (`anonymizer audit`) flags:\n\n{listed}"
+    if facts.switched_off:
+        named = "; ".join(f"{g.replace('_', ' ')}: {r}" for g, r in sorted(facts.switched_off))
+        text += (
+            f"\n\nRelease gates switched off by the steward ({named}): no released subject was held to them, "
+            "so a risk they measure kept nobody out of this release."
+        )
+    return text
+
+
+def risks_summary(facts: RunFacts) -> str:
+    """:func:`risks_text` in one line, for the Croissant file's limitations."""
+    if facts.audit_flags is None:
+        flagged = "none known (no full audit measured re-identification or action preservation for this release)"
+    else:
+        flagged = "; ".join(facts.audit_flags) or "none"
+    off = "".join(f"; gate {g.replace('_', ' ')} switched off: {r}" for g, r in sorted(facts.switched_off))
+    return f"Known risks flagged by the audit: {flagged}{off}."
 
 
 def signature_text(public_key: str | None) -> str:
@@ -246,6 +321,8 @@ def _context(config: PackageConfig, stats: ReleaseStats, template_dir: Path) -> 
         "shape_text": shape_text(stats.shape_mitigation, stats.body_model),
         "world_text": world_text(stats),
         "signature_text": signature_text(stats.public_key),
+        "detector_text": detector_text(stats.facts),
+        "risks_text": risks_text(stats.facts),
         **texts,
     }
 
@@ -388,6 +465,7 @@ def render_croissant(
         "name": config.dataset_name,
         "version": config.version,
         "license_url": licence_url,
+        "detector_text": context["detector_text"].replace("`", ""),  # plain text, not Markdown
         **{k: context[k] for k in ("body_model", *_RAI_KEYS)},
     }
     texts = _fill(json.loads((template_dir / CROISSANT_TEMPLATE).read_text(encoding="utf-8")), values)
@@ -440,7 +518,7 @@ def render_croissant(
         record_sets=[mlc.RecordSet(id="frames", name="frames", description="one record per frame of every released session", fields=fields)],
         data_collection=texts["rai:dataCollection"],
         personal_sensitive_information=[texts["rai:personalSensitiveInformation"]],
-        data_limitations=[texts["rai:dataLimitations"]],
+        data_limitations=[f"{texts['rai:dataLimitations']} {risks_summary(stats.facts)}"],
         data_biases=[texts["rai:dataBiases"]],
         data_use_cases=[texts["rai:dataUseCases"]],
         data_preprocessing_protocol=[texts["rai:dataPreprocessingProtocol"]],

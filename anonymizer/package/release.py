@@ -52,6 +52,7 @@ from anonymizer.core.hashing import sha256_file
 from anonymizer.package.bvh import verify_bvh
 from anonymizer.package.card import (
     ReleaseStats,
+    RunFacts,
     card_public_key,
     croissant_problems,
     render_card,
@@ -218,6 +219,7 @@ def build_release(
     signing_key: Ed25519PrivateKey,
     shape_mitigation: ReidConfig | None = None,
     date_published: datetime.date | None = None,
+    facts: RunFacts = RunFacts(),
 ) -> Path | None:
     """Build ``<root>/<name>/<version>/`` from packaged sessions; return it (None if no session).
 
@@ -226,7 +228,8 @@ def build_release(
     The card and the Croissant metadata state ``date_published`` (the pipeline's
     :func:`publication_date`), else the configured ``date_published``, as its publication date.
     ``shape_mitigation`` is the generalisation the sessions' shapes underwent; the manifest and
-    the card state it.
+    the card state it. ``facts``: what the run knows that the sessions do not (the detector, the
+    audit report's flags, the gates switched off); the card and the Croissant file state them.
 
     With no session (every subject refused by the gate) any release at that path is removed,
     so a withdrawn subject never stays published. Raises :class:`ReleaseError` when sessions
@@ -268,7 +271,7 @@ def build_release(
     )
 
     waived = {s.subject_id: sorted(set(s.waived), key=list(GateCheck).index) for s in sessions if s.waived}
-    stats = _stats(config, sessions, by_subject, videos, waived, shape_mitigation, public_key, date_published or config.date_published)
+    stats = _stats(config, sessions, by_subject, videos, waived, shape_mitigation, public_key, date_published or config.date_published, facts)
     _write_text(staging / CARD_FILE, render_card(config, stats), ledger)
     _write_text(staging / PUBLIC_KEY_FILE, public_key_pem(public_key), ledger)
     _write_text(staging / LICENSE_FILE, render_licence(config, stats), ledger)
@@ -357,6 +360,7 @@ def _copy_subjects(
 def _stats(
     config: PackageConfig, sessions: list[PackagedSession], by_subject: dict[str, list[PackagedSession]], videos: dict[str, Path],
     waived: dict[str, list[GateCheck]], shape_mitigation: ReidConfig | None, public_key: bytes, date_published: datetime.date | None,
+    facts: RunFacts,
 ) -> ReleaseStats:
     """What the card, the licence and the Croissant metadata say of the release."""
     first = sessions[0]
@@ -378,6 +382,7 @@ def _stats(
         public_key=public_key.hex(),
         world_sessions=sum(1 for s in sessions if s.document.world is not None),
         date_published=date_published,
+        facts=facts,
     )
 
 

@@ -151,7 +151,7 @@ def run_audit(
     # The release obeys this report: rebuilt with exactly the subjects it releases.
     tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
     withheld = [t.text for t in tokens]
-    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld)
+    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld, report.flags)
     if released is not None:
         # The release is rebuilt for other subjects than the run's: scanned again, and withdrawn
         # (with the report releasing nobody) where the scan finds anything in it.
@@ -160,7 +160,7 @@ def run_audit(
             report = build_full_report(
                 config, [audits[c] for c in sorted(audits)], len(run.failures), privacy, action, reid, evidence.labelled, evidence.missing, decisions
             )  # fmt: skip
-            released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld)
+            released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld, report.flags)
     disagreement = release_disagreement(report, released)
     if disagreement:
         raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))

@@ -29,6 +29,7 @@ from anonymizer.core.records import (
     TrackRole,
 )
 from anonymizer.audit.config import AuditConfig
+from anonymizer.keypoints.config import KeypointsConfig
 from anonymizer.package import stage as package_stage
 from anonymizer.package.assemble import assemble_release
 from anonymizer.package.config import GateCheck, PackageConfig
@@ -341,6 +342,7 @@ class _PipelineStub:
     package: PackageConfig
     audit: AuditConfig = AuditConfig()
     name: str = "test"
+    keypoints: KeypointsConfig = KeypointsConfig()
 
 
 PRIVACY = PrivacyAudit(scanned_files=1, scanned_bytes=1, findings=[], audio_streams_in_outputs=0, passed=True)
