@@ -453,3 +453,89 @@ def test_the_next_step_follows_the_reason_each_subject_was_kept_out(tmp_path, mo
     # Unnamed and every gate on: both steps, the review first.
     _, (review, measure) = steps(tmp_path / "both", _role(child, confirmed=False, consented=False), AuditConfig())
     assert "anonymizer review" in review and "anonymizer audit" in measure
+
+
+def _card_section(card: str, title: str) -> str:
+    return card.split(f"## {title}\n", 1)[1].split("\n## ", 1)[0].strip()
+
+
+def test_the_card_lists_the_audit_reports_flags_and_the_gates_switched_off(tmp_path, monkeypatch):
+    """A flag of the report (a shape mitigation that raised re-identification, with its gate
+    switched off) reaches the card's known risks and the Croissant limitations, and rebuilds a
+    release whose card said none; a report without flags says none, a release no full audit
+    built says none are known. Each release verifies and its card is huggingface_hub's."""
+    from huggingface_hub import DatasetCard
+
+    from anonymizer.audit.records import LinkageResult, ReidAudit
+    from anonymizer.audit.report import mitigation_flags
+
+    child, adult = _track(CHILD), _track(ADULT)
+    audit = _audit(child, adult)
+    package = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    _run_stage(tmp_path, package, [_role(child), _role(adult, role=Role.ADULT)], audit, monkeypatch)
+    store, keys = StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}
+    stub = _PipelineStub(package, audit=NO_MODEL)
+    report = build_run_report(stub, [audit], 0, PRIVACY, package_decisions(store, keys))
+    assert report.flags == []
+    raised = ReidAudit(
+        mitigation="age_band", before=[LinkageResult(features="shape", probes=4, top1=0.75, chance=0.25)],
+        after=[LinkageResult(features="shape", probes=4, top1=1.0, chance=0.25)],
+        kinematic_cost_mpjpe_mm=None, kinematic_cost_pck_010=None, reidentified_subjects=[child.subject_id],
+    )
+    (flag,) = mitigation_flags(raised)
+    assert flag == "the age_band mitigation raised re-identification from shape: top-1 0.75 -> 1.00, chance 0.25"
+    flagged = report.model_copy(update={"flags": [flag]})
+
+    def build(flags):
+        release = assemble_release(stub, store, keys, tmp_path / "release", KEY, released_subjects(report), flags=flags)
+        assert verify_release(release) == []
+        card = DatasetCard.load(release / "README.md")
+        assert card.data.to_dict()["license"] == "other"
+        manifest = json.loads((release / "manifest.json").read_text())
+        limitations = json.loads((release / "croissant.json").read_text())["rai:dataLimitations"]
+        return _card_section(card.text, "Known risks flagged by the audit"), limitations, manifest["build"]
+
+    risks, limitations, build_none = build(report.flags)
+    assert risks.startswith("None: the audit report") and "flagged nothing" in risks and "raised" not in risks
+    assert "Known risks flagged by the audit: none;" in limitations
+    risks, limitations, build_flagged = build(flagged.flags)
+    assert build_flagged != build_none  # the card changed: the release was rebuilt
+    assert f"- {flag}" in risks and "None" not in risks
+    assert "reidentification: one clip: nobody to link" in risks and "action preservation: no vision-language model" in risks
+    assert flag in limitations
+    risks, _, build_unknown = build(None)
+    assert risks.startswith("None known") and "anonymizer audit" in risks and build_unknown not in (build_none, build_flagged)
+    # A run whose gates are all on states no switched-off gate.
+    strict = _PipelineStub(package)
+    release = assemble_release(strict, store, keys, tmp_path / "strict", KEY, flags=[flag])
+    risks = _card_section((release / "README.md").read_text(), "Known risks flagged by the audit")
+    assert f"- {flag}" in risks and "switched off" not in risks
+
+
+def test_the_documents_name_the_detector_the_run_used(tmp_path, monkeypatch):
+    """The card and Croissant's preprocessing text name the [keypoints] detector, and for
+    onnx-topdown the models' names without their folders; a change of detector rebuilds."""
+    from anonymizer.detect.config import DetectorKind, OnnxTopDownConfig
+    from anonymizer.package.assemble import model_name
+
+    child = _track(CHILD)
+    package = PackageConfig(include_mesh_video=False, usd=False, bvh=False, gltf=False)
+    _run_stage(tmp_path, package, [_role(child)], _audit(child), monkeypatch)
+    store, keys = StageStore(tmp_path / "work"), {"c0000000000000001": {"package": "pkg"}}
+    onnx = KeypointsConfig(
+        detector=DetectorKind.ONNX_TOPDOWN,
+        onnx=OnnxTopDownConfig(detector_model=Path("/home/jane.doe/models/yolox_s.onnx"), pose_model=Path("/srv/lab 7/rtmpose-m body7.onnx")),
+    )
+    documents = {}
+    for name, keypoints in (("multipose", KeypointsConfig()), ("onnx", onnx)):
+        release = assemble_release(_PipelineStub(package, keypoints=keypoints), store, keys, tmp_path / name, KEY)
+        assert verify_release(release) == []
+        croissant = json.loads((release / "croissant.json").read_text())
+        documents[name] = ((release / "README.md").read_text(), croissant["rai:dataPreprocessingProtocol"], croissant)
+    card, protocol, _ = documents["multipose"]
+    assert "MediaPipe PoseLandmarker" in card and "MediaPipe PoseLandmarker" in protocol and "BlazePose" not in card + protocol
+    card, protocol, croissant = documents["onnx"]
+    assert "person detector `yolox_s`, pose model `rtmpose-m_body7`" in card
+    assert "person detector yolox_s, pose model rtmpose-m_body7" in protocol and "MediaPipe" not in card + protocol
+    assert not any(part in card + json.dumps(croissant) for part in ("jane.doe", "/srv", "lab 7", ".onnx"))
+    assert model_name(Path("/a/b/c.onnx")) == "c" and model_name(Path("x/ü y.onnx")) == "__y"

@@ -15,7 +15,7 @@ import yaml
 
 import anonymizer.release
 from anonymizer.package.assemble import packaged_sessions
-from anonymizer.package.card import ReleaseStats, render_card
+from anonymizer.package.card import ReleaseStats, RunFacts, render_card
 from anonymizer.package.config import PackageConfig
 from anonymizer.package.mcap_shard import read_session_mcap
 from anonymizer.package.errors import ReleaseError
@@ -546,3 +546,29 @@ def test_phenotype_parameters_are_named_columns_of_the_frame_table(built, tmp_pa
     assert loaded.features["phenotype_age"].dtype == "float32"
     fields = {f["name"] for f in json.loads((built / "croissant.json").read_text())["recordSet"][0]["field"]}
     assert {f"phenotype_{label}" for label in labels} <= fields
+
+
+def test_the_card_states_the_run_facts_in_huggingface_hubs_card():
+    """Known risks: the flags listed, "None" without any, "None known" without a full audit; the
+    detector named by kind (and ONNX models by name)."""
+    from huggingface_hub import DatasetCard
+
+    stats = ReleaseStats(
+        body_model="anny", n_subjects=1, n_sessions=1, n_frames=10, seconds=1.0, fps=(10.0,), ages=(),
+        pose_bones=("a",), keypoint_names=("k",), phenotype_labels=("age",), formats=(), waived={}, override_reason=None,
+    )
+    flag = "the age_band mitigation raised re-identification from shape: top-1 0.75 -> 1.00, chance 0.25"
+
+    def risks(facts: RunFacts) -> str:
+        text = DatasetCard(render_card(PackageConfig(), ReleaseStats(**{**stats.__dict__, "facts": facts}))).text
+        return " ".join(text.split("## Known risks flagged by the audit\n", 1)[1].split("\n## ", 1)[0].split())
+
+    assert risks(RunFacts(audit_flags=(flag,))) == f"The audit report (`anonymizer audit`) flags: - {flag}"
+    assert risks(RunFacts(audit_flags=())).startswith("None: ")
+    assert risks(RunFacts()).startswith("None known: ")
+    off = risks(RunFacts(audit_flags=(flag,), switched_off=(("reidentification", "one clip"),)))
+    assert flag in off and "switched off by the steward (reidentification: one clip)" in off
+    blazepose = render_card(PackageConfig(), ReleaseStats(**{**stats.__dict__, "facts": RunFacts(detector="mediapipe-blazepose")}))
+    onnx = render_card(PackageConfig(), ReleaseStats(**{**stats.__dict__, "facts": RunFacts(detector="onnx-topdown", detector_models=("rtmdet", "vitpose-b"))}))
+    assert "2D keypoints from MediaPipe BlazePose" in " ".join(blazepose.split()) and "vitpose" not in blazepose
+    assert "person detector `rtmdet`, pose model `vitpose-b`" in onnx and "BlazePose" not in onnx
