@@ -73,21 +73,30 @@ def run_facts(config, flags: Iterable[str] | None = None) -> RunFacts:
     )
 
 
+# A build key is the hash of the release's data (these many hex digits) followed by the hash of
+# what its documents state of the run (:class:`RunFacts`).
+CONTENT_KEY_CHARS = 16
+
+
 def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None, facts: RunFacts | None = None) -> str:
     """Hash of what a release is made of: code, package config (with a configured publication
-    date), package outputs, templates, the subjects the report admits and what the card states of
-    the run (``facts``, else :func:`run_facts` without flags: the detector, the gates switched off,
-    the audit's flags). Not the day it is built on: a release whose key is unchanged keeps the
-    date it states (:func:`~anonymizer.package.release.publication_date`)."""
+    date), package outputs, templates, the subjects the report admits and the gates switched off
+    (its first :data:`CONTENT_KEY_CHARS` digits), then of what the card states of the run
+    (``facts``, else :func:`run_facts` without flags: the detector, the gates switched off, the
+    audit's flags). Not the day it is built on: a release whose content part is unchanged keeps
+    the date it states (:func:`~anonymizer.package.release.publication_date`), so the card that
+    ``anonymizer run`` writes (no flags known) and the one the full audit writes over it share it."""
     templates = [(p.relative_to(TEMPLATE_DIR).as_posix(), sha256_file(p)) for p in template_files()]
-    return sha256_bytes(canonical_json({
+    content = sha256_bytes(canonical_json({
         "code_version": code_version(__name__),  # this module and the package stage it reads
         "config": config.package,
         "packages": sorted(package_keys.items()),
         "templates": templates,
         "admitted": sorted(admitted) if admitted is not None else None,
-        "facts": (facts or run_facts(config)).key(),
-    }))[:24]
+        "switched_off": {g.value: r for g, r in sorted(config.audit.gates.switched_off.items(), key=lambda i: i[0].value)},
+    }))
+    stated = sha256_bytes(canonical_json((facts or run_facts(config)).key()))
+    return content[:CONTENT_KEY_CHARS] + stated[: 24 - CONTENT_KEY_CHARS]
 
 
 def card_config(config):
@@ -139,7 +148,7 @@ def assemble_release(
         sessions.extend(s for s in packaged if admitted is None or s.subject_id in admitted)
     facts = run_facts(config, flags)
     build = release_build_key(config, package_keys, admitted, facts)
-    built, published = built_date(Path(final), card_config(config), build)
+    built, published = built_date(Path(final), card_config(config), build, CONTENT_KEY_CHARS)
     if sessions and not built:
         published = publication_date(config.package, withheld)
     return build_release(

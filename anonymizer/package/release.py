@@ -386,12 +386,13 @@ def _stats(
     )
 
 
-def built_date(root: Path, config: PackageConfig, build: str) -> tuple[bool, datetime.date | None]:
+def built_date(root: Path, config: PackageConfig, build: str, compared: int | None = None) -> tuple[bool, datetime.date | None]:
     """(whether the release of ``config`` under ``root`` is of this ``build`` already, the date
-    it states): a rebuild of the same build (a damaged file restored) states the same date."""
+    it states): a rebuild of the same build (a damaged file restored) states the same date.
+    ``compared``: how many leading characters of the build keys must agree (all by default)."""
     folder = release_dir(root, config)
     try:
-        if ReleaseManifest.model_validate_json((folder / MANIFEST_NAME).read_text(encoding="utf-8")).build != build:
+        if ReleaseManifest.model_validate_json((folder / MANIFEST_NAME).read_text(encoding="utf-8")).build[:compared] != build[:compared]:
             return False, None
         stated = json.loads((folder / CROISSANT_FILE).read_text(encoding="utf-8")).get("datePublished")
     except (ValidationError, ValueError, OSError):

@@ -462,8 +462,9 @@ def _card_section(card: str, title: str) -> str:
 def test_the_card_lists_the_audit_reports_flags_and_the_gates_switched_off(tmp_path, monkeypatch):
     """A flag of the report (a shape mitigation that raised re-identification, with its gate
     switched off) reaches the card's known risks and the Croissant limitations, and rebuilds a
-    release whose card said none; a report without flags says none, a release no full audit
-    built says none are known. Each release verifies and its card is huggingface_hub's."""
+    release whose card said none (keeping its publication date: the data is the same); a report
+    without flags says none, a release no full audit built says none are known. Each release
+    verifies and its card is huggingface_hub's."""
     from huggingface_hub import DatasetCard
 
     from anonymizer.audit.records import LinkageResult, ReidAudit
@@ -482,6 +483,10 @@ def test_the_card_lists_the_audit_reports_flags_and_the_gates_switched_off(tmp_p
         after=[LinkageResult(features="shape", probes=4, top1=1.0, chance=0.25)],
         kinematic_cost_mpjpe_mm=None, kinematic_cost_pck_010=None, reidentified_subjects=[child.subject_id],
     )
+    import anonymizer.package.release as release_module
+
+    days = iter(datetime.date(2026, 12, d) for d in range(18, 31))
+    monkeypatch.setattr(release_module, "today_utc", lambda: next(days))
     (flag,) = mitigation_flags(raised)
     assert flag == "the age_band mitigation raised re-identification from shape: top-1 0.75 -> 1.00, chance 0.25"
     flagged = report.model_copy(update={"flags": [flag]})
@@ -492,14 +497,15 @@ def test_the_card_lists_the_audit_reports_flags_and_the_gates_switched_off(tmp_p
         card = DatasetCard.load(release / "README.md")
         assert card.data.to_dict()["license"] == "other"
         manifest = json.loads((release / "manifest.json").read_text())
-        limitations = json.loads((release / "croissant.json").read_text())["rai:dataLimitations"]
-        return _card_section(card.text, "Known risks flagged by the audit"), limitations, manifest["build"]
+        croissant = json.loads((release / "croissant.json").read_text())
+        assert croissant["datePublished"] == "2026-12-18"  # the data is unchanged: so is its date
+        return _card_section(card.text, "Known risks flagged by the audit"), croissant["rai:dataLimitations"], manifest["build"]
 
     risks, limitations, build_none = build(report.flags)
     assert risks.startswith("None: the audit report") and "flagged nothing" in risks and "raised" not in risks
     assert "Known risks flagged by the audit: none;" in limitations
     risks, limitations, build_flagged = build(flagged.flags)
-    assert build_flagged != build_none  # the card changed: the release was rebuilt
+    assert build_flagged != build_none and build_flagged[:16] == build_none[:16]  # the card changed: the release was rebuilt
     assert f"- {flag}" in risks and "None" not in risks
     assert "reidentification: one clip: nobody to link" in risks and "action preservation: no vision-language model" in risks
     assert flag in limitations
