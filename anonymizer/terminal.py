@@ -3,8 +3,9 @@
 The edge of the library (the CLI uses it; no stage imports it). Two kinds of progress:
 
 * on a terminal, :class:`RichProgress`: one bar per stage that counts what the stage counts
-  (frames for most, see ``anonymizer.pipeline.runner.PROGRESS_UNITS``) with a clock that runs
-  until the stage ends (:class:`StageClock`), not until its count is full;
+  (frames for most, see ``anonymizer.pipeline.runner.PROGRESS_UNITS``; the full audit's own
+  steps, ``anonymizer.pipeline.audit.PROGRESS_UNITS``) with a clock that runs until the stage
+  ends (:class:`StageClock`), not until its count is full;
 * anywhere else (``nohup``, CI, cron, a pipe), :class:`PlainProgress`: a plain log line when a
   stage starts, one every ``interval_s`` while it runs (even when no unit has reported, so a long
   fit is visibly alive), and one when it ends with its real wall time.
@@ -43,9 +44,12 @@ _QUIET_LOGGERS = {"absl": logging.ERROR, "anny": logging.WARNING, "matplotlib": 
 
 
 def stage_units(stage: str) -> str:
+    """What a stage's count counts: the pipeline stages' units, the full audit's steps' (labels,
+    model calls, tracks), else frames (the previews)."""
+    from anonymizer.pipeline.audit import PROGRESS_UNITS as AUDIT_UNITS
     from anonymizer.pipeline.runner import PROGRESS_UNITS
 
-    return PROGRESS_UNITS.get(stage, "frames")
+    return PROGRESS_UNITS.get(stage) or AUDIT_UNITS.get(stage, "frames")
 
 
 def format_seconds(seconds: float) -> str:
@@ -203,7 +207,7 @@ class PlainProgress:
 
     ``stage: 120/480 frames (25 %), 1:02 elapsed`` every ``interval_s`` while a stage runs, a
     line when it starts and one with its wall time when it ends; between stages (or after the
-    last, while a full audit measures), ``working: 1:00 since the package stage ended`` once
+    last, while a full audit rebuilds its release), ``working: 1:00 since the reid stage ended`` once
     no stage has run for ``interval_s``. Thread-safe: units in a process pool report from the
     executor's drain thread.
     """

@@ -25,7 +25,8 @@ import logging
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from itertools import combinations
-from typing import Iterable, Sequence
+from math import comb
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -123,6 +124,15 @@ def scenario_pairs(clips: Sequence[ActionClip]) -> dict[Scenario, list[tuple[int
     return pairs
 
 
+def planned_calls(clips: Sequence[ActionClip], config) -> int:
+    """The describer and judge calls :func:`measure_action_preservation` settles for ``clips``
+    (``config``: ActionConfig): each original ``repeats`` times and each mesh video described,
+    then per clip its same-child pair and its ceiling pairs, and every between-clip pair judged."""
+    n = len(clips)
+    between = sum(len(pairs) for pairs in scenario_pairs(clips).values())
+    return n * (config.repeats + 1) + n * (1 + comb(config.repeats, 2)) + between
+
+
 def _scores(
     by_scenario: dict[Scenario, list[float]], samples: int, rng: np.random.Generator
 ) -> ActionScores:
@@ -143,7 +153,9 @@ def _concurrency(adapter) -> int:
     return max(1, policy.max_concurrency) if policy is not None else 1
 
 
-def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, config) -> ActionPreservation:
+def measure_action_preservation(
+    clips: Sequence[ActionClip], describer, judge, config, progress: Callable[[int], None] | None = None
+) -> ActionPreservation:
     """Describe every clip, score the four scenarios, and summarise them overall and per action.
 
     Args:
@@ -151,9 +163,13 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
         describer: a :class:`~anonymizer.audit.adapters.calls.ReliableDescriber`.
         judge: a :class:`~anonymizer.audit.adapters.calls.ReliableJudge`.
         config: :class:`~anonymizer.audit.config.ActionConfig`.
+        progress: called with 1 (from the calling threads) as each of the
+            :func:`planned_calls` is settled: answered (or cached), failed, or a score skipped
+            because a description it needed failed.
     """
     failures: list[CallFailure] = []
     workers = _concurrency(describer)
+    count = progress or (lambda n: None)
 
     def describe(task):
         index, kind, repeat = task
@@ -169,8 +185,16 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
 
     tasks = [(i, "original", r) for i in range(len(clips)) for r in range(config.repeats)]
     tasks += [(i, "mesh", 0) for i in range(len(clips))]
+    def counted(call):
+        def run(item):
+            settled = call(item)  # an AdapterError is settled inside; anything else ends the measurement
+            count(1)
+            return settled
+
+        return run
+
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        described = dict(pool.map(describe, tasks))
+        described = dict(pool.map(counted(describe), tasks))
 
     def text(index: int, kind: str, repeat: int = 0) -> str | None:
         return described.get((index, kind, repeat))
@@ -200,7 +224,7 @@ def measure_action_preservation(clips: Sequence[ActionClip], describer, judge, c
             return job, None
 
     with ThreadPoolExecutor(max_workers=judge_workers) as pool:
-        scored = list(pool.map(score, jobs))
+        scored = list(pool.map(counted(score), jobs))
 
     overall: dict[Scenario, list[float]] = {s: [] for s in Scenario}
     per_action: dict[str, dict[Scenario, list[float]]] = {c.action: {s: [] for s in Scenario} for c in clips}

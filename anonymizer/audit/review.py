@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -74,7 +74,9 @@ def _project(joints: np.ndarray, camera) -> np.ndarray:
     return np.stack([camera.fx * joints[..., 0] / z + camera.cx, camera.fy * joints[..., 1] / z + camera.cy], axis=-1)
 
 
-def kinematic_cost(entries, released: Sequence[ReleasedShape], body, min_confidence: float) -> tuple[float | None, float | None]:
+def kinematic_cost(
+    entries, released: Sequence[ReleasedShape], body, min_confidence: float, progress: Callable[[int], None] | None = None
+) -> tuple[float | None, float | None]:
     """(mean joint displacement in mm, change of PCK@0.1) of the released joints against the fitted ones.
 
     The released joints are posed exactly as the package stage releases them
@@ -86,15 +88,20 @@ def kinematic_cost(entries, released: Sequence[ReleasedShape], body, min_confide
         entries: per track (FitTrack, its FitFrame records, {frame: Person2D} of the original, camera).
         released: per track, the shape the release holds.
         body: the run's body model (:func:`~anonymizer.fit.body.build_body` of its fit config).
+        progress: called with 1 as each track is done (its released frames posed: the slow part).
     """
     from anonymizer.metrics.pose import BODY_JOINTS, pck
 
     displacement, pck_before, pck_after = [], [], []
     for (_track, frames, originals, camera), shape in zip(entries, released):
         if not frames:
+            if progress is not None:
+                progress(1)
             continue
         fitted = np.array([f.joints3d for f in frames], dtype=np.float64)  # (T, K, 3) metres
         mitigated = np.array([f.joints3d for f in released_frames(body, shape, frames)], dtype=np.float64)
+        if progress is not None:
+            progress(1)
         idx = list(BODY_JOINTS)
         displacement.append(float(np.linalg.norm(fitted[:, idx] - mitigated[:, idx], axis=-1).mean() * 1000))
         seen = [i for i, f in enumerate(frames) if f.frame in originals]
@@ -114,7 +121,13 @@ def kinematic_cost(entries, released: Sequence[ReleasedShape], body, min_confide
 
 
 def measure_reidentification(
-    features: Sequence[TrackFeatures], entries, released: Sequence[ReleasedShape], mitigation: str, body, min_confidence: float
+    features: Sequence[TrackFeatures],
+    entries,
+    released: Sequence[ReleasedShape],
+    mitigation: str,
+    body,
+    min_confidence: float,
+    progress: Callable[[int], None] | None = None,
 ) -> ReidAudit:
     """Linkage attack on shape, motion and both, on the fitted shapes and on the released ones,
     with the kinematic cost of releasing the latter.
@@ -125,6 +138,7 @@ def measure_reidentification(
         released: per track, the shape the release holds (the run's released-shapes output).
         mitigation: the mitigation those shapes underwent.
         body: the body model for the kinematic cost (None: not measured).
+        progress: called with 1 as each entry's kinematic cost is measured (see :func:`kinematic_cost`).
     """
     # Shape vectors are in the body model's own parameters; a mix of models would not compare.
     single_body_model([f.body_model for f in features] + [s.body_model for s in released])
@@ -146,7 +160,7 @@ def measure_reidentification(
     if len(features) >= 2:
         for vecs in (shape_after, motion, [np.concatenate([s, m]) for s, m in zip(shape_after, motion)]):
             linked = [a or b for a, b in zip(linked, reidentified(vecs, persons, clips))]
-    mpjpe, pck_delta = kinematic_cost(entries, released, body, min_confidence) if body is not None else (None, None)
+    mpjpe, pck_delta = kinematic_cost(entries, released, body, min_confidence, progress) if body is not None else (None, None)
     return ReidAudit(
         mitigation=mitigation,
         before=attacks(shape_before),

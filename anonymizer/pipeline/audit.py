@@ -11,6 +11,12 @@ The linkage attack runs on the fitted shapes ("before") and on the shapes the re
 ("after"): the run's released-shapes output (:mod:`anonymizer.shapes`), read back, not
 recomputed, so a k-anonymous clustering over every track of the run is measured as released.
 
+Past the pipeline's stages, the audit's own steps count on the same progress sink as a stage
+does (``progress.start(step, total)``, ``advance``, ``finish``): the labels read (sampled frames
+of each labelled original and mesh video), the action-preservation model calls
+(:func:`~anonymizer.audit.action.planned_calls`) and the re-identification's tracks (the
+kinematic cost poses each one's released frames); :data:`PROGRESS_UNITS` names their units.
+
 The release obeys the full report: after it is built, the release is rebuilt with exactly the
 subjects its release section marks released (:func:`anonymizer.audit.report.release_entries`),
 and the audit fails if the two ever differ.
@@ -19,13 +25,14 @@ and the audit fails if the two ever differ.
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from anonymizer.audit.action import ActionClip, measure_action_preservation, sample_frames, sample_indices
+from anonymizer.audit.action import ActionClip, measure_action_preservation, planned_calls, sample_frames, sample_indices
 from anonymizer.audit.html import render_html, thumbnail_frames
 from anonymizer.audit.privacy import scan_bytes, scan_outputs, sensitive_tokens
 from anonymizer.audit.records import ReleasedShape, RunReport
@@ -45,6 +52,11 @@ logger = logging.getLogger(__name__)
 FULL_REPORT_FILE = "audit-full.json"
 HTML_REPORT_FILE = "audit.html"
 CACHE_DIR = "audit-cache"
+# The audit's own steps on the progress sink, after the pipeline's stages, and what each counts.
+LABELS_STEP = "labels"
+ACTION_STEP = "action"
+REID_STEP = "reid"
+PROGRESS_UNITS = {LABELS_STEP: "labelled clips", ACTION_STEP: "model calls", REID_STEP: "tracks"}
 
 
 @dataclass
@@ -98,9 +110,10 @@ def run_audit(
             from source pixels (default ``<private_dir>/audit-cache``, never in the output tree).
     """
     from anonymizer.core.artifacts import StageStore
-    from anonymizer.pipeline.runner import WORK_DIR, run_pipeline
+    from anonymizer.pipeline.runner import WORK_DIR, NullProgress, run_pipeline
 
     out_dir = Path(out_dir)
+    sink = progress if progress is not None else NullProgress()
     sources = list(dict.fromkeys(Path(l.source) for l in labels))
     run = run_pipeline(config, sources, out_dir, private_dir, secret, progress=progress, executor=executor, fit_cues=fit_cues)
     store = StageStore(out_dir / WORK_DIR)
@@ -110,28 +123,33 @@ def run_audit(
         if "audit" in keys and store.load("audit", keys["audit"]) is not None
     }
     release_shapes = ShapesOutput.open(store.path("shapes", run.shapes_key)).shapes() if run.shapes_key else None
-    evidence = _labelled_evidence(config, labels, run, store, audits, release_shapes)
+    with _counted(sink, LABELS_STEP, len(labels)) as count:
+        evidence = _labelled_evidence(config, labels, run, store, audits, release_shapes, count)
 
-    describer, judge = reliable_adapters(
-        config,
-        Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
-        describer,
-        judge,
-        private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
-    )
-    action = measure_action_preservation(evidence.action_clips, describer, judge, config.audit.action) if evidence.action_clips else None
+    action = None
+    if evidence.action_clips:
+        with _counted(sink, ACTION_STEP, planned_calls(evidence.action_clips, config.audit.action)) as count:
+            describer, judge = reliable_adapters(
+                config,
+                Path(cache_dir) if cache_dir else out_dir / WORK_DIR / CACHE_DIR,
+                describer,
+                judge,
+                private_cache_dir=Path(private_cache_dir) if private_cache_dir else Path(private_dir) / CACHE_DIR,
+            )
+            action = measure_action_preservation(evidence.action_clips, describer, judge, config.audit.action, progress=count)
 
     reid = None
     if len(evidence.features) >= 2:
-        if body is None:
-            from anonymizer.fit.body import build_body
+        with _counted(sink, REID_STEP, len(evidence.entries)) as count:
+            if body is None:
+                from anonymizer.fit.body import build_body
 
-            body = build_body(config.fit)
-        assert release_shapes is not None
-        reid = measure_reidentification(
-            evidence.features, evidence.entries, evidence.released, release_shapes.mitigation.mitigation.value, body,
-            config.audit.min_keypoint_confidence,
-        )  # fmt: skip
+                body = build_body(config.fit)
+            assert release_shapes is not None
+            reid = measure_reidentification(
+                evidence.features, evidence.entries, evidence.released, release_shapes.mitigation.mitigation.value, body,
+                config.audit.min_keypoint_confidence, progress=count,
+            )  # fmt: skip
         if all(r.probes == 0 for r in reid.before):
             evidence.missing.append("re-identification: no child appears in two labelled clips")
 
@@ -169,10 +187,22 @@ def run_audit(
     return AuditOutcome(report=report, json_path=json_path, html_path=html_path, run=run)
 
 
-def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict, release_shapes) -> _Labelled:
+@contextmanager
+def _counted(progress, step: str, total: int):
+    """One of the audit's steps on the progress sink: started with its total, finished however
+    it ends (a failure leaves its count short); yields the counter to advance it by n."""
+    progress.start(step, total)
+    try:
+        yield lambda n: progress.advance(step, n)
+    finally:
+        progress.finish(step)
+
+
+def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict, release_shapes, count=lambda n: None) -> _Labelled:
     """Each label's track (the labelled one, else the clip's longest) read through the stages'
     outputs: its sampled original and mesh frames, shape and poses, detections, released shape
-    and thumbnails; a label whose clip did not finish or has no such track is named in ``missing``."""
+    and thumbnails; a label whose clip did not finish or has no such track is named in ``missing``.
+    ``count(1)`` as each label is settled."""
     from anonymizer.fit.stage import FitOutput
     from anonymizer.ingest.stage import IngestOutput
     from anonymizer.render.stage import RenderOutput
@@ -183,23 +213,24 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
     failed_sources = {str(Path(f.source).resolve()) for f in run.failures}
     action_config = config.audit.action
     out = _Labelled()
-    for n, label in enumerate(labels, start=1):
+
+    def read(n: int, label: Label) -> None:
         resolved = str(Path(label.source).resolve())
         clip_id = clip_of.get(resolved)
         if clip_id is None or resolved in failed_sources or clip_id not in audits:
             out.missing.append(f"labelled clip {n} did not finish the pipeline")  # the steward's terminal names it
-            continue
+            return
         keys = run.keys[clip_id]
         fit = FitOutput.open(store.path("fit", keys["fit"]))
         tracks = fit.tracks()
         if not tracks:
             out.missing.append(f"clip {clip_id}: no fitted track")
-            continue
+            return
         if label.track is not None:
             track = next((t for t in tracks if t.track_id == label.track), None)
             if track is None:
                 out.missing.append(f"clip {clip_id}: labelled track {label.track} was not fitted")
-                continue
+                return
         else:
             track = max(tracks, key=lambda t: (t.n_frames, -t.track_id))
         records = [r for r in fit.frames() if r.track_id == track.track_id]
@@ -240,6 +271,10 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
         out.released.append(release_shapes.for_clip(clip_id)[track.track_id])
         out.thumbnails[clip_id] = thumbnail_frames(video, clip.n_frames, config.audit.thumbnails)
         out.labelled[(clip_id, track.subject_id)] = label.action
+
+    for n, label in enumerate(labels, start=1):
+        read(n, label)
+        count(1)
     return out
 
 
