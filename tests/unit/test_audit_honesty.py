@@ -401,7 +401,9 @@ def _crowded_report():
     track with nothing measured, a raised re-identification, and a stand-in describer."""
     subjects = tuple(f"s{n:016x}" for n in (0x3F2A9C, 0x7D11E0, 0xA04B5F, 0x19C7D2, 0xE5B318, 0x6A0F44))
     action = _action({f"c{s[1:]}": 70.0 for s in subjects}, stand_ins=["fake-motion/frame-differences-v1"])
-    return _full(action, _reid(before=0.25, after=0.5, chance=1 / 3), subjects, pck={subjects[1]: 0.5}, admitted=set(subjects) - {subjects[2]}, unmeasured={subjects[3]})
+    report = _full(action, _reid(before=0.25, after=0.5, chance=1 / 3), subjects, pck={subjects[1]: 0.5}, admitted=set(subjects) - {subjects[2]}, unmeasured={subjects[3]})
+    # One clip's agreement measured on one frame in 3 (a long clip's default): the page says so.
+    return report.model_copy(update={"clips": [report.clips[0].model_copy(update={"redetect_every": 3}), *report.clips[1:]]})
 
 
 def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path):
@@ -409,7 +411,10 @@ def test_the_page_fits_a_phone_and_shows_the_dry_run_banner_in_chromium(tmp_path
     frame[20:70, 60:100] = (200, 120, 90)
     page = tmp_path / "audit.html"
     report = _crowded_report()
-    page.write_text(render_html(report, {report.clips[0].clip_id: [frame, frame]}), encoding="utf-8")
+    html = render_html(report, {report.clips[0].clip_id: [frame, frame]})
+    assert f"Clip {report.clips[0].clip_id}: agreement measured on one frame in 3 (frames 0, 3, 6, ...; up to" in html
+    assert html.count("agreement measured on one frame in") == 1
+    page.write_text(html, encoding="utf-8")
 
     for width in (390, 360):
         phone, pixels = browse(page, tmp_path, width)
