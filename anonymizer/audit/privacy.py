@@ -130,28 +130,13 @@ def _used_as_name(data: bytes, start: int, end: int, needle: _Needle) -> bool:
     return (before in _PATH_SEPARATORS or slash_after) and not _in_url(data, start, u)
 
 
-def _occurs(needle: _Needle, data: bytes) -> bool:
-    if not needle.whole_token:
-        return needle.data in data
-    start = data.find(needle.data)
-    while start >= 0:
-        end = start + len(needle.data)
-        if _whole_token(data, start, end, needle) and (not needle.word or _used_as_name(data, start, end, needle)):
-            return True
-        start = data.find(needle.data, start + 1)
-    return False
-
-
 def _occurs_in(needle: _Needle, data: bytes, lo: int, hi: int) -> bool:
     """Whether ``needle`` occurs in ``data`` starting at a byte in [lo, hi) (``data`` holds the
     context around that range: :data:`_WINDOW_BEFORE` bytes before, :func:`_after` after)."""
-    if not needle.whole_token:
-        start = data.find(needle.data, lo)
-        return 0 <= start < hi
     start = data.find(needle.data, lo)
     while 0 <= start < hi:
         end = start + len(needle.data)
-        if _whole_token(data, start, end, needle) and (not needle.word or _used_as_name(data, start, end, needle)):
+        if not needle.whole_token or (_whole_token(data, start, end, needle) and (not needle.word or _used_as_name(data, start, end, needle))):
             return True
         start = data.find(needle.data, start + 1)
     return False
@@ -189,7 +174,7 @@ class _Scan:
         self.name = name
         self.needles = needles
         encoded_name = name.encode("utf-8").lower()
-        self.found = {n.what for n in needles if _occurs(n, encoded_name)}
+        self.found = {n.what for n in needles if _occurs_in(n, encoded_name, 0, len(encoded_name))}
         self.timestamp = False
 
     def window(self, data: bytes, lo: int, hi: int) -> None:
