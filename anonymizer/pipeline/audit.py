@@ -34,7 +34,7 @@ import numpy as np
 
 from anonymizer.audit.action import ActionClip, measure_action_preservation, planned_calls, sample_frames, sample_indices
 from anonymizer.audit.html import render_html, thumbnail_frames
-from anonymizer.audit.privacy import scan_bytes, scan_outputs, sensitive_tokens
+from anonymizer.audit.privacy import SensitiveToken, scan_bytes, scan_outputs, sensitive_tokens
 from anonymizer.audit.records import ReleasedShape, RunReport
 from anonymizer.audit.reid import TrackFeatures
 from anonymizer.audit.report import build_full_report, released_subjects
@@ -155,34 +155,32 @@ def run_audit(
 
     packaged = {c: k for c, k in run.keys.items() if "package" in k and store.load("package", k["package"]) is not None}
     decisions = package_decisions(store, packaged)
-    report = build_full_report(
-        config,
-        [audits[c] for c in sorted(audits)],
-        len(run.failures),
-        run.report.privacy,
-        action,
-        reid,
-        evidence.labelled,
-        evidence.missing,
-        decisions,
-    )
-    # The release obeys this report: rebuilt with exactly the subjects it releases.
     tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
-    withheld = [t.text for t in tokens]
-    released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld, report.flags)
+
+    def report_with(privacy) -> RunReport:
+        return build_full_report(
+            config, [audits[c] for c in sorted(audits)], len(run.failures), privacy, action, reid, evidence.labelled, evidence.missing, decisions
+        )  # fmt: skip
+
+    def release_of(report: RunReport):
+        """The release rebuilt with exactly the subjects ``report`` releases, stating its flags."""
+        return assemble_release(
+            config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), [t.text for t in tokens], report.flags
+        )  # fmt: skip
+
+    report = report_with(run.report.privacy)
+    released = release_of(report)
     if released is not None:
         # The release is rebuilt for other subjects than the run's: scanned again, and withdrawn
         # (with the report releasing nobody) where the scan finds anything in it.
         privacy = scan_outputs(run.out_dir, tokens, secret)
         if not privacy.passed:
-            report = build_full_report(
-                config, [audits[c] for c in sorted(audits)], len(run.failures), privacy, action, reid, evidence.labelled, evidence.missing, decisions
-            )  # fmt: skip
-            released = assemble_release(config, store, packaged, run.release_dir, release_signing_key(secret), released_subjects(report), withheld, report.flags)
+            report = report_with(privacy)
+            released = release_of(report)
     disagreement = release_disagreement(report, released)
     if disagreement:
         raise StageError("package", "release", "the release disagrees with the audit report: " + "; ".join(disagreement))
-    json_path, html_path = _write_report(config, report, render_html(report, evidence.thumbnails), out_dir, sources, secret)
+    json_path, html_path = _write_report(report, render_html(report, evidence.thumbnails), out_dir, tokens, secret)
     logger.info("audit report: %s (%s)", html_path, "pass" if report.passed else "incomplete" if not report.complete else "FAIL")
     return AuditOutcome(report=report, json_path=json_path, html_path=html_path, run=run)
 
@@ -278,9 +276,9 @@ def _labelled_evidence(config, labels: Sequence[Label], run, store, audits: dict
     return out
 
 
-def _write_report(config, report: RunReport, html: str, out_dir: Path, sources: list[Path], secret: bytes) -> tuple[Path, Path]:
+def _write_report(report: RunReport, html: str, out_dir: Path, tokens: list[SensitiveToken], secret: bytes) -> tuple[Path, Path]:
     """Write ``report/audit-full.json`` and ``report/audit.html``, after scanning both in memory
-    for every source token and the secret: a finding writes neither (:class:`PrivacyError`).
+    for every source token (``tokens``) and the secret: a finding writes neither (:class:`PrivacyError`).
 
     The run's ``report/audit.json`` is replaced by the same report: the release now obeys this
     one, and the run's pipeline-scope report (which releases nobody while action preservation and
@@ -288,7 +286,6 @@ def _write_report(config, report: RunReport, html: str, out_dir: Path, sources: 
     from anonymizer.core.artifacts import write_json_atomic
     from anonymizer.pipeline.runner import REPORT_DIR, REPORT_FILE
 
-    tokens = [t for s in sources for t in sensitive_tokens(s, config.ingest)]
     findings = scan_bytes(FULL_REPORT_FILE, report.model_dump_json().encode("utf-8"), tokens, secret)
     findings += scan_bytes(HTML_REPORT_FILE, html.encode("utf-8"), tokens, secret)
     if findings:

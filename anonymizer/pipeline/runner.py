@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
-from anonymizer.audit.privacy import SensitiveToken, scan_outputs, sensitive_tokens
+from anonymizer.audit.privacy import scan_outputs, sensitive_tokens
 from anonymizer.audit.records import RunReport
 from anonymizer.core.artifacts import StageStore, write_json_atomic
 from anonymizer.core.errors import AnonymizerError, InputError, StageError
@@ -35,7 +35,7 @@ from anonymizer.core.hashing import canonical_json, sha256_bytes, sha256_file, s
 from anonymizer.core.pseudonym import PrivateMap, clip_pseudonym, ensure_outside
 from anonymizer.core.stage import RUN_UNIT, Opener, Stage, StageOutput, Unit
 from anonymizer.pipeline.config import STAGE_ORDER, PipelineConfig, StageName
-from anonymizer.audit.report import pipeline_release, released_subjects_of
+from anonymizer.audit.report import build_run_report, pipeline_release, released_subjects_of
 from anonymizer.package.assemble import assemble_release
 from anonymizer.package.gate import package_decisions, release_disagreement
 from anonymizer.package.signing import release_signing_key
@@ -222,12 +222,24 @@ def _run_locked(config, inputs, out_dir: Path, private_dir: Path, secret: bytes,
     _update_private_map(private_dir, store, result, live, fit_cues)
     # The release holds exactly whom the report releases: one list of gates decides both.
     decisions = package_decisions(store, {c: result.keys[c] for c in live})
-    admitted = released_subjects_of(pipeline_release(config, _clip_audits(store, result, live), decisions))
+    clip_audits = _clip_audits(store, result, live)
     tokens = [t for c in result.clips for t in sensitive_tokens(sources[c], config.ingest)]
-    result.released = assemble_release(
-        config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), admitted, [t.text for t in tokens]
-    )
-    result.report = _write_report(config, store, result, live, tokens, secret, decisions)
+
+    def release(admitted: set[str]):
+        return assemble_release(
+            config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), admitted, [t.text for t in tokens]
+        )
+
+    result.released = release(released_subjects_of(pipeline_release(config, clip_audits, decisions)))
+    (result.out_dir / REPORT_DIR).mkdir(parents=True, exist_ok=True)
+    # Scan before the report exists; the report holds no token, only where findings were.
+    privacy = scan_outputs(result.out_dir, tokens, secret)
+    report = build_run_report(config, clip_audits, len(result.failures), privacy, decisions)
+    if not privacy.passed and result.released is not None:
+        # The scan found something in the outputs: the report releases nobody, and the release
+        # it scanned is withdrawn (assemble_release removes a release that admits nobody).
+        result.released = release(released_subjects_of(report.release))
+    result.report = _write_report(result, report)
     return result
 
 
@@ -456,24 +468,8 @@ def _clip_audits(store: StageStore, result: RunResult, live: list[str]):
     return [_opener(store, result.keys[c])(AuditOutput).audit() for c in live]
 
 
-def _write_report(
-    config: PipelineConfig, store: StageStore, result: RunResult, live: list[str], tokens: list[SensitiveToken], secret: bytes,
-    decisions=(),
-) -> RunReport:
-    from anonymizer.audit.report import build_run_report
-
-    clip_audits = _clip_audits(store, result, live)
-    report_dir = result.out_dir / REPORT_DIR
-    report_dir.mkdir(parents=True, exist_ok=True)
-    # Scan before the report exists; the report holds no token, only where findings were.
-    privacy = scan_outputs(result.out_dir, tokens, secret)
-    report = build_run_report(config, clip_audits, len(result.failures), privacy, decisions)
-    if not privacy.passed and result.released is not None:
-        # The scan found something in the outputs: the report releases nobody, and the release
-        # it scanned is withdrawn (assemble_release removes a release that admits nobody).
-        result.released = assemble_release(
-            config, store, {c: result.keys[c] for c in live}, result.release_dir, release_signing_key(secret), released_subjects_of(report.release)
-        )  # fmt: skip
+def _write_report(result: RunResult, report: RunReport) -> RunReport:
+    """Write the run's report, once the release is what it releases (else a :class:`StageError`)."""
     disagreement = release_disagreement(report, result.released)
     if disagreement:
         raise StageError("package", "release", "the release disagrees with the report: " + "; ".join(disagreement))
