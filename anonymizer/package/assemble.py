@@ -80,8 +80,8 @@ CONTENT_KEY_CHARS = 16
 
 def release_build_key(config, package_keys: dict[str, str], admitted: set[str] | None = None, facts: RunFacts | None = None) -> str:
     """Hash of what a release is made of: code, package config (with a configured publication
-    date), package outputs, templates, the subjects the report admits and the gates switched off
-    (its first :data:`CONTENT_KEY_CHARS` digits), then of what the card states of the run
+    date), package outputs, templates and the subjects the report admits (its first
+    :data:`CONTENT_KEY_CHARS` digits), then of what the card states of the run
     (``facts``, else :func:`run_facts` without flags: the detector, the gates switched off, the
     audit's flags). Not the day it is built on: a release whose content part is unchanged keeps
     the date it states (:func:`~anonymizer.package.release.publication_date`), so the card that
@@ -93,7 +93,6 @@ def release_build_key(config, package_keys: dict[str, str], admitted: set[str] |
         "packages": sorted(package_keys.items()),
         "templates": templates,
         "admitted": sorted(admitted) if admitted is not None else None,
-        "switched_off": {g.value: r for g, r in sorted(config.audit.gates.switched_off.items(), key=lambda i: i[0].value)},
     }))
     stated = sha256_bytes(canonical_json((facts or run_facts(config)).key()))
     return content[:CONTENT_KEY_CHARS] + stated[: 24 - CONTENT_KEY_CHARS]
