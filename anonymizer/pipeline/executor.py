@@ -22,6 +22,7 @@ import concurrent.futures as futures
 from concurrent.futures.process import BrokenProcessPool
 import ctypes
 import ctypes.util
+from contextlib import contextmanager
 import logging
 import logging.handlers
 import multiprocessing
@@ -127,21 +128,40 @@ def _die_with_driver(driver_pid: int) -> None:
     _watch_driver(driver_pid)
 
 
-class _ChannelLogHandler(logging.handlers.QueueHandler):
-    """Puts a worker's log records on the driver's channel (formatted, so they pickle)."""
+class _ForwardingHandler(logging.handlers.QueueHandler):
+    """Hands each log record, formatted (so it pickles), to ``send``."""
+
+    def __init__(self, send: Callable[[logging.LogRecord], None]):
+        super().__init__(None)
+        self.send = send
 
     def enqueue(self, record: logging.LogRecord) -> None:
-        self.queue.put((_LOG_RECORD, record))
+        self.send(record)
 
 
-def _forward_logs(channel, level: int) -> None:
-    """Send this worker's ``anonymizer`` log records of ``level`` and above to the driver, which
-    logs them as its own (:func:`replay_log_record`): a worker's stderr is the driver's native-output log,
-    so its lines would reach no terminal and no log a steward reads."""
+@contextmanager
+def logs_forwarded(send: Callable[[logging.LogRecord], None], level: int) -> Iterator[None]:
+    """Inside the block, this process's ``anonymizer`` log records of ``level`` and above go to
+    ``send`` (on to the driver, which logs them as its own: :func:`replay_log_record`) instead of
+    its own handlers: a worker's stderr is the driver's native-output log, so its lines would
+    reach no terminal and no log a steward reads. The process pool's and Ray's units run in it."""
     package = logging.getLogger(__name__.split(".")[0])
+    handler = _ForwardingHandler(send)
+    saved = package.level, package.propagate
     package.setLevel(level)
-    package.addHandler(_ChannelLogHandler(channel))
+    package.addHandler(handler)
     package.propagate = False
+    try:
+        yield
+    finally:
+        package.removeHandler(handler)
+        package.setLevel(saved[0])
+        package.propagate = saved[1]
+
+
+def _log_level() -> int:
+    """The driver's level for ``anonymizer`` records: what its workers forward."""
+    return logging.getLogger(__name__.split(".")[0]).getEffectiveLevel()
 
 
 def replay_log_record(record: logging.LogRecord) -> None:
@@ -152,18 +172,16 @@ def replay_log_record(record: logging.LogRecord) -> None:
         target.handle(record)
 
 
-def _start_worker(driver_pid: int, threads: int, channel=None, log_level: int = logging.WARNING) -> None:
-    """Initializer of a pool worker: die with the driver, size OpenMP/MKL before they load, and
-    forward its log records to the driver through ``channel``."""
+def _start_worker(driver_pid: int, threads: int) -> None:
+    """Initializer of a pool worker: die with the driver, and size OpenMP/MKL before they load."""
     _die_with_driver(driver_pid)
     os.environ.update(thread_environment(threads))
-    if channel is not None:
-        _forward_logs(channel, log_level)
 
 
-def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int) -> Any:
+def _call(fn: UnitFn, unit: Any, progress: _QueueProgress, threads: int, log_level: int) -> Any:
     limit_threads(threads)
-    return fn(unit, progress)
+    with logs_forwarded(lambda record: progress.channel.put((_LOG_RECORD, record)), log_level):
+        return fn(unit, progress)
 
 
 class WorkerDied(Exception):
@@ -183,15 +201,14 @@ class ProcessExecutor:
         self.threads_per_worker = threads_per_worker
         self.plan = plan_threads(workers, threads_per_worker)
 
-    def _pool(self, context, workers: int, channel) -> futures.ProcessPoolExecutor:
-        level = logging.getLogger(__name__.split(".")[0]).getEffectiveLevel()
+    def _pool(self, context, workers: int) -> futures.ProcessPoolExecutor:
         return futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(), self.plan.threads, channel, level)
+            max_workers=workers, mp_context=context, initializer=_start_worker, initargs=(os.getpid(), self.plan.threads)
         )
 
     def _isolated(self, context, channel, fn: UnitFn, unit: Any, index: int) -> tuple[int, Any, BaseException | None]:
-        with self._pool(context, 1, channel) as pool:
-            future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.plan.threads)
+        with self._pool(context, 1) as pool:
+            future = pool.submit(_call, fn, unit, _QueueProgress(channel, index), self.plan.threads, _log_level())
             try:
                 return index, future.result(), None
             except BrokenProcessPool:
@@ -222,9 +239,9 @@ class ProcessExecutor:
             drainer.start()
             try:
                 remaining = list(range(len(units)))
-                with self._pool(context, self.plan.workers, channel) as pool:
+                with self._pool(context, self.plan.workers) as pool:
                     pending = {
-                        pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.plan.threads): i
+                        pool.submit(_call, fn, units[i], _QueueProgress(channel, i), self.plan.threads, _log_level()): i
                         for i in remaining
                     }
                     broken = False

@@ -29,7 +29,6 @@ Ray is imported only when a :class:`RayExecutor` connects, so the library works 
 from __future__ import annotations
 
 import logging
-import logging.handlers
 import socket
 import uuid
 from pathlib import Path
@@ -37,7 +36,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from anonymizer.core.errors import AnonymizerError
 from anonymizer.core.threads import limit_threads, usable_cpus
-from anonymizer.pipeline.executor import Progress, UnitFn, WorkerDied, replay_log_record
+from anonymizer.pipeline.executor import Progress, UnitFn, WorkerDied, logs_forwarded, replay_log_record
 
 logger = logging.getLogger(__name__)
 
@@ -140,34 +139,15 @@ def _check_node(unit: Any) -> None:
             raise CodeMismatch(node, stage, here, driver_version)
 
 
-class _BoxLogHandler(logging.handlers.QueueHandler):
-    """Sends a unit's log records (formatted, as plain dicts) to the driver's box."""
-
-    def __init__(self, box):
-        super().__init__(None)
-        self.box = box
-
-    def enqueue(self, record: logging.LogRecord) -> None:
-        self.box.log.remote(vars(record))
-
-
 def _run_on_node(fn: UnitFn, unit: Any, progress: _RayProgress, threads: int, log_level: int = logging.WARNING) -> Any:
     """The Ray task: check the node, size the thread pools, run the unit, its ``anonymizer`` log
-    records of ``log_level`` and above sent to the driver (which logs them as its own)."""
-    package = logging.getLogger(__name__.split(".")[0])
-    handler = _BoxLogHandler(progress.box)
-    saved = package.level, package.propagate
-    package.setLevel(log_level)
-    package.addHandler(handler)
-    package.propagate = False
+    records of ``log_level`` and above sent to the driver's box (as dicts), which logs them."""
     try:
-        _check_node(unit)
-        limit_threads(max(1, min(threads, usable_cpus())))
-        return fn(unit, progress)
+        with logs_forwarded(lambda record: progress.box.log.remote(vars(record)), log_level):
+            _check_node(unit)
+            limit_threads(max(1, min(threads, usable_cpus())))
+            return fn(unit, progress)
     finally:
-        package.removeHandler(handler)
-        package.setLevel(saved[0])
-        package.propagate = saved[1]
         progress.flush()  # after the records: one caller's calls reach the box in order
 
 
