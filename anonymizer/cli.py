@@ -251,8 +251,9 @@ def _with_runtime(config, device: str | None, workers: int | None):
 def _build_anny_once(config) -> None:
     """On a machine that never built the anny body model, build it here, before any stage.
 
-    The stages build their body model in worker processes, whose log lines reach no terminal:
-    the first build there (about a minute) would pass unannounced. Built here, anny's own
+    The stages build their body model in worker processes, which forward only the
+    ``anonymizer`` logger's records to the driver (:func:`anonymizer.pipeline.executor.logs_forwarded`),
+    not anny's own: the first build there (about a minute) would pass unannounced. Built here, anny's own
     notice ("building the anny body model ...") reaches the steward, and every worker then
     loads it from anny's cache in a second. Once built, this does nothing.
     """
