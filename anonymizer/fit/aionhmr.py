@@ -613,7 +613,7 @@ def _result(
     if not cues:
         cues.append(ScaleCue.KEYPOINTS)
         # Reprojection cannot tell size from distance: the estimate's own SD, or the fixed one.
-        sds.append(estimate.height_sd_m if (sizes.estimate_prior and estimate is not None) else config.keypoints_only_height_rel_sd * height)
+        sds.append(_keypoints_only_height_sd(height, estimate) if (sizes.estimate_prior and estimate is not None) else config.keypoints_only_height_rel_sd * height)
     age_sd = None
     if age_years is not None:
         if prior is not None and prior.age_months is not None:
@@ -637,6 +637,20 @@ def _result(
         objective=objective,
         joints_observed=(weights > 0).cpu().numpy(),
     )
+
+
+def _keypoints_only_height_sd(height: float, estimate: "SizeAgeEstimate") -> float:
+    """Height SD of a fit that only the estimate sized: the estimate's relative SD, widened by
+    how far the fit ended from the estimate's height.
+
+    Reprojection cannot tell size from distance, so where the fit moved the height off the
+    estimate (an age start that fitted the proportions better) nothing measured the new size:
+    the truth is as likely near the estimate as near the fit. On the fit-accuracy suite the
+    estimate's SD alone, put around the fit's height, covered 3 of 4 adults.
+    """
+    rel_sd = estimate.height_sd_m / estimate.height_m
+    moved = math.log(height / estimate.height_m)
+    return height * math.hypot(rel_sd, moved)
 
 
 def _floor_height_sd(joints: torch.Tensor, kp: torch.Tensor, conf: torch.Tensor, camera: Camera, floor: Floor, height: float) -> float:

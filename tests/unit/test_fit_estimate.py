@@ -66,8 +66,9 @@ def test_keypoints_alone_put_infants_and_adults_at_their_size(body, estimator):
         fit = next(iter(fit_sequence(body, camera, keypoints, FitConfig(), estimate=estimate)))
         error = abs(fit.height_m - true_height) / true_height
         errors.append(error)
-        # The reported SD is the estimate's, and it covers the error (2 SD, with room).
-        assert fit.height_sd_m == pytest.approx(estimate.height_sd_m)
+        # The reported SD is at least the estimate's (more where the fit moved off it), and it
+        # covers the error (2 SD, with room).
+        assert fit.height_sd_m >= estimate.height_sd_m * fit.height_m / estimate.height_m * (1 - 1e-9)
         assert abs(fit.height_m - true_height) <= 2.5 * fit.height_sd_m, (age, fit.height_m, true_height, fit.height_sd_m)
         assert fit.age_sd_years is not None and fit.age_sd_years > 0
     assert max(errors) < 0.2 and float(np.mean(errors)) < 0.1, errors
@@ -92,6 +93,27 @@ def test_without_the_estimator_the_fit_stays_near_its_start(body):
     keypoints, camera, true_height = _subject_keypoints(body, 1.0, -1.5, "crawl", 11)
     fit = next(iter(fit_sequence(body, camera, keypoints, FitConfig(estimator="none"))))
     assert fit.height_m > 1.3 * true_height
+
+
+def test_a_fit_moved_off_the_estimate_reports_the_move_in_its_sd(body, estimator):
+    """Keypoints only, the SD is the estimate's where the fit kept its height, and grows with how
+    far the fit moved it: nothing measured the new size, so the truth may lie at either."""
+    import dataclasses
+
+    from anonymizer.fit.aionhmr import _keypoints_only_height_sd
+
+    keypoints, _, _ = _subject_keypoints(body, 8.0, 1.0, "walk", 21)
+    estimate = estimator.estimate(keypoints)
+    rel = estimate.height_sd_m / estimate.height_m
+    assert _keypoints_only_height_sd(estimate.height_m, estimate) == pytest.approx(estimate.height_sd_m, rel=1e-9)
+    for moved in (0.8, 0.9, 1.1, 1.25):
+        height = estimate.height_m * moved
+        sd = _keypoints_only_height_sd(height, estimate)
+        # Both the estimate's reading and the fit's height lie inside the reported spread.
+        assert sd / height > rel and abs(height - estimate.height_m) <= sd * 1.0001, (moved, sd)
+    # A confident estimate that the fit left far behind is no longer confident.
+    sharp = dataclasses.replace(estimate, height_sd_m=0.02 * estimate.height_m)
+    assert _keypoints_only_height_sd(0.7 * estimate.height_m, sharp) > 0.3 * 0.7 * estimate.height_m
 
 
 def test_age_starts_only_with_an_estimate_and_without_a_scale_cue(body, estimator):
