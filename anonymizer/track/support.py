@@ -10,9 +10,18 @@ observations (each reduced to a few numbers while tracking, see
 * **body support**: an observation is supported when its torso (a shoulder and a hip, or both
   shoulders and the face) and at least one limb (elbow and wrist, or knee and ankle, of one side) are confident *and inside
   its box* (a box is clipped to the frame, so points guessed beyond the frame edge do not
-  count), and it is not upside down (see *orientation*). A track is a person only with at
-  least ``min_track_frames`` supported observations (or every frame of a shorter clip: a still
-  image has one) that make at least :data:`MIN_SUPPORTED_SHARE` of its observations;
+  count; :data:`INSIDE_SLACK` of slack, as the detector's box and its confidences disagree by
+  a few pixels at the frame's edge), its head is a head (see *anatomy*), and it is not upside
+  down (see *orientation*). A track is a person only with at least ``min_track_frames``
+  supported observations (or every frame of a shorter clip: a still image has one) that make
+  at least :data:`MIN_SUPPORTED_SHARE` of its observations;
+* **anatomy**: a body's face spans a head and sits a neck away from its shoulders, whoever it
+  is and however it lies or turns. Seen in profile, the face points close up (down to 0.065
+  of the body's size); a bowed head or a crossing brings them near the shoulders (down to
+  0.12); never both at once. A pose whose face points lie within :data:`HEAD_MIN_EXTENT` of its body's size
+  of each other *and* within :data:`HEAD_MIN_OFFSET` of its shoulders has no head: BlazePose
+  found a body in a thing (a baseball glove made a 64 px "person" whose face was a dot on its
+  shoulders). Such an observation shows no body;
 * **orientation**: an observation is *inverted* when its torso points down (shoulders below the
   hips) and its legs up or its face below the hips, *upright* when its torso points up and its
   legs do not, and of no orientation when it lies sideways or shows too little. A track
@@ -46,6 +55,22 @@ from anonymizer.track.observation import Observation, Orientation
 
 # Share of a track's observations that must show a body (the rest may be occluded views).
 MIN_SUPPORTED_SHARE = 0.25
+# A keypoint this share of its box's larger side beyond the box still lies inside it: the
+# detector spans its box by how likely each landmark is in the frame and reports how likely it
+# is seen, and at the frame's edge the two disagree (a real baby's raised arm: its elbow seen
+# 4 px beyond a 319 px box). A point guessed beyond the frame lies further out (a lone arm at
+# the edge: its hip 0.07 of the box beyond it).
+INSIDE_SLACK = 0.03
+# No head (see the module docstring): the face points' spread at most this share of the body's
+# size (the torso's length or the shoulders' width, the larger) ...
+HEAD_MIN_EXTENT = 0.11
+# ... and their mean at most this share of it from the shoulders' midpoint. Measured on 697
+# detections of real and rendered people (the tracking benchmark's scenes, the dev set's):
+# spreads from 0.065 (in profile, 0.39 from the shoulders), offsets from 0.12 (a face turned
+# to the camera, spread 0.47), never both under 0.13 and 0.22 (nearest: 0.093 and 0.23, a
+# mother bending down); the glove 0.092 and 0.117. The limits lie between, each about a fifth
+# from both.
+HEAD_MIN_OFFSET = 0.19
 # A track on another's head: its box this much inside the other's ...
 HEAD_MIN_COVER = 0.7
 # ... at most this share of the other's height (a face is about a seventh of a body, a small
@@ -115,8 +140,9 @@ def body_cues(keypoints: np.ndarray, box, min_confidence: float) -> BodyCues:
     """
     points = np.asarray(keypoints, dtype=np.float64)
     x0, y0, x1, y1 = box
-    # Half a pixel of slack: a box spans its keypoints, which may sit exactly on its edge.
-    inside = (points[:, 0] >= x0 - 0.5) & (points[:, 0] <= x1 + 0.5) & (points[:, 1] >= y0 - 0.5) & (points[:, 1] <= y1 + 0.5)
+    # Half a pixel of slack at least: a box spans its keypoints, which may sit exactly on its edge.
+    slack = max(0.5, INSIDE_SLACK * max(x1 - x0, y1 - y0))
+    inside = (points[:, 0] >= x0 - slack) & (points[:, 0] <= x1 + slack) & (points[:, 1] >= y0 - slack) & (points[:, 1] <= y1 + slack)
     seen = (points[:, 2] >= min_confidence) & inside
     face_seen = [k for k in _FACE if seen[k]]
     face = tuple(map(float, points[face_seen, :2].mean(0))) if face_seen else None
@@ -124,9 +150,36 @@ def body_cues(keypoints: np.ndarray, box, min_confidence: float) -> BodyCues:
     # frame's edge shows one shoulder and no face.
     torso = (any(seen[k] for k in _SHOULDERS) and any(seen[k] for k in _HIPS)) or (all(seen[k] for k in _SHOULDERS) and len(face_seen) >= 2)
     limbs = sum(1 for joint, end in _LIMBS if seen[joint] and seen[end])
-    body = torso and limbs >= 1
+    body = torso and limbs >= 1 and has_head(points, seen)
     orientation = orientation_of(points, seen)
     return BodyCues(body and orientation != Orientation.INVERTED, face, body, orientation)  # type: ignore[arg-type]
+
+
+def has_head(points: np.ndarray, seen: np.ndarray) -> bool:
+    """Whether one detection's face could be a head on its body: False only where its face
+    points close up to a dot (:data:`HEAD_MIN_EXTENT`) lying on its shoulders
+    (:data:`HEAD_MIN_OFFSET`); True where too little is seen to tell (fewer than three face
+    points, or not both shoulders).
+
+    Args:
+        points: (23, 3) pixels and confidence.
+        seen: (23,) which keypoints count.
+    """
+    face = [k for k in _FACE if seen[k]]
+    if len(face) < 3 or not all(seen[k] for k in _SHOULDERS):
+        return True
+    shoulders = points[list(_SHOULDERS), :2]  # (2, 2) px
+    shoulder_mid = shoulders.mean(0)
+    size = float(np.hypot(*(shoulders[0] - shoulders[1])))
+    hips = [k for k in _HIPS if seen[k]]
+    if hips:
+        size = max(size, float(np.hypot(*(shoulder_mid - points[hips, :2].mean(0)))))
+    if size < 1e-6:
+        return True
+    xy = points[face, :2]  # (F, 2) px
+    extent = float(np.max(np.linalg.norm(xy[:, None] - xy[None], axis=-1)))
+    offset = float(np.hypot(*(xy.mean(0) - shoulder_mid)))
+    return extent >= HEAD_MIN_EXTENT * size or offset >= HEAD_MIN_OFFSET * size
 
 
 def orientation_of(points: np.ndarray, seen: np.ndarray) -> Orientation:
