@@ -17,7 +17,8 @@ track's (``overlap``: during a crossing the keypoints of two people mix; see
 :func:`~anonymizer.track.bytetrack.overlapping`), or is upside down in a track that is not
 (``upside_down``, see :mod:`anonymizer.track.support`). Overlaps count only with someone
 else: a rejected track's detections and an absorbed duplicate's do not flag the person under
-them. Flagged observations are kept out of ``tracks.jsonl``, so the fit interpolates over
+them, nor does a detection no track took that is sure of its keypoints and shows no body the
+right way up (a pose of the person's own feet). Flagged observations are kept out of ``tracks.jsonl``, so the fit interpolates over
 them instead of fitting them as if they were good, and are listed per track in the summary.
 
 After merging, duplicate tracks of one person are absorbed into one and tracks that are not
@@ -41,7 +42,7 @@ from anonymizer.track.bytetrack import OnlineTracker, make_observation, overlap_
 from anonymizer.track.config import TrackConfig
 from anonymizer.track.fragments import merge_fragments
 from anonymizer.track.observation import MatchStage, Observation
-from anonymizer.track.support import Judgement, RejectReason, judge_tracks, supported_count
+from anonymizer.track.support import Judgement, RejectReason, body_cues, judge_tracks, supported_count
 
 
 class TrackFlag(str, Enum):
@@ -165,8 +166,18 @@ def _online(frames: Iterable[FrameDetections], config: TrackConfig, skip: dict[i
     for frame in frames:
         n_frames += 1
         absent = skip.get(frame.frame, set()) if skip is not None else set()
-        overlaps.update(((frame.frame, i), partners) for i, partners in overlap_partners(frame.persons, config).items())
+        partners_of = overlap_partners(frame.persons, config)
         ids = tracker.update(frame, absent)
+        # A detection no track took, sure of its keypoints yet showing no body the right way up,
+        # overlaps nobody: BlazePose makes such poses of a person's own feet or face once the
+        # person is painted out (a real infant's feet, upside down; a real baby's face, 20 px
+        # wide), and they mix no one's keypoints with the person's. A weak pose still counts:
+        # too little of it is seen to say it is no one.
+        near = set().union(*partners_of.values()) if partners_of else set()
+        nobody = {j for j in near if ids[j] is None and _sure_of_no_body(frame.persons[j], config)}
+        for i, partners in partners_of.items():
+            if partners - nobody:
+                overlaps[(frame.frame, i)] = partners - nobody
         for index, (person, track_id) in enumerate(zip(frame.persons, ids)):
             if index in absent:
                 continue
@@ -176,6 +187,15 @@ def _online(frames: Iterable[FrameDetections], config: TrackConfig, skip: dict[i
                 untracked.append((frame.frame, index))
     raw = {t.track_id: t.observations for t in tracker.finish() if t.observations}
     return _Online(raw, overlaps, ignored, untracked, n_frames)
+
+
+def _sure_of_no_body(person, config: TrackConfig) -> bool:
+    """Whether one detection has ``flag_min_keypoints`` confident keypoints and still shows no
+    body the right way up (:func:`~anonymizer.track.support.body_cues`)."""
+    points = np.asarray(person.keypoints, dtype=np.float64)
+    if int((points[:, 2] >= config.flag_keypoint_confidence).sum()) < config.flag_min_keypoints:
+        return False
+    return not body_cues(points, person.box, config.flag_keypoint_confidence).supported
 
 
 def _chains(raw: dict[int, list[Observation]], root: dict[int, int]) -> dict[int, list[Observation]]:

@@ -1,7 +1,8 @@
 """Nobody invented, and nobody real lost to a thing that looks like no one: a pose without a head
 (its face a dot on its shoulders, as BlazePose makes of a baseball glove) shows no body, while
-people of every size, in profile, bowing, lying or upside down do; a raised arm whose elbow the
-detector's box leaves a few pixels out still counts."""
+people of every size, in profile, bowing, lying or upside down do; a pose of a person's own feet
+or face left untracked inside them flags nobody; a raised arm whose elbow the detector's box
+leaves a few pixels out still counts."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from anonymizer.core.records import FrameDetections
-from anonymizer.track.clip import track_clip, tracked_frames
+from anonymizer.track.clip import TrackFlag, track_clip, tracked_frames
 from anonymizer.track.config import TrackConfig
 from anonymizer.track.support import HEAD_MIN_EXTENT, HEAD_MIN_OFFSET, RejectReason, body_cues, has_head
 from track_scenes import figure_points, person_from, stick_person
@@ -105,6 +106,43 @@ def test_a_glove_beside_a_crouching_child_is_no_person(seed):
         assert len(people) == 1 and people[0].median_height_px > 300
         assert [t.rejected for t in result.summary.tracks if t.rejected] == [RejectReason.NO_BODY]
         assert {p.track_id for f in tracked_frames(frames, result, include_flagged=True) for p in f.persons} == {people[0].track_id}
+
+
+def _infant_with_ghosts(rng: np.random.Generator, jitter: float, weak_person: bool = False):
+    """A still image of an infant lying on its back, seen from above (head up), and what the
+    detector finds inside them once they are painted out, scoring under ``birth_score`` so no
+    track takes them: an upside-down pose of their feet and a face-sized pose at their shoulder.
+    ``weak_person``: also a second child, the right way up, overlapping them, as weakly scored."""
+    infant_box = (260.0, 70.0, 360.0, 370.0)
+    persons = [stick_person(infant_box, score=0.95)]
+    feet = figure_points((312, 260, 352, 365), turn_deg=180)
+    face_sized = figure_points((338, 140, 360, 152))
+    face_sized[7:11, 2] = face_sized[13:, 2] = 0.1  # a face, shoulders and hips, no limb
+    for points, score in ((feet, 0.58), (face_sized, 0.48)):
+        points[:, :2] += rng.uniform(-jitter, jitter, (len(points), 2))
+        persons.append(person_from(points, score=score))
+    if weak_person:
+        persons.append(stick_person((300.0, 120.0, 400.0, 380.0), score=0.55))
+    return [FrameDetections(frame=0, persons=persons)]
+
+
+@pytest.mark.parametrize("seed,jitter", [(0, 0.0), (1, 1.0), (2, 2.0)])
+def test_poses_of_a_persons_own_feet_or_face_flag_nobody(seed, jitter):
+    frames = _infant_with_ghosts(np.random.default_rng(seed), jitter)
+    result = track_clip(frames, TrackConfig())
+    assert result.assignments[(0, 0)] == (0, frozenset())
+    assert [len(f.persons) for f in tracked_frames(frames, result)] == [1]
+    assert (0, 1) not in result.assignments and (0, 2) not in result.assignments
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_weak_person_overlapping_still_flags(seed):
+    """The control: an untracked pose that shows a body the right way up may be someone whose
+    keypoints mix with the infant's, and still flags them."""
+    frames = _infant_with_ghosts(np.random.default_rng(seed), 1.0, weak_person=True)
+    result = track_clip(frames, TrackConfig())
+    _, flags = result.assignments[(0, 0)]
+    assert TrackFlag.OVERLAP in flags
 
 
 @pytest.mark.parametrize("beyond", [0.0, 0.005, 0.015, 0.02])
