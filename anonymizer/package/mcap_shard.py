@@ -44,8 +44,8 @@ first clip frame is at 0. No wall-clock time is written anywhere: a capture date
 a child. Messages are written in time order in zstd chunks with CRCs, a data-section CRC and a
 summary CRC.
 
-The writer streams: memory holds one chunk (1 MiB) and one batch of frames however long the
-session. The reader checks every CRC the file carries, which the ``mcap`` library's readers
+The writer streams: memory holds one chunk (4 MiB), one batch of frames and the mesh of
+``MESH_FRAMES`` frames however long the session. The reader checks every CRC the file carries, which the ``mcap`` library's readers
 leave off by default (a corrupted chunk would otherwise read through silently); it splits the
 records itself, for speed (:func:`iter_mcap_messages`), and raises
 :class:`~anonymizer.core.errors.VerificationError` naming the file.
@@ -116,6 +116,7 @@ CAMERA_FRAME = CAMERA
 WORLD_FRAME = WORLD  # gravity-aligned, only with a calibrated camera and floor
 VIEW_FRAME = "camera_upright"  # without them: the camera turned image-up to +z, for viewing only
 CHUNK_SIZE = 1 << 22  # bytes of uncompressed messages per chunk
+MESH_FRAMES = 64  # frames of the mesh posed at once (64 of anny's: 13 MB)
 
 # The schema of each topic; foxglove schemas come from foxglove-sdk.
 TOPIC_SCHEMAS: dict[str, str] = {
@@ -332,20 +333,27 @@ class SessionMcapWriter(SealedOutput):
             self._write_meshes(batch)
 
     def _write_meshes(self, batch: FrameBatch) -> None:
-        """One ``/scene/mesh`` update per frame: the frame's posed mesh as an embedded GLB."""
+        """One ``/scene/mesh`` update per frame: the frame's posed mesh as an embedded GLB.
+
+        Posed MESH_FRAMES frames at a time: a whole batch's vertices (1,024 frames of anny's
+        mesh are 200 MB) would make the stage's memory grow with the clip up to the batch size.
+        """
         assert self._rig is not None and self._mesh is not None
-        vertices = posed_vertices(self._rig, batch.global_orient, batch.transl, batch.body_pose)  # (T, V, 3)
         origin = fox.Pose(position=fox.Vector3(x=0.0, y=0.0, z=0.0), orientation=fox.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
         unit = fox.Vector3(x=1.0, y=1.0, z=1.0)
         colour = fox.Color(r=0.80, g=0.82, b=0.86, a=1.0)
-        for i, frame in enumerate(batch.frame.tolist()):
-            time_ns = frame_time_ns(frame, self.info.fps)
-            model = fox.ModelPrimitive(
-                pose=origin, scale=unit, color=colour, override_color=False, media_type=MEDIA_TYPE,
-                data=self._mesh.encode(vertices[i]),
-            )
-            entity = fox.SceneEntity(timestamp=_stamp(time_ns), frame_id=CAMERA_FRAME, id=f"{self.info.subject_id}/mesh", models=[model])
-            self._log(TOPIC_MESH, time_ns, fox.SceneUpdate(entities=[entity]))
+        frames = batch.frame.tolist()
+        for start in range(0, len(frames), MESH_FRAMES):
+            part = slice(start, start + MESH_FRAMES)
+            vertices = posed_vertices(self._rig, batch.global_orient[part], batch.transl[part], batch.body_pose[part])  # (t, V, 3)
+            for i, frame in enumerate(frames[part]):
+                time_ns = frame_time_ns(frame, self.info.fps)
+                model = fox.ModelPrimitive(
+                    pose=origin, scale=unit, color=colour, override_color=False, media_type=MEDIA_TYPE,
+                    data=self._mesh.encode(vertices[i]),
+                )
+                entity = fox.SceneEntity(timestamp=_stamp(time_ns), frame_id=CAMERA_FRAME, id=f"{self.info.subject_id}/mesh", models=[model])
+                self._log(TOPIC_MESH, time_ns, fox.SceneUpdate(entities=[entity]))
 
     def _annotations(self, stamp: Any, keypoints: np.ndarray) -> Any:
         """The frame's 2D keypoints (K, 3: x px, y px, confidence) as Foxglove image annotations:

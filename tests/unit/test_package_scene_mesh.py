@@ -135,3 +135,34 @@ def test_every_foxglove_message_decodes_with_the_foxglove_sdks_own_schema(posed)
     np.testing.assert_allclose([[p.x, p.y] for p in dots.points], batch.keypoints2d[detected[0], :, :2], atol=1e-3)
     (tf,) = decoded[TOPIC_TF]
     assert {t.child_frame_id for t in tf.transforms} == {"camera"}
+
+
+def test_a_long_batch_is_posed_a_few_frames_at_a_time_with_the_same_bytes(tmp_path, monkeypatch):
+    """The mesh of a 1,024-frame batch is 200 MB of vertices: the writer poses MESH_FRAMES frames
+    at a time, so the stage's memory does not grow with the clip, and the file is the same as
+    when the whole batch is posed at once."""
+    import anonymizer.package.mcap_shard as shard
+    from anonymizer.body.anny_model import AnnyBody
+    from anonymizer.package.rig import SkeletonRig
+
+    n = 2 * shard.MESH_FRAMES + 5
+    info = synthetic_session(n, fps=25.0)
+    rig = SkeletonRig.from_anny(AnnyBody(dtype=torch.float64), info.phenotype, info.pose_bones)
+    (batch,) = synthetic_batches(info, batch_size=n)
+    posed_frames = []
+    real = shard.posed_vertices
+
+    def counting(rig_, orient, transl, pose):
+        posed_frames.append(len(pose))
+        return real(rig_, orient, transl, pose)
+
+    monkeypatch.setattr(shard, "posed_vertices", counting)
+    paths = []
+    for frames_at_once in (shard.MESH_FRAMES, n):
+        monkeypatch.setattr(shard, "MESH_FRAMES", frames_at_once)
+        posed_frames.clear()
+        paths.append(tmp_path / f"{frames_at_once}.mcap")
+        with SessionMcapWriter(paths[-1], info, rig=rig) as writer:
+            writer.write(batch)
+        assert max(posed_frames) == min(frames_at_once, n) and sum(posed_frames) == n
+    assert paths[0].read_bytes() == paths[1].read_bytes()
