@@ -106,7 +106,12 @@ window of an adult has, is not kept W times) with an SD that still covers it
   joints, and a real detector errs in its own ways: the real-footage check is small (a handful of
   people), so treat the SD as a guide, and give a roster, a measured height or a calibrated camera
   where one exists (each outranks the estimate).
-- Adult age is barely visible in proportions: adult ages come with a wide SD.
+- Past about six years the keypoints hardly tell age: under a detector's noise an older child and
+  an adult have the same keypoint proportions. On held-out synthetic windows every age from 6 to
+  80 reads as 12-15 years, and a network trained only to tell adults from 6-17-year-olds reaches
+  70 % on exact keypoints but chance (49 % against 52 %) under the detector's map and noise
+  (`benchmarks/age_identifiability.py`). Adult ages come with a wide SD; give adults a role and
+  children a roster age.
 - Adult size is the weak point with MediaPipe's keypoints: about 18 % mean height error from one
   frame of rendered subjects, and the two real adults checked (`benchmarks/real_images.py`) read
   child-sized. The weights before the detector map read adults better, but only on anny's own
