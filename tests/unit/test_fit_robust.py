@@ -176,3 +176,47 @@ def test_fit_records_carry_the_per_joint_flags_and_interpolated_frames_see_nothi
     old = records[0].model_dump(mode="json")
     del old["joints_observed"]
     assert FitFrame.model_validate(old).joints_observed is None
+
+
+def _arm_out(body, seed: int, *, focal_px: float = 550.0, frames: int = 1, jitter: float = 0.01):
+    """(camera, (T, 23, 2) true pixels, (T, 23, 3) detections at confidence 0.9, the person's 2D
+    size in px) of an anny child with the right arm raised sideways and its elbow bent, a pose
+    the pose prior does not centre on, drifting slowly right; jitter in fractions of the size."""
+    from anonymizer.body.anny_model import POSE_BONES
+
+    rng = np.random.default_rng(seed)
+    pose = torch.zeros(frames, len(POSE_BONES), 3)
+    pose[:, POSE_BONES.index("upperarm01.R"), 1] = float(rng.uniform(0.9, 1.2)) + torch.linspace(0.0, 0.1, frames)
+    pose[:, POSE_BONES.index("lowerarm01.R"), 0] = -1.3
+    pose[:, POSE_BONES.index("upperarm01.L"), 1] = -0.5
+    transl = torch.tensor([[0.0, 0.1, 3.0]]).repeat(frames, 1)
+    transl[:, 0] += torch.linspace(0.0, 0.02 * frames, frames)
+    camera = Camera(fx=focal_px, fy=focal_px, cx=320.0, cy=240.0, width=640, height=480)
+    with torch.no_grad():
+        joints = body.pose(torch.tensor([[0.5, 0.3, 0.5, 0.5, 0.5, 0.5]]), body.camera_facing_orient(frames), transl, pose).keypoints
+    true2d = project(joints, camera.fx, camera.fy, camera.cx, camera.cy).numpy()
+    size = float((true2d.max(1) - true2d.min(1)).max())
+    det = np.concatenate([true2d + rng.normal(0, jitter * size, true2d.shape), np.full((frames, 23, 1), 0.9)], -1)
+    return camera, true2d, det, size
+
+
+def _fitted_px(body, camera, det, config) -> np.ndarray:
+    fit = fit_track(body, camera, det, config)
+    return project(torch.as_tensor(fit.joints3d), camera.fx, camera.fy, camera.cx, camera.cy).numpy()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_small_person_is_fitted_as_closely_as_a_large_one(body, seed):
+    # The same still seen 3x smaller (a catcher 80 px tall beside a batter 240 px): in raw pixels
+    # the data term weighed 1/9 as much against the same pose prior, which bent the small one's
+    # raised arm back towards its centre (mean error 0.019-0.020 of the size against 0.006-0.011,
+    # worst joint up to 0.07); measured in the person's size, the two fits agree within 0.002.
+    config = FitConfig(estimator="none")
+    errors = []
+    for focal in (550.0, 550.0 / 3):
+        camera, true2d, det, size = _arm_out(body, seed, focal_px=focal)
+        errors.append(np.linalg.norm(_fitted_px(body, camera, det, config) - true2d, axis=-1)[0, :17] / size)
+    large, small = errors
+    assert small.mean() < large.mean() + 0.004, (small.mean(), large.mean())
+    assert small.max() < large.max() + 0.01 and small.max() < 0.045, (small.max(), large.max())
+
