@@ -346,8 +346,7 @@ class _Observed:
     """A track's keypoints as the fit sees them (screened) and as they were detected, on the body's device."""
 
     uv: torch.Tensor  # (T, 23, 2) screened pixels: swaps undone
-    weight: torch.Tensor  # (T, 23) data weights: 0 for off-image and temporally inconsistent points
-    confident: torch.Tensor  # (T, 23) bool: on the image and at or above the confidence floor
+    weight: torch.Tensor  # (T, 23) data weights: 0 for off-image, faint, temporally inconsistent points
     stage1_weight: torch.Tensor  # (T, 23) ``weight`` on the torso, head and ankles only (stage 1)
     detected_uv: torch.Tensor  # (T, 23, 2) the detections, which the reported error is against
     detected_weight: torch.Tensor  # (T, 23)
@@ -363,16 +362,14 @@ def _observe(body: BodyModel, camera: Camera, keypoints: np.ndarray, config: Fit
     kp_all = torch.as_tensor(np.asarray(keypoints), dtype=dtype, device=device)
     if screened is None:
         screened = _screen(keypoints, camera, config)
-    # The fit sees the screened points: swaps undone, off-image and temporally inconsistent
-    # points without weight, faint ones at their confidence. The reported error stays against
-    # the confident detections.
+    # The fit sees the screened points: swaps undone, off-image, faint and temporally
+    # inconsistent points without weight. The reported error stays against the detections.
     conf = torch.as_tensor(screened.weight, dtype=dtype, device=device)
     stage1_conf = torch.zeros_like(conf)
     stage1_conf[:, list(_STAGE1_POINTS)] = conf[:, list(_STAGE1_POINTS)]
     return _Observed(
         uv=torch.as_tensor(screened.uv, dtype=dtype, device=device),
         weight=conf,
-        confident=torch.as_tensor(screened.confident, device=device),
         stage1_weight=stage1_conf,
         detected_uv=kp_all[..., :2],
         detected_weight=kp_all[..., 2] * ((kp_all[..., 2] >= config.min_keypoint_confidence) & torch.as_tensor(screened.in_frame, device=device)),

@@ -4,16 +4,10 @@ A detector's errors are not small jitter the robust loss can absorb: it swaps le
 snaps a limb to the person beside, or throws a wrist across the image for one frame. The data
 term is strong next to the smoothness and pose priors (it must be, to follow real motion), so a
 fit that trusts those points bends the body to meet them. Screening works on what the detections
-themselves say (:func:`screen_keypoints`): points out of the image carry no weight, a frame whose
-left and right sides fit their temporal neighbours better exchanged is exchanged back, and a point
-far from where its neighbours in time put it is down-weighted. :func:`residual_weights` then
-down-weights what the fitted body cannot explain.
-
-A point on the image below the confidence floor (a wrist the detector half sees) is faint, not
-missing: it keeps its small confidence as its weight, but it sets nothing others are judged by
-(the person's size, the swap test, the temporal references). Dropping it left that limb to the
-pose prior's centre, which on a batter's arm in a still lay 0.17-0.22 of the person's size from
-the truth, where the detector's faint wrist (confidence 0.27) was within 0.05.
+themselves say (:func:`screen_keypoints`): points out of the image or below the confidence floor
+carry no weight, a frame whose left and right sides fit their temporal neighbours better
+exchanged is exchanged back, and a point far from where its neighbours in time put it is
+down-weighted. :func:`residual_weights` then down-weights what the fitted body cannot explain.
 
 Pure numpy and torch functions; shapes in the docstrings.
 """
@@ -46,14 +40,13 @@ class ScreenedKeypoints:
 
     uv: np.ndarray  # (T, K, 2) pixels, left and right exchanged back where a frame had them swapped
     weight: np.ndarray  # (T, K) data weight in [0, 1]: confidence times temporal consistency; 0 = not used
-    confident: np.ndarray  # (T, K) bool, on the image and at or above the confidence floor
     in_frame: np.ndarray  # (T, K) bool, the point lies inside the image
     size_px: np.ndarray  # (T,) the person's 2D size (larger side of the box of usable points, a running median)
     swapped: dict[str, int]  # frames exchanged back, per group name
 
     def take(self, index) -> "ScreenedKeypoints":
         """The frames ``index`` (a slice or an index array) selects."""
-        return ScreenedKeypoints(self.uv[index], self.weight[index], self.confident[index], self.in_frame[index], self.size_px[index], self.swapped)
+        return ScreenedKeypoints(self.uv[index], self.weight[index], self.in_frame[index], self.size_px[index], self.swapped)
 
 
 def tukey_weight(distance: np.ndarray | torch.Tensor, scale: float | np.ndarray | torch.Tensor):
@@ -160,8 +153,7 @@ def screen_keypoints(
         keypoints: (T, K, 3) detected (x px, y px, confidence), frames in time order.
         width, height: the image, pixels; points outside it are not used (a detector's guess
             at a leg below the frame edge is noise the fit must not follow).
-        min_confidence: points below are faint: their confidence is their weight, but they
-            count for nothing the others are judged by (size, swaps, temporal references).
+        min_confidence: points below carry no weight.
         temporal_scale: a point this far from its temporal reference, as a fraction of the
             person's size, gets weight 0 (Tukey's bisquare below); 0 turns the test off.
         swap_gain: per point, how much nearer (fraction of the size) an exchanged left/right
@@ -178,7 +170,7 @@ def screen_keypoints(
     swapped = {name: 0 for name, _ in SWAP_GROUPS}
     if swap_gain > 0 and uv.shape[0] >= 3:
         swapped = _fix_swaps(uv, conf, usable, size, swap_gain)
-    weight = np.where(in_frame, np.clip(conf, 0.0, 1.0), 0.0)
+    weight = np.where(usable, conf, 0.0)
     if temporal_scale > 0 and uv.shape[0] >= 3:
         ref, has_ref = temporal_reference(uv, usable)
         distance = np.linalg.norm(uv - ref, axis=-1) / size[:, None]  # (T, K) fractions of the size
@@ -189,7 +181,7 @@ def screen_keypoints(
         scale = np.maximum(temporal_scale, _TYPICAL_FACTOR * typical)
         consistent = np.where(has_ref, tukey_weight(distance, scale[None, :]), 1.0)
         weight = weight * consistent
-    return ScreenedKeypoints(uv=uv, weight=weight, confident=usable, in_frame=in_frame, size_px=size, swapped=swapped)
+    return ScreenedKeypoints(uv=uv, weight=weight, in_frame=in_frame, size_px=size, swapped=swapped)
 
 
 def residual_weights(projected: torch.Tensor, observed: torch.Tensor, size_px: torch.Tensor, scale: float) -> torch.Tensor:

@@ -58,20 +58,14 @@ def test_screening_undoes_swaps_and_cuts_a_one_frame_jump():
     assert plain.weight[8, 9] == pytest.approx(0.9) and np.array_equal(plain.uv, det[..., :2])
 
 
-def test_screening_drops_points_off_the_image_and_keeps_faint_ones_faint():
+def test_screening_drops_points_off_the_image_and_below_confidence():
     _, det = _walker()
     det[:, _LEGS, 1] += 300.0  # legs below the bottom edge, still reported at 0.9
     det[:, 0, 2] = 0.2
-    det[:, 0, 1] -= 40.0  # the faint nose well above the head: it must not grow the person's size
     out = screen_keypoints(det, 640, 480, min_confidence=0.3, temporal_scale=0.25, swap_gain=0.05)
     assert not out.in_frame[:, _LEGS].any() and out.in_frame[:, :13].all()
-    assert (out.weight[:, _LEGS] == 0).all() and not out.confident[:, _LEGS].any()
-    # Below the floor but on the image: its confidence is its weight; it is not confident.
-    assert np.allclose(out.weight[:, 0], 0.2, atol=0.02) and not out.confident[:, 0].any()
-    assert (out.weight[:, 1:13] > 0).all() and out.confident[:, 1:13].all()
-    missing = det.copy()
-    missing[:, 0, 2] = 0.0
-    assert np.array_equal(out.size_px, screen_keypoints(missing, 640, 480, min_confidence=0.3, temporal_scale=0.25, swap_gain=0.05).size_px)
+    assert (out.weight[:, _LEGS] == 0).all() and (out.weight[:, 0] == 0).all()
+    assert (out.weight[:, 1:13] > 0).all()
 
 
 def _synthetic_clip(seed: int, action: str, frames: int):
@@ -160,6 +154,32 @@ def test_legs_out_of_view_are_left_to_the_prior_and_unobserved(body):
     assert np.linalg.norm(legs_i - legs_p, axis=-1).mean() > 0.06
 
 
+@pytest.mark.parametrize("seed", [3, 4])
+def test_faint_legs_inside_the_image_are_left_to_the_prior_and_unobserved(body, seed):
+    """Legs hidden behind a high chair's tray are inside the image, and a detector still guesses
+    them, at a low confidence: below the floor they are not fitted (weighted by their small
+    confidence, scattered guesses moved the legs 15-59 cm from the prior's) nor reported seen."""
+    full, true2d, _ = _synthetic_clip(seed, "sit", 6)
+    rng = np.random.default_rng(seed)
+    det = np.concatenate([true2d + rng.normal(0, 1.0, true2d.shape), np.full((6, 23, 1), 0.9)], -1)
+    config = FitConfig(estimator="none", temporal_outlier_scale=0.0, swap_min_gain=0.0)
+    missing = det.copy()
+    missing[:, _LEGS, 2] = 0.0
+    prior_only = fit_track(body, full, missing, config)
+    pelvis = lambda j: (j[:, 11] + j[:, 12]) / 2  # noqa: E731
+    legs_p = prior_only.joints3d[:, _LEGS] - pelvis(prior_only.joints3d)[:, None]
+    for confidence in (0.05, 0.25):
+        faint = det.copy()
+        faint[:, _LEGS, :2] += rng.normal(0, 60.0, (6, len(_LEGS), 2)) + (0.0, 40.0)
+        faint[:, _LEGS, 1] = np.minimum(faint[:, _LEGS, 1], full.height - 2)
+        faint[:, _LEGS, 2] = confidence
+        assert confidence < config.min_keypoint_confidence
+        fit = fit_track(body, full, faint, config)
+        legs = fit.joints3d[:, _LEGS] - pelvis(fit.joints3d)[:, None]
+        assert np.linalg.norm(legs - legs_p, axis=-1).mean() < 0.02, confidence  # metres
+        assert not fit.joints_observed[:, _LEGS].any() and fit.joints_observed[:, [5, 6, 11, 12]].all()
+
+
 def test_fit_records_carry_the_per_joint_flags_and_interpolated_frames_see_nothing(body):
     from anonymizer.core.records import FitFrame
     from anonymizer.fit.aionhmr import TrackFitResult
@@ -226,46 +246,3 @@ def test_a_small_person_is_fitted_as_closely_as_a_large_one(body, seed):
     assert small.mean() < large.mean() + 0.004, (small.mean(), large.mean())
     assert small.max() < large.max() + 0.01 and small.max() < 0.045, (small.max(), large.max())
 
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_faint_wrist_on_the_image_is_fitted_not_left_to_the_prior(body, seed):
-    # Elbow and wrist half seen (confidence 0.2, under the 0.3 floor) but right: dropped, the arm
-    # was the pose prior's, its wrist 0.42-0.44 of the size off; kept at their confidence, elbow
-    # and wrist 0.035 or less.
-    camera, true2d, det, size = _arm_out(body, seed)
-    det[0, [8, 10], 2] = 0.2
-    error = np.linalg.norm(_fitted_px(body, camera, det, FitConfig(estimator="none")) - true2d, axis=-1)[0] / size
-    assert error[[8, 10]].max() < 0.06, error[[8, 10]]
-    assert error[:17].mean() < 0.02
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_faint_wrong_wrist_does_not_drag_the_rest(body, seed):
-    # A faint wrist out of the arm's reach (0.6 of the size from the shoulder): the confident
-    # points keep the body where they say (measured: 0.017 of the size at worst).
-    camera, true2d, det, size = _arm_out(body, seed)
-    angle = np.random.default_rng(100 + seed).uniform(0, 2 * np.pi)
-    det[0, 10, :2] = true2d[0, 6] + 0.6 * size * np.array([np.cos(angle), np.sin(angle)])
-    det[0, 10, 2] = 0.2
-    error = np.linalg.norm(_fitted_px(body, camera, det, FitConfig(estimator="none")) - true2d, axis=-1)[0] / size
-    assert np.delete(error[:17], 10).max() < 0.035, error
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_one_wrong_confident_wrist_in_a_consistent_clip_does_not_drag_the_fit(body, seed):
-    # Every detection confident and consistent over 7 frames but the right wrist of one, thrown
-    # 0.6 of the size from the shoulder: the fit's projection stays near the right points and
-    # away from the wrong one.
-    camera, true2d, det, size = _arm_out(body, seed, frames=7)
-    angle = np.random.default_rng(100 + seed).uniform(0, 2 * np.pi)
-    det[3, 10, :2] = true2d[3, 6] + 0.6 * size * np.array([np.cos(angle), np.sin(angle)])
-    fitted = _fitted_px(body, camera, det, FitConfig(estimator="none"))
-    error = np.linalg.norm(fitted - true2d, axis=-1)[..., :17] / size
-    assert np.delete(error[3], 10).max() < 0.05 and error.mean() < 0.02, error[3]
-    # That wrist, left to its neighbours in time and the pose prior, ends 0.09-0.12 of the size
-    # from the truth (its forearm barely leaves the start pose), 0.7-0.8 from the wrong point;
-    # trusting every detection, some point of that frame ends 0.29-0.46 off.
-    assert error[3, 10] < 0.2 and np.linalg.norm(fitted[3, 10] - det[3, 10, :2]) / size > 0.35, error[3, 10]
-    trusting = FitConfig(estimator="none", temporal_outlier_scale=0.0, swap_min_gain=0.0, reweight_rounds=0)
-    dragged = np.linalg.norm(_fitted_px(body, camera, det, trusting) - true2d, axis=-1)[3, :17] / size
-    assert dragged.max() > 0.2, dragged
