@@ -18,8 +18,9 @@ track's (``overlap``: during a crossing the keypoints of two people mix; see
 (``upside_down``, see :mod:`anonymizer.track.support`). Overlaps count only with someone
 else: a rejected track's detections and an absorbed duplicate's do not flag the person under
 them, nor does a detection no track took that is sure of its keypoints and shows no body the
-right way up (a pose of the person's own feet). Flagged observations are kept out of ``tracks.jsonl``, so the fit interpolates over
-them instead of fitting them as if they were good, and are listed per track in the summary.
+right way up (a pose of the person's own feet). Flagged observations are kept out of
+``tracks.jsonl``, so the fit interpolates over them instead of fitting them as if they were
+good, and are listed per track in the summary.
 
 After merging, duplicate tracks of one person are absorbed into one and tracks that are not
 people (no body over enough frames, a small box on someone's head) are marked ``rejected``

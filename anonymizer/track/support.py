@@ -18,10 +18,10 @@ observations (each reduced to a few numbers while tracking, see
 * **anatomy**: a body's face spans a head and sits a neck away from its shoulders, whoever it
   is and however it lies or turns. Seen in profile, the face points close up (down to 0.065
   of the body's size); a bowed head or a crossing brings them near the shoulders (down to
-  0.12); never both at once. A pose whose face points lie within :data:`HEAD_MIN_EXTENT` of its body's size
-  of each other *and* within :data:`HEAD_MIN_OFFSET` of its shoulders has no head: BlazePose
-  found a body in a thing (a baseball glove made a 64 px "person" whose face was a dot on its
-  shoulders). Such an observation shows no body;
+  0.12); never both at once. A pose whose face points lie within :data:`HEAD_MIN_EXTENT` of
+  its body's size of each other *and* within :data:`HEAD_MIN_OFFSET` of its shoulders has no
+  head: BlazePose found a body in a thing (a baseball glove made a 64 px "person" whose face
+  was a dot on its shoulders). Such an observation shows no body;
 * **orientation**: an observation is *inverted* when its torso points down (shoulders below the
   hips) and its legs up or its face below the hips, *upright* when its torso points up and its
   legs do not, and of no orientation when it lies sideways or shows too little. A track
