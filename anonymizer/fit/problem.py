@@ -33,15 +33,17 @@ from anonymizer.fit.priors import PosePrior
 from anonymizer.fit.shape import ShapeSpace
 
 SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels, in KEYPOINT_NAMES order
-# The person's 2D size (larger side of the box of their usable keypoints) at which ``weight_data``
-# and ``robust_sigma_px`` hold as stated in pixels; a person of size s has their residuals scaled
-# by REFERENCE_SIZE_PX / s first. A detector's errors grow with the person's size in the image
-# (PCK is normalised by it), while the priors (rad^2, m^2, z^2) do not: in raw pixels the data
-# term of a person 80 px tall weighed 1/100 of one 800 px tall against the same priors, and the
-# pose prior bent a small person's confidently detected arm back to its centre (a catcher 83 px
-# tall: wrists 0.13 of the size off, detected within 0.05). 200 px: about the median (180 px) of
-# the sizes (90-330 px) in the synthetic suites the weights were set on
-# (benchmarks/fit_accuracy.py, fit_vs_detector.py), so their balance holds there.
+# The person's 2D size (larger side of the box of their usable keypoints) under which the data
+# term counts as if the person were this size: a person of size s < REFERENCE_SIZE_PX has their
+# residuals scaled by REFERENCE_SIZE_PX / s first. A detector's errors grow with the person's
+# size in the image (PCK is normalised by it), while the priors (rad^2, m^2, z^2) do not: in raw
+# pixels the data term of a person 80 px tall weighed 1/6 of one 200 px tall against the same
+# priors, and the pose prior bent a small person's confidently detected arm back to its centre
+# (a catcher 83 px tall: wrists 0.13 of the size off, detected within 0.05). Larger people keep
+# their residuals in pixels, where ``weight_data`` and ``robust_sigma_px`` were set: scaled
+# down as well, an adult 300 px tall in the fit-accuracy suite lost PA-MPJPE (28.7 -> 30.2 mm)
+# to the priors. 200 px: about the median (180 px) of the sizes (90-330 px) in the synthetic
+# suites the weights were set on (benchmarks/fit_accuracy.py, fit_vs_detector.py).
 REFERENCE_SIZE_PX = 200.0
 
 
@@ -95,8 +97,9 @@ def smoothness_of(joints: torch.Tensor, term: Literal["velocity", "relative_velo
 
 
 def data_scale_of(size_px: torch.Tensor) -> torch.Tensor:
-    """(T,) the data term's factor on pixel residuals of (T,) person sizes in pixels."""
-    return REFERENCE_SIZE_PX / size_px.clamp(min=1.0)
+    """(T,) the data term's factor on pixel residuals of (T,) person sizes in pixels: 1 from
+    REFERENCE_SIZE_PX up, REFERENCE_SIZE_PX / size below."""
+    return (REFERENCE_SIZE_PX / size_px.clamp(min=1.0)).clamp(min=1.0)
 
 
 def robust_penalty(config: FitConfig) -> Callable[[torch.Tensor], torch.Tensor]:

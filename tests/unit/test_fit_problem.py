@@ -126,7 +126,7 @@ def test_floor_is_typed_and_unpacks_as_a_pair():
     assert len(SOLE_POINTS) == 6
 
 
-def test_the_data_term_measures_residuals_in_the_persons_size(body):
+def test_the_data_term_counts_a_small_person_as_at_the_reference_size(body):
     from anonymizer.fit.problem import REFERENCE_SIZE_PX, data_scale_of
 
     config = FitConfig()
@@ -137,7 +137,9 @@ def test_the_data_term_measures_residuals_in_the_persons_size(body):
     weights = torch.rand(3, 23, generator=torch.Generator().manual_seed(4), dtype=F64)
     joints = scaled.keypoints(state)[1]
     uv = scaled.project(joints)
-    k = (REFERENCE_SIZE_PX / sizes)[:, None]
+    # Smaller than the reference, residuals count as at the reference size; larger, in pixels.
+    k = (REFERENCE_SIZE_PX / sizes).clamp(min=1.0)[:, None]
+    assert k[:, 0].tolist() == [2.0, 1.0, 1.0]
     residual_sq = ((uv - scaled.observed) ** 2).sum(-1) * k**2
     expected = config.weight_data * float((weights * geman_mcclure(residual_sq, config.robust_sigma_px)).sum())
     assert float(scaled.data(uv, scaled.observed, weights)) == pytest.approx(expected, rel=1e-12)

@@ -236,7 +236,7 @@ def test_a_small_person_is_fitted_as_closely_as_a_large_one(body, seed):
     # The same still seen 3x smaller (a catcher 80 px tall beside a batter 240 px): in raw pixels
     # the data term weighed 1/9 as much against the same pose prior, which bent the small one's
     # raised arm back towards its centre (mean error 0.019-0.020 of the size against 0.006-0.011,
-    # worst joint up to 0.07); measured in the person's size, the two fits agree within 0.002.
+    # worst joint up to 0.07); counted as at the reference size (200 px), the two fits agree.
     config = FitConfig(estimator="none")
     errors = []
     for focal in (550.0, 550.0 / 3):
