@@ -38,7 +38,7 @@ from anonymizer.fit.config import FitConfig
 from anonymizer.fit.cues import Floor, ScaleCue, SubjectPrior, combine_sd
 from anonymizer.fit.losses import weighted_error_px
 from anonymizer.fit.priors import PosePrior, neutral_pose, start_pose
-from anonymizer.fit.problem import SOLE_POINTS, FitProblem, FitState, SizePrior, data_scale_of
+from anonymizer.fit.problem import SOLE_POINTS, FitProblem, FitState, SizePrior
 from anonymizer.fit.screening import ScreenedKeypoints, residual_weights, screen_keypoints
 from anonymizer.fit.shape import ShapeSpace, height_target, initial_phenotype, shape_space
 
@@ -241,7 +241,7 @@ def _try_start_poses(
 
         def closure():
             uv = problem.project(body.pose(pheno, trial_orient, trial_transl, trial_pose).keypoints)
-            return problem.data(uv, kp[rows], stage1_conf[rows], rows) / len(rows)
+            return problem.data(uv, kp[rows], stage1_conf[rows]) / len(rows)
 
         _lbfgs([trial_orient, trial_transl], closure, config.stage1_iterations, config)
         with torch.no_grad():
@@ -501,7 +501,6 @@ def fit_track(
         body=body, space=space, camera=camera, floor=floor, observed=observed.uv, config=config, pose_prior=pose_prior,
         fit_shape=fit_shape, start_free=state.shape_free.detach().clone(),
         sole_offsets=_sole_offsets(body, start) if floor is not None else None, size_priors=sizes.priors(prior, estimate, config),
-        data_scale=data_scale_of(observed.size_px),
     )  # fmt: skip
     estimated_pose = None
     if estimate is not None and body.name == "anny" and estimate.body_pose.shape[0] == observed.batch:

@@ -3,8 +3,7 @@
 One track's (or window's) cost is a sum of separate terms, each a method of :class:`FitProblem`
 over the free parameters of :class:`FitState`:
 
-- ``data``: robust, confidence-weighted 2D reprojection of the body's keypoints, its residuals
-  in units of the person's 2D size (:data:`REFERENCE_SIZE_PX`);
+- ``data``: robust, confidence-weighted 2D reprojection of the body's keypoints;
 - ``smoothness``: the joints' motion between consecutive frames;
 - ``floor_contact`` and ``floor_penetration``: the lowest sole on a known floor, nothing under it;
 - ``pose_prior`` and the prior's other terms (``joint_limits``; VPoser's ``hand_pose``): the
@@ -33,18 +32,6 @@ from anonymizer.fit.priors import PosePrior
 from anonymizer.fit.shape import ShapeSpace
 
 SOLE_POINTS = (17, 18, 19, 20, 21, 22)  # toes and heels, in KEYPOINT_NAMES order
-# The person's 2D size (larger side of the box of their usable keypoints) under which the data
-# term counts as if the person were this size: a person of size s < REFERENCE_SIZE_PX has their
-# residuals scaled by REFERENCE_SIZE_PX / s first. A detector's errors grow with the person's
-# size in the image (PCK is normalised by it), while the priors (rad^2, m^2, z^2) do not: in raw
-# pixels the data term of a person 80 px tall weighed 1/6 of one 200 px tall against the same
-# priors, and the pose prior bent a small person's confidently detected arm back to its centre
-# (a catcher 83 px tall: wrists 0.13 of the size off, detected within 0.05). Larger people keep
-# their residuals in pixels, where ``weight_data`` and ``robust_sigma_px`` were set: scaled
-# down as well, an adult 300 px tall in the fit-accuracy suite lost PA-MPJPE (28.7 -> 30.2 mm)
-# to the priors. 200 px: about the median (180 px) of the sizes (90-330 px) in the synthetic
-# suites the weights were set on (benchmarks/fit_accuracy.py, fit_vs_detector.py).
-REFERENCE_SIZE_PX = 200.0
 
 
 @dataclass(frozen=True)
@@ -96,12 +83,6 @@ def smoothness_of(joints: torch.Tensor, term: Literal["velocity", "relative_velo
     return smoothness(joints, 1)
 
 
-def data_scale_of(size_px: torch.Tensor) -> torch.Tensor:
-    """(T,) the data term's factor on pixel residuals of (T,) person sizes in pixels: 1 from
-    REFERENCE_SIZE_PX up, REFERENCE_SIZE_PX / size below."""
-    return (REFERENCE_SIZE_PX / size_px.clamp(min=1.0)).clamp(min=1.0)
-
-
 def robust_penalty(config: FitConfig) -> Callable[[torch.Tensor], torch.Tensor]:
     """The config's robust penalty of squared pixel residuals (px^2 -> px^2)."""
     if config.robust_loss == "bisquare":
@@ -124,8 +105,6 @@ class FitProblem:
         start_free: (1, K) the shape prior's centre, in free form.
         sole_offsets: (6,) each sole point's height at rest, metres (with a floor).
         size_priors: age and height priors, in the order they are added.
-        data_scale: (T,) each frame's factor on its pixel residuals, ``REFERENCE_SIZE_PX`` over
-            the person's 2D size there (:func:`data_scale_of`); None: residuals in pixels.
     """
 
     body: BodyModel
@@ -139,7 +118,6 @@ class FitProblem:
     start_free: torch.Tensor
     sole_offsets: torch.Tensor | None = None
     size_priors: tuple[SizePrior, ...] = ()
-    data_scale: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -152,12 +130,8 @@ class FitProblem:
 
     # The terms, each a scalar tensor.
 
-    def data(self, projected: torch.Tensor, observed: torch.Tensor, weights: torch.Tensor, frames: torch.Tensor | None = None) -> torch.Tensor:
-        """``weight_data`` times the robust reprojection loss of (B, 23, 2) pixels, summed, the
-        residuals scaled by ``data_scale`` of the B frames (all, or those ``frames`` indexes)."""
-        if self.data_scale is not None:
-            scale = (self.data_scale if frames is None else self.data_scale[frames])[:, None, None]
-            projected, observed = projected * scale, observed * scale
+    def data(self, projected: torch.Tensor, observed: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``weight_data`` times the robust reprojection loss of (B, 23, 2) pixels, summed."""
         return self.config.weight_data * reprojection_loss(projected, observed, weights, robust_penalty(self.config))
 
     def smoothness(self, joints: torch.Tensor, stage2: bool) -> torch.Tensor:

@@ -124,28 +124,3 @@ def test_floor_is_typed_and_unpacks_as_a_pair():
     assert float(floor.heights(points)[0]) == pytest.approx(0.0, abs=1e-12)
     assert float(floor.heights(points)[1]) == pytest.approx(1.5, abs=1e-12)
     assert len(SOLE_POINTS) == 6
-
-
-def test_the_data_term_counts_a_small_person_as_at_the_reference_size(body):
-    from anonymizer.fit.problem import REFERENCE_SIZE_PX, data_scale_of
-
-    config = FitConfig()
-    state = _state(body)
-    sizes = torch.tensor([100.0, 200.0, 400.0], dtype=F64)
-    plain = _problem(body, config, state)
-    scaled = replace(plain, data_scale=data_scale_of(sizes))
-    weights = torch.rand(3, 23, generator=torch.Generator().manual_seed(4), dtype=F64)
-    joints = scaled.keypoints(state)[1]
-    uv = scaled.project(joints)
-    # Smaller than the reference, residuals count as at the reference size; larger, in pixels.
-    k = (REFERENCE_SIZE_PX / sizes).clamp(min=1.0)[:, None]
-    assert k[:, 0].tolist() == [2.0, 1.0, 1.0]
-    residual_sq = ((uv - scaled.observed) ** 2).sum(-1) * k**2
-    expected = config.weight_data * float((weights * geman_mcclure(residual_sq, config.robust_sigma_px)).sum())
-    assert float(scaled.data(uv, scaled.observed, weights)) == pytest.approx(expected, rel=1e-12)
-    # At the reference size it is the pixel term; a subset of frames takes its own scales.
-    at_reference = replace(plain, data_scale=data_scale_of(torch.full((3,), REFERENCE_SIZE_PX, dtype=F64)))
-    assert float(at_reference.data(uv, plain.observed, weights)) == pytest.approx(float(plain.data(uv, plain.observed, weights)), rel=1e-12)
-    rows = torch.tensor([2, 0])
-    expected_rows = config.weight_data * float((weights[rows] * geman_mcclure(residual_sq[rows], config.robust_sigma_px)).sum())
-    assert float(scaled.data(uv[rows], scaled.observed[rows], weights[rows], rows)) == pytest.approx(expected_rows, rel=1e-12)
