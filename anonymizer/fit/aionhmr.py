@@ -645,8 +645,9 @@ def _keypoints_only_height_sd(height: float, estimate: "SizeAgeEstimate") -> flo
 
     Reprojection cannot tell size from distance, so where the fit moved the height off the
     estimate (an age start that fitted the proportions better) nothing measured the new size:
-    the truth is as likely near the estimate as near the fit. On the fit-accuracy suite the
-    estimate's SD alone, put around the fit's height, covered 3 of 4 adults.
+    the truth is as likely near the estimate as near the fit. (The fit-accuracy suite does not
+    show it: there the fits stay at the estimate, and its adults outside 2 SD are the sitting
+    ones, whom the estimate itself reads a third short.)
     """
     rel_sd = estimate.height_sd_m / estimate.height_m
     moved = math.log(height / estimate.height_m)
