@@ -57,8 +57,9 @@ def estimator_bands(estimator, data, points) -> dict:
     return out
 
 
-def probe(train, test, strength: float, epochs: int, seed: int) -> dict:
-    """Held-out accuracy of a network trained to tell adults from 6-17-year-olds."""
+def probe(train, test, strength: float, epochs: int, seed: int, min_confidence: float) -> dict:
+    """Held-out accuracy of a network trained to tell adults from 6-17-year-olds, from the
+    estimator's own input features (points under ``min_confidence`` missing, as it reads them)."""
     import torch
 
     from anonymizer.estimate.features import normalise
@@ -66,7 +67,7 @@ def probe(train, test, strength: float, epochs: int, seed: int) -> dict:
     torch.manual_seed(seed)
 
     def xy(data, offset):
-        features = normalise(_points(data, strength, seed + offset), 0.3).reshape(len(data), -1).float()
+        features = normalise(_points(data, strength, seed + offset), min_confidence).reshape(len(data), -1).float()
         older = torch.as_tensor(data.age_years >= 6.0)
         return features[older], torch.as_tensor(data.age_years[older.numpy()] >= 18.0).float()
 
@@ -112,7 +113,7 @@ def main() -> None:
             print(f"{band:<7} {m['subjects']:5d} {m['median_estimated_age_years']:8.1f} {m['height_signed_err_pct']:+10.1f} {m['height_abs_err_pct']:6.1f} {m['mean_p_adult']:8.2f}")
     train = generate(args.subjects, windows_per_subject=1, frames=4, seed=args.seed)
     for name, strength in (("exact", 0.0), ("noisy", 1.0)):
-        result["probe"][name] = probe(train, test, strength, args.epochs, args.seed)
+        result["probe"][name] = probe(train, test, strength, args.epochs, args.seed, estimator.min_confidence)
         r = result["probe"][name]
         print(f"probe, adults against 6-17-year-olds, {name} keypoints: held-out accuracy {r['accuracy']:.3f} (chance {r['chance']:.3f}; {r['train']} trained, {r['test']} held out)")
     print(json.dumps(result))

@@ -45,9 +45,9 @@ a child. Messages are written in time order in zstd chunks with CRCs, a data-sec
 summary CRC.
 
 The writer streams: memory holds one chunk (4 MiB), one batch of frames and the mesh of
-``MESH_FRAMES`` frames however long the session. The reader checks every CRC the file carries, which the ``mcap`` library's readers
-leave off by default (a corrupted chunk would otherwise read through silently); it splits the
-records itself, for speed (:func:`iter_mcap_messages`), and raises
+``MESH_FRAMES`` frames however long the session. The reader checks every CRC the file carries,
+which the ``mcap`` library's readers leave off by default (a corrupted chunk would otherwise read
+through silently); it splits the records itself, for speed (:func:`iter_mcap_messages`), and raises
 :class:`~anonymizer.core.errors.VerificationError` naming the file.
 """
 

@@ -177,8 +177,8 @@ def _online(frames: Iterable[FrameDetections], config: TrackConfig, skip: dict[i
         near = set().union(*partners_of.values()) if partners_of else set()
         nobody = {j for j in near if ids[j] is None and _sure_of_no_body(frame.persons[j], config)}
         for i, partners in partners_of.items():
-            if partners - nobody:
-                overlaps[(frame.frame, i)] = partners - nobody
+            if someone := partners - nobody:
+                overlaps[(frame.frame, i)] = someone
         for index, (person, track_id) in enumerate(zip(frame.persons, ids)):
             if index in absent:
                 continue
